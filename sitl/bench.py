@@ -2,7 +2,8 @@
 
 Role: measure a policy the way Codevilla et al. (2017) / the source thesis (section 9.1) do in CARLA:
 episodes from a start to a goal, given turn commands by a topological planner; tasks ``straight``,
-``one_turn``, ``navigation`` and ``navigation_dynamic`` (with other cars driving their lanes); success =
+``one_turn``, ``navigation`` and ``navigation_dynamic`` (with other cars driving their lanes, which stop behind the truck and
+yield to it: ``sitl.traffic``); success =
 the goal reached within the time limit without leaving the road (or hitting a car: without contact
 physics a collision ends the episode). Per task / town / weather success table (markdown and JSON) with off-road and timeout counts,
 and the real-time factor (simulated seconds per wall second).
@@ -34,6 +35,7 @@ from inference.route import RouteFollower
 from inference.types import CommandCode
 from sitl.autopilot import SimAutopilot, SimClock
 from sitl.params import default_parm_file
+from sitl.traffic import Traffic
 from sitl.vehicle import BicycleModel, VehicleParams
 from sitl.world import LANE_WIDTH_M
 
@@ -56,7 +58,6 @@ TASK_LENGTH_M = {"straight": (12.0, 80.0), "one_turn": (15.0, 120.0), "navigatio
 # navigation_dynamic (CoRL 2017's "navigation with dynamic obstacles"): other 1/5 cars driving their own
 # lanes. How many, and how fast: a light town at the ego's pace (the expert cruises 1.2-2.5 m/s).
 TRAFFIC_CARS = 6
-TRAFFIC_SPEED_MPS = (1.0, 2.0)
 # Cars do not spawn nearer than this to the ego's start (they must not start in its way).
 TRAFFIC_CLEAR_M = 12.0
 # Two 1/5 cars (0.9 x 0.36 m bodies, sitl.render.car_prisms; the X-Maxx 0.6 m wide) touch when their
@@ -137,54 +138,6 @@ def make_tasks(town, suite: str = "corl2017", per_task: int = 5, seed: int = 0) 
     return out
 
 
-class Traffic:
-    """Other cars for navigation_dynamic: each drives a planner route in its lane at its own constant
-    speed, and a new route from where it ended. They do not react to the truck (nor to each other)."""
-
-    def __init__(self, town, n: int, rng: random.Random, avoid_xy: Tuple[float, float]) -> None:
-        self.town, self.rng = town, rng
-        self.cars: List[List[object]] = []  # [route, s_m, speed_mps]
-        names = sorted(town.places)
-        for _ in range(_PAIR_ATTEMPTS):
-            if len(self.cars) >= n:
-                break
-            a, b = rng.sample(names, 2)
-            try:
-                r = town.route(a, b)
-            except Exception:  # noqa: BLE001 - no U-turn-free route: try another pair
-                continue
-            x, y, _ = r.pose_at(0.0)
-            if math.hypot(x - avoid_xy[0], y - avoid_xy[1]) >= TRAFFIC_CLEAR_M:
-                self.cars.append([r, 0.0, rng.uniform(*TRAFFIC_SPEED_MPS)])
-
-    def step(self, dt_s: float) -> None:
-        for car in self.cars:
-            car[1] += car[2] * dt_s
-            if car[1] >= car[0].length_m:  # arrived: carry on from its goal
-                goal = car[0].goal.name
-                names = [p for p in sorted(self.town.places) if p != goal]
-                for _ in range(20):
-                    try:
-                        car[0], car[1] = self.town.route(goal, self.rng.choice(names)), 0.0
-                        break
-                    except Exception:  # noqa: BLE001 - try another destination
-                        continue
-
-    def poses(self) -> List[Tuple[float, float, float]]:
-        return [car[0].pose_at(car[1]) for car in self.cars]
-
-    def prisms(self) -> list:
-        from sitl.render import car_prisms
-
-        out = []
-        for x, y, yaw in self.poses():
-            out += car_prisms(x, y, yaw)
-        return out
-
-    def nearest_m(self, x_m: float, y_m: float) -> float:
-        return min((math.hypot(x - x_m, y - y_m) for x, y, _ in self.poses()), default=math.inf)
-
-
 class _TimedRenderer:
     """Counts the wall time spent rendering (part of the drive step: the camera renders on demand), and
     draws the traffic into every frame."""
@@ -243,7 +196,7 @@ class LockstepEpisode:
         self.time_limit_s = time_limit_s if time_limit_s is not None else (
             self.route.length_m / TIMEOUT_SPEED_MPS + TIMEOUT_EXTRA_S)
         self.traffic = (Traffic(town, TRAFFIC_CARS, random.Random("traffic/%s/%s/%d" % (task.start, task.goal, seed)),
-                                (x, y)) if task.name == "navigation_dynamic" else None)
+                                (x, y), clear_m=TRAFFIC_CLEAR_M) if task.name == "navigation_dynamic" else None)
         self.renderer.traffic = self.traffic
         self.sim_s = 0.0
         self.steps_per_drive = max(1, int(round(1.0 / cfg.loop_rate_hz / AUTOPILOT_DT_S)))
@@ -255,7 +208,8 @@ class LockstepEpisode:
         self.clock.advance(AUTOPILOT_DT_S)
         self.ap.step(AUTOPILOT_DT_S)
         if self.traffic is not None:
-            self.traffic.step(AUTOPILOT_DT_S)
+            st = self.vehicle.state
+            self.traffic.step(AUTOPILOT_DT_S, ego=(st.x_m, st.y_m, st.yaw_rad), ego_speed_mps=st.speed_mps)
         self.sim_s += AUTOPILOT_DT_S
 
     def drive_step(self):

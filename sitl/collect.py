@@ -10,12 +10,19 @@ renderer and the JPEG encoder go. The vehicle is stepped at 100 Hz, the expert d
 rate (``--fps``, default the vehicle config's), and every frame is rendered, written and labelled with
 the expert's action, the ground-truth command and the GPS position of the truck. An episode ends at
 the goal, after ``--frames-per-episode`` frames, or when the truck leaves the road (counted).
+
+``--traffic N`` puts N other cars in the town (``sitl.traffic``, as in the benchmark's navigation with
+traffic): they are drawn into the frames and the expert slows down and stops behind a car in its lane, so
+the data shows braking for traffic; ``--lead-cars 0.5`` starts half the episodes behind a slower car on
+the truck's own route, so that following and stopping are common in the data. ``--through F,J`` keeps to routes that turn or cross at those
+intersections (more data where a model is weak).
 """
 import argparse
 import logging
+import random
 import time
 from pathlib import Path
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -24,6 +31,7 @@ from inference.config import load_vehicle_config
 from inference.recording import LabelRow, RunWriter
 from sitl.expert import Expert, ExpertConfig
 from sitl.render import CameraParams, Renderer
+from sitl.traffic import Car, Traffic
 from sitl.vehicle import BicycleModel, VehicleParams
 from sitl.weather import parse_weathers
 from sitl.world import Route, Town, load_town
@@ -31,6 +39,8 @@ from sitl.world import Route, Town, load_town
 log = logging.getLogger(__name__)
 
 PHYSICS_DT_S = 0.01  # 100 Hz, the rate issue 7 asks the vehicle to be stepped at
+COLLISION_M = 0.6  # sitl.bench's: centres closer than this touch
+LEAD_CAR_MPS = (0.5, 1.2)  # slower than the expert's cruise (1.2-2.8 m/s): it catches up and follows
 MIN_ROUTE_M = 30.0  # shorter routes are mostly start-up; every route also crosses an intersection
 # A 1/5 truck at the expert's slowest cruise (1.2 m/s) needs 0.83 s/m; 2x margin before "timeout".
 TIMEOUT_S_PER_M = 1.7
@@ -50,24 +60,33 @@ def add_collect_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise-fraction", type=float, default=ExpertConfig.noise_fraction,
                    help="share of time with injected steering noise (0 = none); default %(default)s")
     p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of the frames; default %(default)s")
+    p.add_argument("--traffic", type=int, default=0,
+                   help="other cars in the town; the expert brakes for the one ahead (0 = none); default %(default)s")
+    p.add_argument("--lead-cars", type=float, default=0.0,
+                   help="share of episodes (0..1) that start behind a slower car on the same route; default %(default)s")
+    p.add_argument("--through", default="",
+                   help="comma list of intersection nodes every route must take (e.g. F,J); default any")
 
 
-def _pick_route(town: Town, rng: np.random.Generator, counts: Dict[str, int]) -> Route:
-    """A random route of at least MIN_ROUTE_M through an intersection; of ROUTE_CANDIDATES such routes the
-    one with the most of the manoeuvre collected least so far (shortest paths in a grid favour some
-    turns; the branches of the model need each command)."""
+def _pick_route(town: Town, rng: np.random.Generator, counts: Dict[str, int], through: Sequence[str] = ()) -> Route:
+    """A random route of at least MIN_ROUTE_M through an intersection (one of ``through`` if given); of
+    ROUTE_CANDIDATES such routes the one with the most of the manoeuvre collected least so far (shortest
+    paths in a grid favour some turns; the branches of the model need each command)."""
     names = sorted(town.places)
     found: List[Route] = []
-    for _ in range(200):
+    for _ in range(2000 if through else 200):
         a, b = rng.choice(names, 2, replace=False)
         r = town.route(str(a), str(b))
+        if through and not any(m.node in through for m in r.manoeuvres):
+            continue
         if r.length_m >= MIN_ROUTE_M and r.manoeuvres:
             found.append(r)
             if len(found) >= ROUTE_CANDIDATES:
                 break
     if not found:
-        raise UserError("%s: no route of %.0f m with an intersection between its places: check the town"
-                        % (town.name, MIN_ROUTE_M))
+        raise UserError("%s: no route of %.0f m with an intersection%s between its places: check the town%s"
+                        % (town.name, MIN_ROUTE_M, " at %s" % ",".join(through) if through else "",
+                           " and --through" if through else ""))
     rarest = min(("LEFT", "RIGHT", "STRAIGHT"), key=lambda c: counts.get(c, 0))
     best = max(found, key=lambda r: sum(m.command.name == rarest for m in r.manoeuvres))
     for m in best.manoeuvres:
@@ -77,8 +96,9 @@ def _pick_route(town: Town, rng: np.random.Generator, counts: Dict[str, int]) ->
 
 def drive_episode(town: Town, route: Route, renderer: Renderer, writer, rng: np.random.Generator, *,
                   fps: float, speed_limit_mps: float, max_frames: int, expert_cfg: ExpertConfig,
-                  params: VehicleParams = None) -> Dict[str, float]:
-    """Drive one route with the expert, writing every frame through ``writer``; returns a summary."""
+                  params: VehicleParams = None, traffic: Optional[Traffic] = None) -> Dict[str, float]:
+    """Drive one route with the expert, writing every frame through ``writer``; returns a summary. With
+    ``traffic``, the cars move on the same clock, are drawn, and the expert brakes for the one ahead."""
     params = params or VehicleParams()
     vehicle = BicycleModel(params)
     x, y, yaw = route.pose_at(0.0)
@@ -91,10 +111,17 @@ def drive_episode(town: Town, route: Route, renderer: Renderer, writer, rng: np.
     frames = perturbed = 0
     outcome = "goal"
     max_lat = 0.0
+    braked = 0
     while True:
         st = vehicle.state
-        act = expert.act(st, dt)
-        image = renderer.render(st.x_m, st.y_m, st.yaw_rad, t_s=st.t_s)
+        ego = (st.x_m, st.y_m, st.yaw_rad)
+        gap = traffic.gap_ahead_m(ego) if traffic is not None else None
+        act = expert.act(st, dt, gap_ahead_m=gap)
+        braked += gap is not None
+        if traffic is not None:
+            image = renderer.render(st.x_m, st.y_m, st.yaw_rad, t_s=st.t_s, others=traffic.prisms())
+        else:
+            image = renderer.render(st.x_m, st.y_m, st.yaw_rad, t_s=st.t_s)
         lat_deg, lon_deg = town.to_geodetic(st.x_m, st.y_m)
         writer.write(image, LabelRow(t_s=st.t_s, steer=act.steer, throttle=act.throttle, brake=act.brake,
                                      speed_mps=st.speed_mps, command=int(act.command), lat_deg=lat_deg,
@@ -116,7 +143,14 @@ def drive_episode(town: Town, route: Route, renderer: Renderer, writer, rng: np.
             break
         for _ in range(substeps):
             vehicle.step(act.steer_applied, act.throttle_cmd, dt / substeps)
-    return {"frames": frames, "perturbed": perturbed, "outcome": outcome, "route_m": route.length_m,
+            if traffic is not None:
+                s = vehicle.state
+                traffic.step(dt / substeps, ego=(s.x_m, s.y_m, s.yaw_rad), ego_speed_mps=s.speed_mps)
+        if traffic is not None and traffic.nearest_m(vehicle.state.x_m, vehicle.state.y_m) < COLLISION_M:
+            outcome = "collision"
+            break
+    return {"frames": frames, "perturbed": perturbed, "car_ahead": braked, "outcome": outcome,
+            "route_m": route.length_m,
             "progress_m": expert.s_m, "max_lateral_m": max_lat, "sim_s": vehicle.state.t_s}
 
 
@@ -138,9 +172,18 @@ def main_collect(args: argparse.Namespace) -> int:
     if not (0.0 <= args.noise_fraction <= 0.5):
         raise UserError("--noise-fraction %g: give 0 (no noise) .. 0.5 (more leaves too little clean driving)"
                         % args.noise_fraction)
+    if not (0 <= args.traffic <= 30):
+        raise UserError("--traffic %d: give 0 (no other cars) .. 30" % args.traffic)
+    if not (0.0 <= args.lead_cars <= 1.0) or (args.lead_cars and not args.traffic):
+        raise UserError("--lead-cars %g: give a share 0 .. 1, with --traffic N" % args.lead_cars)
     if not (1 <= args.jpeg_quality <= 100):
         raise UserError("--jpeg-quality %d: give 1 .. 100" % args.jpeg_quality)
     town = load_town(args.town)
+    through = [n.strip() for n in args.through.split(",") if n.strip()]
+    unknown = [n for n in through if n not in town.intersections]
+    if unknown:
+        raise UserError("--through %s: no such intersection in %s: use some of %s"
+                        % (",".join(unknown), town.name, ",".join(sorted(town.intersections))))
     weathers = parse_weathers(args.weathers)
     cfg = load_vehicle_config(args.vehicle, getattr(args, "overrides", []) or [])
     fps = args.fps or cfg.camera.fps
@@ -164,25 +207,37 @@ def main_collect(args: argparse.Namespace) -> int:
         weather = weathers[ep % len(weathers)]
         if weather.name not in renderers:
             renderers[weather.name] = Renderer(town, weather, cam)
-        route = _pick_route(town, rng, manoeuvres)
+        route = _pick_route(town, rng, manoeuvres, through)
+        traffic = None
+        if args.traffic:
+            x0, y0, _ = route.pose_at(0.0)
+            trng = random.Random("collect/%d/%d" % (args.seed, ep))
+            traffic = Traffic(town, args.traffic, trng, (x0, y0))
+            if trng.random() < args.lead_cars:  # a slower car 4-8 m ahead on the truck's own route
+                v = trng.uniform(*LEAD_CAR_MPS)
+                traffic.cars.append(Car(route, trng.uniform(4.0, 8.0), v, v))
         meta = {"town": town.name, "weather": weather.name, "episode": ep, "seed": args.seed,
                 "route": {"start": route.start.name, "goal": route.goal.name, "length_m": round(route.length_m, 2),
                           "commands": [m.command.name for m in route.manoeuvres]},
-                "expert": {"noise_fraction": expert_cfg.noise_fraction, "fps": fps}}
+                "expert": {"noise_fraction": expert_cfg.noise_fraction, "fps": fps}, "traffic": args.traffic,
+                "lead_car": bool(traffic is not None and traffic.cars and traffic.cars[-1].route is route)}
         with RunWriter(_run_name(out, town.name, weather.name, args.seed, ep), camera=camera_meta,
                        vehicle=cfg.name, extra_meta=meta, jpeg_quality=args.jpeg_quality) as writer:
             summary = drive_episode(town, route, renderers[weather.name], writer, rng, fps=fps,
                                     speed_limit_mps=cfg.limits.speed_limit_mps, max_frames=args.frames_per_episode,
-                                    expert_cfg=expert_cfg)
+                                    expert_cfg=expert_cfg, traffic=traffic)
             path = writer.path
         totals.append((str(path), summary))
         log.info("episode %d %s %s -> %s: %s", ep, weather.name, route.start.name, route.goal.name, summary)
     wall = time.perf_counter() - t0
     frames = sum(s["frames"] for _, s in totals)
     off = sum(s["outcome"] == "off_road" for _, s in totals)
-    print("sitl collect: %d episodes, %d frames (%.0f%% perturbed), intersections %s, %d off-road, %.1f s "
-          "(%.0f frames/s) -> %s"
+    hit = sum(s["outcome"] == "collision" for _, s in totals)
+    print("sitl collect: %d episodes, %d frames (%.0f%% perturbed, %d with a car ahead), intersections %s, "
+          "%d off-road, %d collisions, %.1f s (%.0f frames/s) -> %s"
           % (len(totals), frames, 100.0 * sum(s["perturbed"] for _, s in totals) / max(frames, 1),
-             " ".join("%s=%d" % kv for kv in sorted(manoeuvres.items())), off, wall, frames / max(wall, 1e-9), out))
+             sum(s["car_ahead"] for _, s in totals),
+             " ".join("%s=%d" % kv for kv in sorted(manoeuvres.items())), off, hit, wall, frames / max(wall, 1e-9),
+             out))
     return 0
 

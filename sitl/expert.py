@@ -135,7 +135,9 @@ class Expert:
             return 0.0
         return self._noise_peak * (1.0 - abs(2.0 * u - 1.0))  # triangle: 0 -> peak -> 0
 
-    def act(self, state: VehicleState, dt_s: float) -> ExpertAction:
+    def act(self, state: VehicleState, dt_s: float, gap_ahead_m: Optional[float] = None) -> ExpertAction:
+        """The label and the applied action for this control step. ``gap_ahead_m``: distance to a car in
+        the truck's lane ahead (``sitl.traffic``), which the expert slows down and stops for."""
         c, p, route = self.cfg, self.params, self.route
         self.s_m, lateral = route.project(state.x_m, state.y_m, s_hint_m=self.s_m)
         v = max(state.speed_mps, 0.0)
@@ -161,6 +163,10 @@ class Expert:
         i = int(np.clip(np.searchsorted(route.s, self.s_m + ahead), 0, len(route.s) - 1))
         # Creep the last metres at CREEP_MPS: the braking profile ends at zero exactly on the goal.
         target = min(self._cruise, max(float(self.v_profile[i]), CREEP_MPS))
+        if gap_ahead_m is not None:
+            from sitl.traffic import speed_for_gap
+
+            target = min(target, speed_for_gap(self._cruise, gap_ahead_m))
         if self.done:
             target = 0.0
         u = target / p.max_speed_mps + c.speed_kp * (target - v)

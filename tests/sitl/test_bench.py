@@ -175,7 +175,8 @@ def test_dynamic_navigation_has_moving_cars_in_view_and_collisions_end_it(town, 
 
     import numpy as np
 
-    from sitl.bench import COLLISION_M, Traffic
+    from sitl.bench import COLLISION_M
+    from sitl.traffic import Car, Traffic
 
     tr = Traffic(town, 4, random.Random(1), avoid_xy=(1e6, 1e6))
     assert len(tr.cars) == 4
@@ -183,10 +184,10 @@ def test_dynamic_navigation_has_moving_cars_in_view_and_collisions_end_it(town, 
     tr.step(1.0)
     after = tr.poses()
     for (x0, y0, _), (x1, y1, _), car in zip(before, after, tr.cars):
-        assert math.hypot(x1 - x0, y1 - y0) == pytest.approx(car[2], rel=0.05)  # its own speed along its lane
+        assert math.hypot(x1 - x0, y1 - y0) == pytest.approx(car.cruise_mps, rel=0.05)  # its own speed, its lane
         assert town.on_road(x1, y1)
     # A car right ahead of the camera is drawn.
-    x, y, yaw = tr.cars[0][0].pose_at(tr.cars[0][1])
+    x, y, yaw = tr.cars[0].pose()
     cx, cy = x - 2.0 * math.cos(yaw), y - 2.0 * math.sin(yaw)
     plain = renderer.render(cx, cy, yaw)
     with_car = renderer.render(cx, cy, yaw, others=tr.prisms())
@@ -199,6 +200,62 @@ def test_dynamic_navigation_has_moving_cars_in_view_and_collisions_end_it(town, 
     ref.append(ep)
     assert ep.traffic is not None and ep.traffic.nearest_m(*ep.route.pose_at(0.0)[:2]) >= 12.0
     # Park a car on the truck's lane a few metres ahead: the oracle does not avoid it.
-    ep.traffic.cars.append([ep.route, 4.0, 0.0])
+    ep.traffic.cars.append(Car(ep.route, 4.0, 0.0))
     res = ep.run()
     assert res.outcome == "collision" and res.progress_m < 4.0 + COLLISION_M + 1.0
+
+
+def test_traffic_stops_behind_the_truck_and_yields_at_crossings(town):
+    import random
+
+    from sitl.traffic import STOP_GAP_M, Car, Traffic, blocking_gap_m
+
+    # Corridor geometry: ahead in the lane counts, the oncoming lane and what is behind do not.
+    assert blocking_gap_m((0, 0, 0), (2.0, 0.1, 0.0)) == pytest.approx(2.0)
+    assert blocking_gap_m((0, 0, 0), (2.0, 1.2, math.pi)) is None  # oncoming car in its own lane
+    assert blocking_gap_m((0, 0, 0), (-1.0, 0.0, 0.0)) is None
+    assert blocking_gap_m((0, 0, 0), (1.5, 0.0, math.pi / 2)) == pytest.approx(1.5)  # crossing in front
+
+    tr = Traffic(town, 0, random.Random(1), avoid_xy=(1e6, 1e6))
+    task_route = None
+    for a in sorted(town.places):
+        for b in sorted(town.places):
+            if a != b:
+                try:
+                    r = town.route(a, b)
+                except Exception:  # noqa: BLE001
+                    continue
+                if r.length_m > 20:
+                    task_route = r
+                    break
+        if task_route is not None:
+            break
+    tr.cars.append(Car(task_route, 0.0, 2.0, 2.0))
+    ego = task_route.pose_at(6.0)  # the truck stands in the car's lane 6 m ahead
+    for _ in range(500):  # 10 s
+        tr.step(0.02, ego=ego)
+    car = tr.cars[0]
+    assert car.speed_mps == pytest.approx(0.0, abs=1e-6)
+    assert 6.0 - car.s_m == pytest.approx(STOP_GAP_M, abs=0.25)  # it waits behind, never touches
+    for _ in range(200):  # the truck drives off: the car follows again
+        tr.step(0.02, ego=(1e6, 1e6, 0.0))
+    assert car.speed_mps == pytest.approx(2.0)
+
+    # Two cars crossing each other's path at right angles: one waits, the other goes, no deadlock.
+    tr2 = Traffic(town, 0, random.Random(1), avoid_xy=(1e6, 1e6))
+
+    class _Fixed:  # a straight route along a line, for a hand-built crossing
+        def __init__(self, x0, y0, yaw):
+            self.x0, self.y0, self.yaw, self.length_m = x0, y0, yaw, 100.0
+
+        def pose_at(self, s):
+            return (self.x0 + s * math.cos(self.yaw), self.y0 + s * math.sin(self.yaw), self.yaw)
+
+    tr2.cars += [Car(_Fixed(-2.0, 0.0, 0.0), 0.0, 1.0, 1.0), Car(_Fixed(0.0, -2.0, math.pi / 2), 0.0, 1.0, 1.0)]
+    closest = math.inf
+    for _ in range(600):
+        tr2.step(0.02)
+        (x0, y0, _), (x1, y1, _) = tr2.poses()
+        closest = min(closest, math.hypot(x1 - x0, y1 - y0))
+    assert tr2.cars[0].s_m > 8.0 and tr2.cars[1].s_m > 8.0  # both got through
+    assert closest > 0.6

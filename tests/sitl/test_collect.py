@@ -88,3 +88,26 @@ def test_never_overwrites_and_user_errors(tmp_path):
         main_collect(args("--noise-fraction", "0.9", "--out", str(out)))
     with pytest.raises(UserError, match="episodes"):
         main_collect(args("--episodes", "0", "--out", str(out)))
+    with pytest.raises(UserError, match="--through Z"):
+        main_collect(args("--through", "Z", "--out", str(out)))
+    with pytest.raises(UserError, match="lead-cars"):
+        main_collect(args("--lead-cars", "0.5", "--out", str(out)))
+
+
+def test_traffic_lead_car_makes_the_expert_follow_and_through_picks_the_node(tmp_path, capsys):
+    out = tmp_path / "t"
+    main_collect(args("--town", "town1", "--weathers", "clear_noon", "--episodes", "2", "--out", str(out),
+                      "--seed", "5", "--fps", "10", "--traffic", "3", "--lead-cars", "1", "--through", "F"))
+    printed = capsys.readouterr().out
+    assert "0 collisions" in printed
+    town = load_town("town1")
+    for path in find_runs([out]):
+        meta = RunReader(path).meta
+        assert meta["traffic"] == 3 and meta["lead_car"] is True
+        r = town.route(meta["route"]["start"], meta["route"]["goal"])
+        assert "F" in [m.node for m in r.manoeuvres]
+        speeds = np.array([row.speed_mps for row in RunReader(path).rows])
+        # Behind a 0.5-1.2 m/s car the expert (cruise 1.2-2.8 m/s) never gets faster than the car for long.
+        assert np.median(speeds[20:]) < 1.25
+    n_ahead = int(printed.split("with a car ahead")[0].rsplit("(", 1)[1].split("% perturbed, ")[1])
+    assert n_ahead > 50
