@@ -19,7 +19,7 @@ field of view ``hfov_deg``, square pixels.
 import math
 import zlib
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import cv2
@@ -436,6 +436,19 @@ class Renderer:
         self._sun = np.array([math.sin(sun_az), math.cos(sun_az)])
         self._tint = tint
         self._obj_face_bgr = [self._face_colours(o) for o in objects]
+        self._moving_colours: Dict[Tuple, List[Tuple[int, int, int]]] = {}
+
+    def _face_colours_cached(self, o: Prism) -> List[Tuple[int, int, int]]:
+        """``_face_colours`` of a moving object, memoised by colour, size and heading rounded to 0.01 rad
+        (shaded as at the rounded heading, so the image does not depend on what was drawn before)."""
+        yaw = round(o.yaw_rad % (2 * math.pi), 2)
+        key = (o.bgr, o.half_len_m, o.half_wid_m, yaw)
+        got = self._moving_colours.get(key)
+        if got is None:
+            if len(self._moving_colours) > 4096:
+                self._moving_colours.clear()
+            got = self._moving_colours[key] = self._face_colours(replace(o, yaw_rad=yaw))
+        return got
 
     def _face_colours(self, o: Prism) -> List[Tuple[int, int, int]]:
         """The four side faces' colours: lit by the sun by their orientation, flat under an overcast sky."""
@@ -516,7 +529,7 @@ class Renderer:
             radius = np.concatenate([radius, np.hypot(*(oc[:, 0, :2] - oc_centre).T)])
             face_p0 = np.concatenate([face_p0, ring])
             face_n = np.concatenate([face_n, np.stack([edge[..., 1], -edge[..., 0]], axis=-1)])
-            colours_of = list(colours_of) + [self._face_colours(o) for o in others]
+            colours_of = list(colours_of) + [self._face_colours_cached(o) for o in others]
         if not len(all_corners):
             return
         d = centre - (cx_m, cy_m)
@@ -541,13 +554,12 @@ class Renderer:
         quads = np.ascontiguousarray(np.stack([px[:, _QUAD], py[:, _QUAD]], axis=-1))  # (K, 4 faces, 4 points, 2)
         # Back faces: the outward normal points away from the camera.
         rel = np.array([cx_m, cy_m]) - face_p0[idx]  # (K, 4, 2)
-        front = (rel * face_n[idx]).sum(axis=-1) > 0
-        for j in np.argsort(-fwd[idx]):  # far to near
-            if not ok[j]:
-                continue
-            colours = colours_of[idx[j]]
-            for face in np.flatnonzero(front[j]):
-                cv2.fillConvexPoly(out, quads[j, face], colours[face], cv2.LINE_8, 4)
+        front = ((rel * face_n[idx]).sum(axis=-1) > 0) & ok[:, None]
+        order = np.argsort(-fwd[idx])  # far to near
+        fill = cv2.fillConvexPoly
+        for j, face in np.argwhere(front[order]).tolist():  # (rank, face) pairs, far to near
+            k = int(order[j])
+            fill(out, quads[k, face], colours_of[idx[k]][face], cv2.LINE_8, 4)
 
 
 # Corner indices of the four side faces of a prism (bottom ring 0-3, top ring 4-7).
