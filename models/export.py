@@ -4,7 +4,9 @@
 
 Writes ``--out`` (fp32); ``--fp16`` also writes ``<out>.fp16.onnx``; ``--int8`` also writes
 ``<out>.int8.onnx`` calibrated on the frames of a recorded run, and ``<out>.int8.json`` with its
-deviation from fp32 on held-out frames. Every file carries the metadata JSON (inference.metadata),
+deviation from fp32 on held-out frames (each run's tail, or ``--int8-heldout DIR``). The int8 scheme is
+models.quantize's: uint8 activations, per-channel int8 weights, output layers in fp32;
+``--int8-activations s8`` gives TensorRT's symmetric form, ``--int8-calib-method`` another calibration. Every file carries the metadata JSON (inference.metadata),
 passes onnx.checker, and is checked against PyTorch in ONNX Runtime (fp32 and fp16) before it is kept.
 
 Graph choices: opset 13 (TensorRT 8.2 / JetPack 4.6, the TX2's last); TorchScript exporter
@@ -33,6 +35,7 @@ from inference.errors import UserError
 from inference.metadata import METADATA_KEY, ModelMetadata
 from models.inputs import COMMANDS, example_batch
 from models.onnx_fold import fold_lstm_weights
+from models.quantize import ACTIVATIONS, METHODS
 from models.registry import ARCHITECTURES, arch_of, build_model, config_of
 
 log = logging.getLogger(__name__)
@@ -223,6 +226,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fp16", action="store_true", help="also write <out>.fp16.onnx")
     p.add_argument("--int8", action="store_true", help="also write <out>.int8.onnx, static int8 (needs --calib)")
     p.add_argument("--calib", help="recorded-run folder with frames to calibrate int8 on")
+    p.add_argument("--int8-heldout", metavar="DIR",
+                   help="recorded-run folder to report the int8 deviation on (default: the tail of each --calib run)")
+    p.add_argument("--int8-activations", choices=ACTIVATIONS, default="u8",
+                   help="u8: uint8 asymmetric, ONNX Runtime's fast CPU path (default); s8: int8 symmetric "
+                        "(zero point 0, TensorRT's form; slower on ONNX Runtime CPU)")
+    p.add_argument("--int8-calib-method", choices=METHODS, default="minmax", help="calibration; default %(default)s")
+    p.add_argument("--int8-quantize-outputs", action="store_true",
+                   help="also quantize the output layers (kept fp32 by default: steer loses most when quantized)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="architecture config override for a random-init export, e.g. --set width=0.5")
     p.add_argument("--seed", type=int, default=0, help="weight init seed without --checkpoint")
@@ -252,6 +263,8 @@ def _main(argv: List[str]) -> int:
         raise UserError("--out is required: pass the .onnx path to write")
     if args.int8 and not args.calib:
         raise UserError("--int8 needs --calib DIR: a recorded-run folder with frames/*.jpg")
+    if args.int8_heldout and not args.int8:
+        raise UserError("--int8-heldout applies with --int8 only: add --int8 --calib DIR")
     out = Path(args.out)
     provenance: Dict[str, Any] = {}
     if args.checkpoint:
@@ -277,10 +290,13 @@ def _main(argv: List[str]) -> int:
     if args.int8:
         from models.quantize import quantize_int8
 
-        report = quantize_int8(out, sibling(out, "int8"), args.calib)
-        print("wrote %s (int8; steer/gas/brake mean abs deviation from fp32 on %d held-out frames: "
-              "%.4f / %.4f / %.4f; report %s)" % (report.path, report.heldout_frames, report.steer_mad,
-                                                  report.gas_mad, report.brake_mad, report.report_path))
+        report = quantize_int8(out, sibling(out, "int8"), args.calib, heldout_dir=args.int8_heldout,
+                               activations=args.int8_activations, method=args.int8_calib_method,
+                               quantize_outputs=args.int8_quantize_outputs)
+        print("wrote %s (int8, %s activations; steer/gas/brake mean abs deviation from fp32 on %d held-out "
+              "frames: %.4f / %.4f / %.4f; report %s)"
+              % (report.path, report.activations, report.heldout_frames, report.steer_mad, report.gas_mad,
+                 report.brake_mad, report.report_path))
     return 0
 
 

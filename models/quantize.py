@@ -3,17 +3,34 @@ frames of recorded runs, and the report of how far it strays from fp32 on held-o
 
   quantize_int8("model.onnx", "model.int8.onnx", "runs/2026-12-01")   # or via export-onnx --int8 --calib
 
-Format: QDQ (QuantizeLinear/DequantizeLinear pairs), the form TensorRT 8.2 imports; int8 weights per
-output channel and int8 activations, both symmetric (zero point 0) because TensorRT accepts only
-symmetric int8; MinMax calibration. Conv, Gemm and MatMul are quantized; the LSTM stays float (ONNX
-Runtime has no static int8 LSTM). The fp32 graph is first run through ``quant_pre_process`` (shape
-inference, batch norm folded into the convolutions) so no float op sits between a conv and its QDQ.
+Default scheme (measured on the trained bundled model, models/zoo/cil_sim.onnx, and on full-width random
+weights; figures in bench/results, bench_models):
+- QDQ format (QuantizeLinear/DequantizeLinear pairs), opset 13. QOperator was no more accurate and
+  much slower on ONNX Runtime's CPU provider.
+- Weights int8, per output channel, symmetric. Activations uint8, asymmetric (``activations="u8"``): the
+  U8S8 kernels are ONNX Runtime's native CPU path, and a ReLU whose output range starts at 0 is folded
+  into the preceding Conv/Gemm, so int8 tensors flow from layer to layer without a float round trip.
+  ``activations="s8"`` gives symmetric int8 activations (zero point 0), the form TensorRT's explicit
+  quantization takes; ONNX Runtime's CPU provider then keeps every ReLU in float between a
+  DequantizeLinear and a QuantizeLinear and leaves Gemms that share an input unfused, so it is slower.
+  (The TX2's GPU has no int8 in TensorRT; fp16 is the TensorRT path there.)
+- The output layers stay fp32: every Conv/Gemm/MatMul from which a graph output is reached without
+  another such layer (cil: each branch's FC 256 -> 3 and the speed head's FC 256 -> 1). Quantizing them
+  puts steer, gas and brake logits on one per-tensor scale set by the widest of them (brake logits
+  reach large magnitudes), so steer, the smallest, loses most. They are a tiny share of the FLOPs.
+  The command selection (Mul, ReduceSum), tanh and sigmoid are never quantized; the LSTM stays float
+  (ONNX Runtime has no static int8 LSTM). Conv, Gemm, MatMul and Relu are the quantized op types.
+- MinMax calibration on CALIB_MAX samples. Percentile and Entropy (``method=``) gave the same steer
+  deviation within 0.0005 on the bundled model; more frames did not help either.
+The fp32 graph is first run through ``quant_pre_process`` (shape inference, batch norm folded into the
+convolutions) so no float op sits between a conv and its QDQ.
 
 Frames: each run's labels.csv rows in order (speed and command from the row, unlabelled commands as
 FOLLOW), preprocessed by ``inference.preprocess`` exactly as on the truck; a folder with only
-``frames/*.jpg`` is read too (speed 0, FOLLOW). The last HELDOUT_FRACTION of every run is held out of
-calibration and used for the report: neighbouring frames are near-duplicates, so an interleaved split
-would flatter the result.
+``frames/*.jpg`` is read too (speed 0, FOLLOW). Without ``heldout_dir``, the last HELDOUT_FRACTION of every
+run is held out of calibration and used for the report: neighbouring frames are near-duplicates, so an
+interleaved split would flatter the result. With ``heldout_dir``, every frame of ``calib_dir`` calibrates
+and the report is on the frames of ``heldout_dir`` (other runs, e.g. another town).
 """
 import json
 import logging
@@ -21,7 +38,7 @@ import os
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Dict, List, Tuple, Union
+from typing import Dict, List, Optional, Tuple, Union
 
 import cv2
 import numpy as np
@@ -37,6 +54,10 @@ log = logging.getLogger(__name__)
 HELDOUT_FRACTION = 0.2  # of each run, its tail
 CALIB_MAX = 200  # calibration samples; MinMax needs few, and each costs a full fp32 run on a shared CPU
 HELDOUT_MAX = 100
+ACTIVATIONS = ("u8", "s8")  # uint8 asymmetric (ONNX Runtime CPU) or int8 symmetric (TensorRT's form)
+METHODS = ("minmax", "percentile", "entropy")
+QUANTIZED_OPS = ("Conv", "Gemm", "MatMul", "Relu")
+LAYER_OPS = ("Conv", "Gemm", "MatMul", "LSTM", "GRU", "RNN", "ConvTranspose")  # ops with weights
 
 
 @dataclass(frozen=True)
@@ -50,6 +71,10 @@ class Int8Report:
     brake_mad: float
     speed_mad_mps: float
     controls_max_abs: float  # worst single deviation of steer/gas/brake
+    activations: str = "u8"
+    method: str = "minmax"
+    fp32_layers: Tuple[str, ...] = ()  # Conv/Gemm/MatMul nodes left in fp32 (the output layers)
+    heldout: str = "tail"  # "tail" (the last HELDOUT_FRACTION of each calibration run) or the held-out folder
 
 
 Sample = Tuple[np.ndarray, float, int]  # image (3,H,W) or (T,3,H,W), speed m/s, command code
@@ -111,14 +136,39 @@ def split(runs: List[List[Sample]]) -> Tuple[List[Sample], List[Sample]]:
         held += r[len(r) - n_held:]
     if not held:
         held = calib[-1:]
-
-    def thin(xs: List[Sample], n: int) -> List[Sample]:
-        if len(xs) <= n:
-            return xs
-        idx = np.linspace(0, len(xs) - 1, n).round().astype(int)
-        return [xs[i] for i in idx]
-
     return thin(calib, CALIB_MAX), thin(held, HELDOUT_MAX)
+
+
+def thin(xs: List[Sample], n: int) -> List[Sample]:
+    """``n`` samples evenly spread over ``xs`` (all of them when there are fewer)."""
+    if len(xs) <= n:
+        return xs
+    idx = np.linspace(0, len(xs) - 1, n).round().astype(int)
+    return [xs[i] for i in idx]
+
+
+def output_layers(model: onnx.ModelProto) -> List[str]:
+    """Names of the Conv/Gemm/MatMul nodes from which a graph output is reached without passing another
+    layer with weights: the layers whose outputs are the model's outputs up to elementwise ops."""
+    consumers: Dict[str, List[onnx.NodeProto]] = {}
+    for n in model.graph.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    outputs = {o.name for o in model.graph.output}
+
+    def reaches_output(tensor: str, seen: set) -> bool:
+        if tensor in outputs:
+            return True
+        for c in consumers.get(tensor, []):
+            if c.op_type in LAYER_OPS or id(c) in seen:
+                continue
+            seen.add(id(c))
+            if any(reaches_output(o, seen) for o in c.output):
+                return True
+        return False
+
+    return [n.name for n in model.graph.node if n.op_type in ("Conv", "Gemm", "MatMul")
+            and any(reaches_output(o, set()) for o in n.output)]
 
 
 def _feeds(s: Sample) -> Dict[str, np.ndarray]:
@@ -141,31 +191,53 @@ class _Reader:
         pass
 
 
-def quantize_int8(fp32_path: Union[str, Path], out_path: Union[str, Path], calib_dir: Union[str, Path]) -> Int8Report:
-    """Write the int8 model and ``<out>.json`` (the report); returns the report."""
+def quantize_int8(fp32_path: Union[str, Path], out_path: Union[str, Path], calib_dir: Union[str, Path], *,
+                  heldout_dir: Optional[Union[str, Path]] = None, activations: str = "u8",
+                  method: str = "minmax", quantize_outputs: bool = False) -> Int8Report:
+    """Write the int8 model and ``<out>.json`` (the report); returns the report.
+
+    ``activations`` "u8" (default) or "s8" (symmetric, TensorRT's form); ``method`` the calibration
+    (minmax, percentile, entropy); ``quantize_outputs`` also quantizes the output layers (less accurate,
+    kept for comparison); ``heldout_dir`` evaluates on that folder's frames instead of each run's tail."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     from models.export import get_metadata, ort_session, set_metadata
 
+    if activations not in ACTIVATIONS:
+        raise UserError("int8 activations %r: use %s" % (activations, " or ".join(ACTIVATIONS)))
+    if method not in METHODS:
+        raise UserError("int8 calibration method %r: use one of %s" % (method, ", ".join(METHODS)))
     fp32_path, out_path = Path(fp32_path), Path(out_path)
     meta = get_metadata(onnx.load(str(fp32_path)), str(fp32_path))
     if meta.precision != "fp32":
         raise UserError("%s is %s: quantize the fp32 export" % (fp32_path, meta.precision))
-    calib, held = split(load_samples(calib_dir, meta))
+    if heldout_dir is None:
+        calib, held = split(load_samples(calib_dir, meta))
+    else:
+        calib = thin([s for r in load_samples(calib_dir, meta) for s in r], CALIB_MAX)
+        held = thin([s for r in load_samples(heldout_dir, meta) for s in r], HELDOUT_MAX)
     log.info("int8: calibrating on %d samples, evaluating on %d held-out", len(calib), len(held))
+    u8 = activations == "u8"
     with tempfile.TemporaryDirectory() as tmp:
         pre = os.path.join(tmp, "pre.onnx")
         quant_pre_process(str(fp32_path), pre, skip_symbolic_shape=True)
+        keep = [] if quantize_outputs else output_layers(onnx.load(pre))
         q_tmp = os.path.join(tmp, "q.onnx")
         quantize_static(pre, q_tmp, _Reader(calib), quant_format=QuantFormat.QDQ, per_channel=True,
-                        activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
-                        op_types_to_quantize=["Conv", "Gemm", "MatMul"],
-                        calibrate_method=CalibrationMethod.MinMax,
-                        extra_options={"ActivationSymmetric": True, "WeightSymmetric": True})
+                        activation_type=QuantType.QUInt8 if u8 else QuantType.QInt8,
+                        weight_type=QuantType.QInt8, op_types_to_quantize=list(QUANTIZED_OPS),
+                        nodes_to_exclude=keep,
+                        calibrate_method={"minmax": CalibrationMethod.MinMax,
+                                          "percentile": CalibrationMethod.Percentile,
+                                          "entropy": CalibrationMethod.Entropy}[method],
+                        extra_options={"ActivationSymmetric": not u8, "WeightSymmetric": True})
         qmodel = onnx.load(q_tmp)
     prov = dict(meta.provenance)
-    prov.update({"quantization": "onnxruntime static QDQ int8, symmetric, per-channel weights, MinMax",
+    prov.update({"quantization": "onnxruntime static QDQ; weights int8 symmetric per channel; activations %s; "
+                                 "%s calibration; output layers %s"
+                                 % ("uint8 asymmetric" if u8 else "int8 symmetric", method,
+                                    "int8" if quantize_outputs else "fp32"),
                  "calib_dir": os.path.basename(os.path.normpath(str(calib_dir))), "calib_frames": len(calib)})
     meta8 = ModelMetadata.from_dict(dict(asdict(meta), precision="int8", provenance=prov))
     set_metadata(qmodel, meta8)
@@ -186,7 +258,9 @@ def quantize_int8(fp32_path: Union[str, Path], out_path: Union[str, Path], calib
                         calib_frames=len(calib), heldout_frames=len(held),
                         steer_mad=float(d[:, :, 0].mean()), gas_mad=float(d[:, :, 1].mean()),
                         brake_mad=float(d[:, :, 2].mean()), speed_mad_mps=float(np.mean(spd)),
-                        controls_max_abs=float(d.max()))
+                        controls_max_abs=float(d.max()), activations=activations, method=method,
+                        fp32_layers=tuple(keep),
+                        heldout="tail" if heldout_dir is None else os.path.basename(os.path.normpath(str(heldout_dir))))
     Path(report.report_path).write_text(json.dumps(asdict(report), indent=2) + "\n")
     log.info("int8 deviation from fp32: steer %.4f gas %.4f brake %.4f (mean abs, %d held-out frames)",
              report.steer_mad, report.gas_mad, report.brake_mad, report.heldout_frames)

@@ -116,13 +116,27 @@ def test_cli_checkpoint_and_int8(tmp_path, capsys, recorded_run):
     assert meta.architecture == "supercam_lstm" and meta.provenance["data_hash"] == "abc"
     assert get_metadata(onnx.load(str(tmp_path / "lstm.int8.onnx"))).precision == "int8"
     report = json.loads((tmp_path / "lstm.int8.json").read_text())
-    assert report["heldout_frames"] == 6 and "steer" in stdout
+    assert report["heldout_frames"] == 6 and "steer" in stdout and "u8 activations" in stdout
+
+
+def test_cli_int8_options(tmp_path, capsys, recorded_run):
+    out = tmp_path / "c.onnx"
+    sets = sum([["--set", "%s=%s" % (k, json.dumps(list(v) if isinstance(v, tuple) else v))]
+                for k, v in TINY["cil"].items()], [])
+    rc, stdout, err = _cli(["--arch", "cil", "--out", str(out), "--int8", "--calib", str(recorded_run),
+                            "--int8-heldout", str(recorded_run), "--int8-activations", "s8",
+                            "--int8-calib-method", "entropy", "--int8-quantize-outputs"] + sets, capsys)
+    assert rc == 0, err
+    report = json.loads((tmp_path / "c.int8.json").read_text())
+    assert report["activations"] == "s8" and report["method"] == "entropy" and report["fp32_layers"] == []
+    assert report["heldout"] == "run" and report["heldout_frames"] == 30 and "s8 activations" in stdout
 
 
 @pytest.mark.parametrize("argv, needle", [
     (["--arch", "resnet", "--out", "x.onnx"], "unknown architecture 'resnet'"),
     (["--arch", "cil"], "--out is required"),
     (["--arch", "cil", "--out", "x.onnx", "--int8"], "--int8 needs --calib"),
+    (["--arch", "cil", "--out", "x.onnx", "--int8-heldout", "d"], "--int8-heldout applies with --int8 only"),
     (["--arch", "cil", "--out", "x.onnx", "--set", "widht=1"], "no key 'widht'"),
 ])
 def test_cli_errors_are_one_line(argv, needle, capsys, tmp_path, monkeypatch):
