@@ -4,9 +4,18 @@
 Steps: crop rows (camera mounting, from the vehicle config), resize to the model input with
 INTER_AREA (area averaging: no aliasing when shrinking 640x480 to 200x88), BGR->RGB when the model
 says RGB, then ``(pixel * value_scale - mean) / std`` per channel, as float32 CHW.
-Cost at 640x480 -> 200x88 is dominated by the resize: a fraction of a millisecond (bench_inference).
+
+The resize is nearly all of the cost. OpenCV's area resampling has a vectorised path for integer
+factors and a slow general one (per-element weight tables) for the rest, whose cost grows with the
+*input* size. So a crop that shrinks by ``PREDECIMATE_MIN_SCALE`` or more in both directions (the
+truck's 640x320 crop: 3.2 x 3.6) is first halved by the exact 2x2 mean, then area-resampled from the
+half-size image: about half the time. The result is not bit-identical to one area resample (a source
+pixel on an output cell's edge is weighted as part of its 2x2 block): on 200 640x480 sitl frames with
+the maxx crop, 0.44 grey levels mean absolute difference (max 41, at single-pixel rain streaks); see
+tests/inference/test_preprocess.py. Smaller shrinks (the simulator's 320x240 camera, 1.6 x 1.8, on
+which the bundled model was trained) take the single resample as before, bit for bit.
 """
-from typing import Optional
+from typing import Optional, Tuple
 
 import cv2
 import numpy as np
@@ -24,12 +33,31 @@ def crop_rows(image: np.ndarray, crop_top: int = 0, crop_bottom: int = 0) -> np.
     return image[crop_top:h - crop_bottom] if crop_bottom else image[crop_top:]
 
 
-def _affine(meta: ModelMetadata):
-    """Per-channel (gain, offset) in *output* channel order: out = pixel * gain - offset."""
-    scale = float(meta.value_scale)
-    gain = np.array([scale / float(s) for s in meta.std], np.float32)
-    offset = np.array([float(m) / float(s) for m, s in zip(meta.mean, meta.std)], np.float32)
-    return gain, offset
+# Halve first (exact 2x2 mean) while the remaining shrink is at least this in both directions.
+PREDECIMATE_MIN_SCALE = 3.0
+
+_AFFINE_CACHE = {}
+
+
+def _affine(meta: ModelMetadata) -> Tuple[np.ndarray, np.ndarray]:
+    """Per-channel (gain, offset), shaped (3, 1, 1), in *output* channel order: out = pixel * gain - offset."""
+    key = (float(meta.value_scale), tuple(meta.mean), tuple(meta.std))
+    got = _AFFINE_CACHE.get(key)
+    if got is None:
+        scale = key[0]
+        gain = np.array([scale / float(s) for s in meta.std], np.float32).reshape(3, 1, 1)
+        offset = np.array([float(m) / float(s) for m, s in zip(meta.mean, meta.std)], np.float32).reshape(3, 1, 1)
+        got = _AFFINE_CACHE[key] = (gain, offset)
+    return got
+
+
+def resize_area(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Area resampling of ``image`` to ``width`` x ``height``; halves first on large shrinks (module doc)."""
+    src = image
+    while (src.shape[1] >= PREDECIMATE_MIN_SCALE * width and src.shape[0] >= PREDECIMATE_MIN_SCALE * height
+           and src.shape[1] % 2 == 0 and src.shape[0] % 2 == 0):
+        src = cv2.resize(src, (src.shape[1] // 2, src.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    return cv2.resize(src, (width, height), interpolation=cv2.INTER_AREA)
 
 
 def preprocess(image_bgr: np.ndarray, meta: ModelMetadata, crop_top: int = 0, crop_bottom: int = 0,
@@ -42,19 +70,18 @@ def preprocess(image_bgr: np.ndarray, meta: ModelMetadata, crop_top: int = 0, cr
         raise ValueError(f"expected an HxWx3 BGR image, got shape {image_bgr.shape!r}")
     h, w = int(meta.input_height), int(meta.input_width)
     kept = crop_rows(image_bgr, crop_top, crop_bottom)
-    small = cv2.resize(kept, (w, h), interpolation=cv2.INTER_AREA)  # (h, w, 3) uint8
-    if small.dtype != np.uint8:
-        small = small.astype(np.float32)
+    small = resize_area(kept, w, h)  # (h, w, 3), the camera's dtype (uint8)
     if out is None:
         out = np.empty((3, h, w), np.float32)
     elif out.shape != (3, h, w) or out.dtype != np.float32:
         raise ValueError(f"out must be float32 {(3, h, w)!r}, got {out.dtype} {out.shape!r}")
     gain, offset = _affine(meta)
-    # Source channel for each output channel: the camera delivers BGR.
-    order = (2, 1, 0) if meta.channel_order == "RGB" else (0, 1, 2)
-    for c, src in enumerate(order):
-        np.multiply(small[:, :, src], gain[c], out=out[c], dtype=np.float32)
-        out[c] -= offset[c]
+    # HWC -> CHW as a view; the camera delivers BGR, so RGB is the channel axis reversed (a view too).
+    chw = small.transpose(2, 0, 1)
+    if meta.channel_order == "RGB":
+        chw = chw[::-1]
+    np.multiply(chw, gain, out=out, dtype=np.float32)
+    np.subtract(out, offset, out=out)
     return out
 
 

@@ -40,6 +40,65 @@ def test_equals_hand_computed_reference(meta):
     np.testing.assert_allclose(out, ref, atol=tol + 1e-6)
 
 
+def _area_weights(n_in, n_out):
+    """(n_out, n_in): output cell o covers source [o*s, (o+1)*s), s = n_in/n_out; weight = overlap / s."""
+    s = n_in / n_out
+    w = np.zeros((n_out, n_in))
+    for o in range(n_out):
+        a, b = o * s, (o + 1) * s
+        for i in range(int(np.floor(a)), min(n_in, int(np.ceil(b)))):
+            w[o, i] = max(0.0, min(b, i + 1) - max(a, i)) / s
+    return w
+
+
+def _area(img, w_out, h_out):
+    """Exact area resampling in float64, by the definition."""
+    img = img.astype(np.float64)
+    wy, wx = _area_weights(img.shape[0], h_out), _area_weights(img.shape[1], w_out)
+    return np.einsum("yi,ijc->yjc", wy, np.einsum("xj,ijc->ixc", wx, img))
+
+
+def _scene(h, w, seed=0):
+    """Something like a road frame: smooth sky/road gradients, hard lane edges, a few thin streaks, sensor noise."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    img = np.empty((h, w, 3))
+    img[...] = (90 + 60 * y / h)[..., None] * np.array([1.0, 0.9, 0.8])
+    img[y < 0.4 * h] = (200, 170, 140)
+    lane = np.abs(x - (0.5 * w + 0.6 * (y - 0.4 * h))) < 0.01 * w + 1
+    img[lane & (y >= 0.4 * h)] = (230, 230, 230)
+    for k in range(20):
+        c0, r0 = rng.integers(0, w), rng.integers(0, h - 20)
+        img[r0:r0 + 15, c0] = 250
+    img += rng.normal(0.0, 2.0, img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def test_truck_frame_halves_then_area_resamples():
+    """640x480 with the maxx crop shrinks 3.2 x 3.6: an exact 2x2 mean first, then area from 320x160."""
+    meta = _meta(channel_order="BGR", value_scale=1.0)  # output in grey levels, BGR: compare pixels directly
+    img = _scene(480, 640)
+    out = preprocess(img, meta, crop_top=120, crop_bottom=40).transpose(1, 2, 0)
+    kept = img[120:440].astype(np.float64)
+    half = kept.reshape(160, 2, 320, 2, 3).mean(axis=(1, 3))
+    ref = _area(half, 200, 88)
+    # Two uint8 roundings (after the halving, after the resample): at most one grey level in all.
+    np.testing.assert_allclose(out, ref, atol=1.0 + 1e-6)
+    # Against one exact area resample of the crop (what the bundled model's 1.6x training path is):
+    # within a grey level on average on a road-like frame (sitl frames: 0.44, module doc).
+    exact = _area(kept, 200, 88)
+    assert np.abs(out - exact).mean() < 1.0
+
+
+def test_small_shrink_is_one_exact_area_resample():
+    """The simulator camera (320x240, crop 46/36 -> 1.6 x 1.8): one area resample, as the bundled model was trained."""
+    meta = _meta(channel_order="BGR", value_scale=1.0)
+    img = _scene(240, 320, seed=1)
+    out = preprocess(img, meta, crop_top=46, crop_bottom=36).transpose(1, 2, 0)
+    ref = _area(img[46:204], 200, 88)
+    np.testing.assert_allclose(out, ref, atol=0.5 + 1e-6)  # only the uint8 rounding of the resize
+
+
 def test_channel_order_is_swapped_for_rgb():
     img = np.zeros((88, 200, 3), np.uint8)
     img[..., 0] = 255  # pure blue in BGR
