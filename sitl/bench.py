@@ -360,26 +360,32 @@ class BenchReport:
 
 def run_bench(model_path: str, *, suite: str = "corl2017", towns: Sequence[str] = ("town1",),
               weathers: Sequence[str] = ("clear_noon",), episodes_per_task: int = 5, vehicle: str = "sim",
+              tasks: Sequence[str] = (),
               overrides: Sequence[str] = (), time_limit_s: Optional[float] = None, seed: int = 0,
               progress: Callable[[EpisodeResult], None] = lambda e: None) -> BenchReport:
-    """Run the suite; the policy session and each (town, weather) renderer are built once."""
+    """Run the suite (only ``tasks`` of it, if given); the policy session and each (town, weather)
+    renderer are built once. The episodes of a task are the same whichever other tasks run."""
     from inference.policy import Policy
     from sitl.render import CameraParams, Renderer
     from sitl.weather import get_weather
     from sitl.world import load_town
 
     # The benchmark runs on this machine's CPU whatever the vehicle config asks for (TensorRT on the TX2).
+    if suite in SUITES and any(t not in SUITES[suite] for t in tasks):
+        raise UserError("--tasks %s: the %s suite has %s" % (",".join(tasks), suite, ",".join(SUITES[suite])))
     cfg = load_vehicle_config(vehicle, ["policy.providers=[\"CPUExecutionProvider\"]"] + list(overrides))
     policy = Policy(model_path, cfg.policy)
     policy.warmup()
     report = BenchReport(model=str(model_path), suite=suite)
     for town_name in towns:
         town = load_town(town_name)
-        tasks = make_tasks(town, suite, episodes_per_task, seed)
+        chosen = make_tasks(town, suite, episodes_per_task, seed)
         for weather_name in weathers:
             weather = get_weather(weather_name)
             renderer = Renderer(town, weather, CameraParams.from_config(cfg.camera))
-            for i, task in enumerate(tasks):
+            for i, task in enumerate(chosen):
+                if tasks and task.name not in tasks:
+                    continue
                 ep = LockstepEpisode(town, weather, task, policy, cfg, renderer=renderer, time_limit_s=time_limit_s,
                                      seed=seed + i)
                 res = ep.run()

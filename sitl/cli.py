@@ -79,6 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--suite", default="corl2017")
     b.add_argument("--towns", default="town1", help="comma list of towns; default %(default)s")
     b.add_argument("--weathers", default="train", help="comma list, or train / test / all; default %(default)s")
+    b.add_argument("--tasks", default="", help="comma list of the suite's tasks to run; default all")
     b.add_argument("--episodes-per-task", type=int, default=5)
     b.add_argument("--time-limit", type=float, help="seconds per episode (default: route length / 0.5 m/s + 10 s)")
     b.add_argument("--out", required=True, help="folder for bench.json and bench.md")
@@ -262,7 +263,8 @@ def main_bench(args: argparse.Namespace) -> int:
             e.task, e.town, e.weather, e.start, e.goal, e.outcome, e.progress_m, e.route_length_m, e.sim_s,
             e.wall_s), flush=True)
 
-    report = run_bench(args.model, suite=args.suite, towns=towns, weathers=weathers,
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    report = run_bench(args.model, suite=args.suite, towns=towns, weathers=weathers, tasks=tasks,
                        episodes_per_task=args.episodes_per_task, vehicle=args.vehicle, overrides=args.overrides,
                        time_limit_s=args.time_limit, seed=args.seed, progress=progress)
     j, m = report.write(Path(args.out).expanduser())

@@ -259,3 +259,16 @@ def test_traffic_stops_behind_the_truck_and_yields_at_crossings(town):
         closest = min(closest, math.hypot(x1 - x0, y1 - y0))
     assert tr2.cars[0].s_m > 8.0 and tr2.cars[1].s_m > 8.0  # both got through
     assert closest > 0.6
+
+
+def test_run_bench_tasks_filter_keeps_the_same_episodes():
+    from firmware_bridge.errors import UserError
+    from sitl.bench import run_bench
+
+    rep = run_bench(str(TINY), towns=["town1"], weathers=["clear_noon"], episodes_per_task=1, time_limit_s=1.0,
+                    tasks=["one_turn"])
+    assert [e.task for e in rep.episodes] == ["one_turn"]
+    t = [t for t in make_tasks(load_town("town1"), "corl2017", 1, seed=0) if t.name == "one_turn"][0]
+    assert (rep.episodes[0].start, rep.episodes[0].goal) == (t.start, t.goal)
+    with pytest.raises(UserError, match="--tasks"):
+        run_bench(str(TINY), tasks=["parking"])
