@@ -6,10 +6,13 @@ Set-up (what runs where):
   * the camera: a capture thread (``inference.camera.CameraSource``) delivering 640x480 BGR frames at 30 Hz;
   * the autopilot: ``sitl``'s SimAutopilot in a separate process (so its Python does not share our GIL,
     as the Pixhawk does not share the TX2's CPU), MAVLink over UDP loopback to the real ``VehicleLink``;
-  * the loop: ``DriveLoop`` paced on camera frames (loop.rate_hz = 0 = camera rate), maxx crop rows.
+  * the loop: ``DriveLoop`` paced on camera frames (loop.rate_hz = 0 = camera rate), maxx crop rows, with
+    the JSONL run log of every step written (as ``drive --record`` / ``--run-log`` do) and the ground-station
+    values sent.
 
 Figures: ``overhead`` = whole ``step()`` wall time minus the ONNX run inside it (preprocess, freshness,
-route, post-processing, safety, MAVLink encode + send, timing bookkeeping), per step; ``latency`` = frame
+route, post-processing, safety, MAVLink encode + send, run log, ground-station values, timing bookkeeping),
+per step; ``latency`` = frame
 capture time -> ``send_controls`` returned (bytes handed to the socket). Targets from issue 5: overhead
 p50 <= 1 ms, p99 <= 3 ms, zero overruns at 30 Hz; preprocess well under 1 ms at 640x480.
 
@@ -127,17 +130,20 @@ def run(duration_s: float = None) -> List[dict]:
         port = _free_udp_port()
         cfg = load_vehicle_config("maxx", [f"camera.fps={CAMERA_FPS:g}", "loop.rate_hz=0",
                                            f"link.connection=udp:127.0.0.1:{port}",
+                                           f"loop.run_log={Path(tmp) / 'run.jsonl'}",
                                            'policy.providers=["CPUExecutionProvider"]'])
         policy = Policy(model_path, cfg.policy)
         policy.warmup()
 
         # ---- preprocess at 640x480 with the maxx crop
+        # (16 frames in turn, ~15 MB: the frame is not in the cache, as a new camera frame is not.)
         rng = np.random.default_rng(1)
-        img = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+        imgs = [rng.integers(0, 256, (480, 640, 3), dtype=np.uint8) for _ in range(16)]
+        x = np.empty((3, policy.meta.input_height, policy.meta.input_width), np.float32)
         pre = []
-        for _ in range(2000):
+        for i in range(2000):
             t = time.perf_counter()
-            x = preprocess(img, policy.meta, cfg.camera.crop_top, cfg.camera.crop_bottom)
+            preprocess(imgs[i % len(imgs)], policy.meta, cfg.camera.crop_top, cfg.camera.crop_bottom, out=x)
             pre.append(time.perf_counter() - t)
         p = _pcts(pre)
         rows.append(dict(name="preprocess_640x480", **p, target="p99 < 1 ms", met=p["p99_ms"] < 1.0))

@@ -44,7 +44,19 @@ log = logging.getLogger(__name__)
 TIMING_WINDOW = 300
 # Ground-station values (NAMED_VALUE_FLOAT) at 5 Hz: enough to watch, a few hundred bytes/s on a 57600-baud radio.
 GCS_PERIOD_S = 0.2
+# Each snapshot of those values goes out over the next steps, at most this many messages per step: one
+# MAVLink encode + send costs tens of microseconds, and a whole snapshot (9+ messages) in one step was
+# the loop's slowest step every 0.2 s (the overhead's p99).
+GCS_SENDS_PER_STEP = 2
 STAGES = ("frame_age", "preprocess", "inference", "post", "send", "step", "latency")
+
+
+def _percentile(ordered: List[float], q: float) -> float:
+    """``numpy.percentile``'s default (linear) method on an already sorted list: no array round trip."""
+    pos = (len(ordered) - 1) * q / 100.0
+    lo = int(pos)
+    hi = min(lo + 1, len(ordered) - 1)
+    return ordered[lo] + (ordered[hi] - ordered[lo]) * (pos - lo)
 
 
 class Rolling:
@@ -62,7 +74,14 @@ class Rolling:
             self.max = max(self.max, x)
 
     def pct(self, q: float) -> float:
-        return float(np.percentile(np.fromiter(self._d, float), q)) if self._d else float("nan")
+        return self.pcts(q)[0]
+
+    def pcts(self, *qs: float) -> Tuple[float, ...]:
+        """Several percentiles from one sort (a few microseconds for the 300-sample window)."""
+        if not self._d:
+            return tuple(float("nan") for _ in qs)
+        ordered = sorted(self._d)
+        return tuple(_percentile(ordered, q) for q in qs)
 
 
 @dataclass(frozen=True)
@@ -173,6 +192,8 @@ class DriveLoop:
         self._t0_ns = 0
         self._next_status_ns = 0
         self._next_gcs_ns = 0
+        self._gcs_pending: List[Tuple[str, float]] = []  # the current snapshot's values not yet sent
+        self._x: Optional[np.ndarray] = None  # preprocess output, reused every step
         self._finished = False
         self._speed_mps = float("nan")
         self._step_times: Deque[int] = deque(maxlen=64)  # for the loop rate on the status line
@@ -259,7 +280,10 @@ class DriveLoop:
             reason = reason or "no valid command from the route"
         elif not reason:
             t = time.perf_counter()
-            x = preprocess(frame.image, self.policy.meta, cfg.camera.crop_top, cfg.camera.crop_bottom)
+            # Into the same buffer every step (the ONNX run is synchronous; the FrameBuffer copies it).
+            if self._x is None:
+                self._x = np.empty((3, self.policy.meta.input_height, self.policy.meta.input_width), np.float32)
+            x = preprocess(frame.image, self.policy.meta, cfg.camera.crop_top, cfg.camera.crop_bottom, out=self._x)
             if self._seq is not None:
                 if new_frame:
                     self._seq.push(x)
@@ -333,26 +357,37 @@ class DriveLoop:
             self._record(r, tel, frame)
         self._was_engaged = bool(r.sent.engaged)
         now = r.t_mono_ns
-        if now >= self._next_gcs_ns and hasattr(self.link, "send_named_float"):
-            self._next_gcs_ns = now + int(GCS_PERIOD_S * 1e9)
-            self._to_gcs(r)
+        if hasattr(self.link, "send_named_float"):
+            if now >= self._next_gcs_ns and not self._gcs_pending:  # a slow loop: every snapshot goes out whole
+                self._next_gcs_ns = now + int(GCS_PERIOD_S * 1e9)
+                self._gcs_pending = self._gcs_snapshot(r)
+            if self._gcs_pending:
+                self._to_gcs()
         if now >= self._next_status_ns:
             if self._next_status_ns:
                 self.status(self.status_line(r))
             self._next_status_ns = now + int(self.config.loop.status_period_s * 1e9)
 
-    def _to_gcs(self, r: StepResult) -> None:
+    def _gcs_snapshot(self, r: StepResult) -> List[Tuple[str, float]]:
+        """The ground-station values now (sent over the next steps, ``GCS_SENDS_PER_STEP`` at a time)."""
         # NAMED_VALUE_FLOAT names are at most 10 characters.
-        values = (("bp_steer", r.sent.steer), ("bp_thr", r.sent.throttle), ("bp_eng", float(r.sent.engaged)),
+        values = [("bp_steer", r.sent.steer), ("bp_thr", r.sent.throttle), ("bp_eng", float(r.sent.engaged)),
                   ("bp_lat_ms", 1e3 * self.timings["latency"].pct(50)),
-                  ("bp_inf_ms", 1e3 * self.timings["inference"].pct(50)), ("bp_ovr", float(self.overruns)))
+                  ("bp_inf_ms", 1e3 * self.timings["inference"].pct(50)), ("bp_ovr", float(self.overruns))]
         if r.command is not None:
-            values = values + tuple(command_gcs_values(r.command))
+            values.extend(command_gcs_values(r.command))
+        # Reversed: pop() from the end sends them in the order above.
+        return [(name, float(value)) for name, value in reversed(values) if math.isfinite(value)]
+
+    def _to_gcs(self) -> None:
         try:
-            for name, value in values:
-                if math.isfinite(value):
-                    self.link.send_named_float(name, float(value))
+            for _ in range(GCS_SENDS_PER_STEP):
+                if not self._gcs_pending:
+                    break
+                name, value = self._gcs_pending.pop()
+                self.link.send_named_float(name, value)
         except Exception:  # noqa: BLE001 - telemetry to the GCS is best effort, never stops the truck
+            self._gcs_pending = []
             log.debug("send_named_float failed", exc_info=True)
 
     def loop_rate_hz(self) -> float:
@@ -363,8 +398,8 @@ class DriveLoop:
 
     def status_line(self, r: Optional[StepResult] = None) -> str:
         def ms(k: str) -> str:
-            t = self.timings[k]
-            return f"{k} {1e3 * t.pct(50):.1f}/{1e3 * t.pct(99):.1f}"
+            p50, p99 = self.timings[k].pcts(50, 99)
+            return f"{k} {1e3 * p50:.1f}/{1e3 * p99:.1f}"
 
         parts = [f"step {self.steps}", f"overruns {self.overruns}"]
         if r is not None:
@@ -454,8 +489,10 @@ class DriveLoop:
                         next_ns = self.clock()  # do not try to catch up with a burst
         finally:
             self.finish()
-        timings = {k: {"p50": 1e3 * v.pct(50), "p99": 1e3 * v.pct(99), "max": 1e3 * v.max, "n": v.count}
-                   for k, v in self.timings.items()}
+        timings = {}
+        for k, v in self.timings.items():
+            p50, p99 = v.pcts(50, 99)
+            timings[k] = {"p50": 1e3 * p50, "p99": 1e3 * p99, "max": 1e3 * v.max, "n": v.count}
         cam_stats = self.camera.stats() if hasattr(self.camera, "stats") else {}
         summary = RunSummary(steps=self.steps, overruns=self.overruns, reason=self.stop_reason or "stopped",
                              duration_s=(self.clock() - start) / 1e9, timings_ms=timings, camera=cam_stats)

@@ -278,3 +278,39 @@ def test_route_stop_holds_the_truck_until_it_clears():
     assert summary.steps == 40 and summary.reason == "max steps"
     assert all(c.throttle == 0.0 for c in link.sent[9:19])
     assert all(c.throttle > 0.0 for c in link.sent[25:])
+
+
+def test_rolling_percentiles_match_numpy():
+    from inference.drive import Rolling
+
+    r = Rolling(n=50)
+    assert math.isnan(r.pct(50))
+    rng = np.random.default_rng(3)
+    xs = rng.exponential(0.003, 120)
+    for x in xs:
+        r.add(float(x))
+    r.add(float("nan"))  # not a sample
+    window = xs[-50:]
+    p50, p99 = r.pcts(50, 99)
+    assert p50 == pytest.approx(np.percentile(window, 50), rel=1e-12)
+    assert p99 == pytest.approx(np.percentile(window, 99), rel=1e-12)
+    assert r.pct(0) == pytest.approx(window.min()) and r.count == 120 and r.max == pytest.approx(xs.max())
+
+
+def test_ground_station_values_are_spread_over_steps():
+    from inference.drive import GCS_PERIOD_S, GCS_SENDS_PER_STEP
+
+    loop, cam, link, clock = make(probe("probe_cil"))
+    per_step = []
+    for _ in range(60):  # 3 s at 20 Hz
+        before = len(link.named)
+        loop.step()
+        per_step.append(len(link.named) - before)
+        clock.sleep(loop.period_s)
+    assert max(per_step) <= GCS_SENDS_PER_STEP
+    names = [n for n, _ in link.named]
+    want = {"bp_steer", "bp_thr", "bp_eng", "bp_lat_ms", "bp_inf_ms", "bp_ovr", "bp_cmd", "bp_turn_m", "bp_rstop"}
+    assert set(names) == want
+    # Each value keeps its cadence: a snapshot every GCS_PERIOD_S, or as soon as the previous one is out.
+    steps_per_snapshot = max(GCS_PERIOD_S / loop.period_s, math.ceil(len(want) / GCS_SENDS_PER_STEP))
+    assert names.count("bp_rstop") >= int(60 / steps_per_snapshot) - 1
