@@ -1,16 +1,25 @@
 """Batch-1 policy latency on this CPU: PyTorch eager vs ONNX Runtime fp32 / fp16 / int8, for full-width
-``cil`` and ``supercam_lstm_attn`` (T=4); FLOPs; a roofline bound from a GEMM peak and a copy bandwidth
-measured in the same run; the int8 deviation from fp32 on held-out frames. Targets (issue 3):
+``cil`` and ``supercam_lstm_attn`` (T=4) with random weights, and fp32 vs int8 for the trained bundled
+model (``models/zoo/cil_sim.onnx``, cil width 0.5); FLOPs; a roofline bound from a GEMM peak and a copy
+bandwidth measured in the same run; the int8 deviation from fp32 on held-out frames. Targets (issue 3):
 ORT fp32 >= 2x eager at p50; int8 >= 1.5x fp32 with steer mean abs deviation <= 0.02.
 
   .venv/bin/python -m bench.run --only models
 
+Timing is fair between engines: one thread each (torch.set_num_threads and ORT intra-op), WARMUP calls
+each, then RUNS rounds in which every engine runs once, in an order that rotates from round to round, so
+load from other users of the machine hits all engines alike. Eager runs under ``torch.inference_mode``
+(its fastest stock mode); ORT at its default graph optimisation level (all, with the NCHWc layout pass).
+
 The roofline bound is max(FLOPs / fp32 GEMM peak, fp32 weight bytes / copy bandwidth): the best an fp32
 engine could do; int8 kernels (VNNI) have a higher peak and may beat it (frac_of_fp32_roofline > 1).
-Weights are random (seeded): latency does not depend on them, the int8 deviation does (a trained model's
-activations have other ranges), so that figure is indicative until a trained model is benchmarked.
-Calibration frames are synthetic road scenes (models.inputs), written as a recorded run.
+Rows name the weights they were measured with. Random weights (seeded): latency does not depend on them,
+the int8 deviation does (a trained model's activations have other ranges); their deviation is on synthetic
+road scenes (models.inputs), each run's tail held out. The bundled model's deviation is the one that
+counts: calibrated on frames ``sitl collect`` renders here in town1 and evaluated on other episodes it
+renders in town2, so the bench needs no recorded data.
 """
+import argparse
 import logging
 import statistics
 import tempfile
@@ -26,23 +35,40 @@ log = logging.getLogger(__name__)
 # The bench machine is shared (2 cores, several users): one thread for every engine gives stable,
 # comparable figures; the TX2 runs the policy on its GPU anyway.
 THREADS = 1
-RUNS = 500  # per engine, after WARMUP (issue 3: >= 500)
+RUNS = 500  # rounds, each engine once per round, after WARMUP (issue 3: >= 500)
 WARMUP = 20
 GEMM_N = 1024  # 2 GFLOP per product: long enough to time, short enough to repeat
 CALIB_FRAMES = 60
+BUNDLED = Path(__file__).resolve().parent.parent / "models" / "zoo" / "cil_sim.onnx"
+# sitl collect for the bundled model: calibration in the training town, held-out frames from other
+# episodes in the held-out town and test weathers (other seed and routes); 5 fps spreads frames over the route.
+BUNDLED_CALIB = ["--town", "town1", "--weathers", "train", "--episodes", "2", "--seed", "101", "--fps", "5",
+                 "--frames-per-episode", "150"]
+BUNDLED_HELDOUT = ["--town", "town2", "--weathers", "test", "--episodes", "2", "--seed", "202", "--fps", "5",
+                   "--frames-per-episode", "100"]
 
 
-def _percentiles(fn: Callable[[], object], runs: int = RUNS) -> Dict[str, float]:
-    for _ in range(WARMUP):
-        fn()
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
+def _stats(times: List[float], runs: int) -> Dict[str, float]:
+    times = sorted(times)
     return {"p50_ms": 1e3 * statistics.median(times), "p99_ms": 1e3 * times[min(len(times) - 1, int(0.99 * len(times)))],
             "runs": runs}
+
+
+def _interleaved(fns: Dict[str, Callable[[], object]], runs: int = RUNS) -> Dict[str, Dict[str, float]]:
+    """p50/p99 of each engine over ``runs`` rounds; each round calls every engine once, the order rotating."""
+    names = list(fns)
+    for name in names:
+        for _ in range(WARMUP):
+            fns[name]()
+    times: Dict[str, List[float]] = {n: [] for n in names}
+    for r in range(runs):
+        k = r % len(names)
+        for name in names[k:] + names[:k]:
+            fn = fns[name]
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {n: _stats(times[n], runs) for n in names}
 
 
 def gemm_peak_gflops() -> float:
@@ -111,6 +137,17 @@ def _calibration_run(root: Path) -> Path:
     return w.path
 
 
+def _eager(m: torch.nn.Module, image, speed, command) -> Callable[[], object]:
+    def fn():
+        with torch.inference_mode():
+            m(image, speed, command)
+    return fn
+
+
+def _ort(sess, feeds) -> Callable[[], object]:
+    return lambda: sess.run(None, feeds)
+
+
 def _bench_arch(arch: str, tmp: Path, calib: Path, peak_gflops: float, bw_gbs: float) -> List[dict]:
     from models.export import export_onnx, ort_session
     from models.inputs import example_batch
@@ -127,38 +164,78 @@ def _bench_arch(arch: str, tmp: Path, calib: Path, peak_gflops: float, bw_gbs: f
     p16 = export_onnx(m, tmp / (arch + ".fp16.onnx"), fp16=True)
     rep = quantize_int8(p32, tmp / (arch + ".int8.onnx"), calib)
     feeds = {"image": image.numpy(), "speed": speed.numpy(), "command": command.numpy()}
+    files = {"torch_eager": p32, "ort_fp32": p32, "ort_fp16": p16, "ort_int8": Path(rep.path)}
     engines = {
-        "torch_eager": None,
-        "ort_fp32": ort_session(p32, threads=THREADS),
-        "ort_fp16": ort_session(p16, fp16=True, threads=THREADS),
-        "ort_int8": ort_session(rep.path, threads=THREADS),
+        "torch_eager": _eager(m, image, speed, command),
+        "ort_fp32": _ort(ort_session(p32, threads=THREADS), feeds),
+        "ort_fp16": _ort(ort_session(p16, fp16=True, threads=THREADS), feeds),
+        "ort_int8": _ort(ort_session(rep.path, threads=THREADS), feeds),
     }
     roofline_ms = 1e3 * max(flops / (peak_gflops * 1e9), weight_bytes / (bw_gbs * 1e9))
+    timed = _interleaved(engines)
     rows, p50 = [], {}
-    for name, sess in engines.items():
-        if sess is None:
-            def fn():
-                with torch.no_grad():
-                    m(image, speed, command)
-        else:
-            def fn(sess=sess):
-                sess.run(None, feeds)
-        r = _percentiles(fn)
+    weights = "random (seed 0), full width"
+    for name, r in timed.items():
         p50[name] = r["p50_ms"]
         rows.append(dict(name="%s/%s" % (arch, name), **r, gflop=flops / 1e9, params_m=n_params / 1e6,
                          fp32_roofline_ms=roofline_ms, frac_of_fp32_roofline=roofline_ms / r["p50_ms"],
-                         size_mb=(tmp / {"torch_eager": arch + ".onnx", "ort_fp32": arch + ".onnx",
-                                         "ort_fp16": arch + ".fp16.onnx", "ort_int8": arch + ".int8.onnx"}[name]
-                                  ).stat().st_size / 1e6))
+                         size_mb=files[name].stat().st_size / 1e6, weights=weights))
     s_fp32 = p50["torch_eager"] / p50["ort_fp32"]
     s_int8 = p50["ort_fp32"] / p50["ort_int8"]
     rows += [
         {"name": "%s/ort_fp32_vs_eager_p50" % arch, "ratio": s_fp32, "target": ">= 2", "met": s_fp32 >= 2.0},
         {"name": "%s/ort_fp16_vs_fp32_p50" % arch, "ratio": p50["ort_fp32"] / p50["ort_fp16"]},
         {"name": "%s/ort_int8_vs_fp32_p50" % arch, "ratio": s_int8, "target": ">= 1.5", "met": s_int8 >= 1.5},
-        {"name": "%s/int8_steer_mad" % arch, "value": rep.steer_mad, "gas_mad": rep.gas_mad,
-         "brake_mad": rep.brake_mad, "heldout_frames": rep.heldout_frames, "target": "<= 0.02",
+        {"name": "%s/int8_steer_mad_random_weights" % arch, "value": rep.steer_mad, "gas_mad": rep.gas_mad,
+         "brake_mad": rep.brake_mad, "heldout_frames": rep.heldout_frames,
+         "frames": "synthetic road scenes, tail held out", "target": "<= 0.02 (on a trained model: see cil_sim)",
          "met": rep.steer_mad <= 0.02},
+    ]
+    return rows
+
+
+def _collect(out: Path, argv: List[str]) -> Path:
+    from sitl.collect import add_collect_args, main_collect
+
+    p = argparse.ArgumentParser()
+    add_collect_args(p)
+    main_collect(p.parse_args(argv + ["--out", str(out)]))
+    return out
+
+
+def _bench_bundled(tmp: Path) -> List[dict]:
+    """fp32 vs int8 latency and the int8 deviation of the trained bundled model on sitl frames."""
+    import onnx
+
+    from models.export import get_metadata, ort_session
+    from models.quantize import load_samples, quantize_int8
+
+    if not BUNDLED.is_file():
+        return [{"name": "cil_sim/int8", "error": "%s not found (the bundled model)" % BUNDLED}]
+    meta = get_metadata(onnx.load(str(BUNDLED)), str(BUNDLED))
+    t0 = time.perf_counter()
+    calib = _collect(tmp / "sitl_calib", BUNDLED_CALIB)
+    held = _collect(tmp / "sitl_heldout", BUNDLED_HELDOUT)
+    log.info("cil_sim: sitl frames rendered in %.0f s", time.perf_counter() - t0)
+    rep = quantize_int8(BUNDLED, tmp / "cil_sim.int8.onnx", calib, heldout_dir=held)
+    sample = load_samples(held, meta)[0][0]
+    feeds = {"image": sample[0][None].astype(np.float32), "speed": np.array([[sample[1]]], np.float32),
+             "command": np.array([sample[2]], np.int64)}
+    timed = _interleaved({"ort_fp32": _ort(ort_session(BUNDLED, threads=THREADS), feeds),
+                          "ort_int8": _ort(ort_session(rep.path, threads=THREADS), feeds)})
+    weights = "trained (models/zoo/cil_sim.onnx), cil width %s" % meta.arch_config.get("width")
+    rows = [dict(name="cil_sim/%s" % name, **r, weights=weights,
+                 size_mb=(BUNDLED if name == "ort_fp32" else Path(rep.path)).stat().st_size / 1e6)
+            for name, r in timed.items()]
+    s_int8 = timed["ort_fp32"]["p50_ms"] / timed["ort_int8"]["p50_ms"]
+    rows += [
+        {"name": "cil_sim/ort_int8_vs_fp32_p50", "ratio": s_int8, "target": ">= 1.5", "met": s_int8 >= 1.5},
+        {"name": "cil_sim/int8_steer_mad_trained", "value": rep.steer_mad, "gas_mad": rep.gas_mad,
+         "brake_mad": rep.brake_mad, "max_abs": rep.controls_max_abs, "calib_frames": rep.calib_frames,
+         "heldout_frames": rep.heldout_frames,
+         "frames": "sitl: calibrated on town1 train weathers (seed 101), evaluated on town2 test weathers (seed 202)",
+         "scheme": "%s activations, %s, output layers fp32" % (rep.activations, rep.method),
+         "target": "<= 0.02", "met": rep.steer_mad <= 0.02},
     ]
     return rows
 
@@ -176,4 +253,7 @@ def run() -> List[dict]:
             t0 = time.perf_counter()
             rows += _bench_arch(arch, tmp, calib, peak, bw)
             log.info("%s benchmarked in %.0f s", arch, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        rows += _bench_bundled(tmp)
+        log.info("cil_sim benchmarked in %.0f s", time.perf_counter() - t0)
     return rows
