@@ -1,9 +1,15 @@
+import sys
+from pathlib import Path
+
 import pytest
 import torch
 
-from bench.bench_models import count_flops
-from models.fixtures import build_tiny
-from models.inputs import example_batch
+# bench/ is not an installed package (pyproject lists the product packages only): import it from the
+# checkout, as `python -m bench.run` does, so `.venv/bin/pytest` finds it too.
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+from bench.bench_models import count_flops  # noqa: E402
+from models.fixtures import build_tiny  # noqa: E402
+from models.inputs import example_batch  # noqa: E402
 
 pytestmark = pytest.mark.needs_torch
 
@@ -22,3 +28,14 @@ def test_flops_scale_with_sequence_length():
     f4 = count_flops(m, example_batch(4, 1, "random"))
     f1 = count_flops(build_tiny("cil"), example_batch(1, 1, "random"))
     assert 3 * f1 < f4 < 5 * f1  # four frames through the same conv stack
+
+
+def test_engines_are_timed_interleaved_in_rotating_order(monkeypatch):
+    import bench.bench_models as bm
+
+    monkeypatch.setattr(bm, "WARMUP", 1)
+    calls = []
+    stats = bm._interleaved({k: (lambda k=k: calls.append(k)) for k in "abc"}, runs=3)
+    assert calls[:3] == list("abc")  # warm-up, one each
+    assert calls[3:] == list("abc" "bca" "cab")  # each round every engine once, the first one rotating
+    assert all(s["runs"] == 3 and s["p99_ms"] >= s["p50_ms"] >= 0 for s in stats.values())
