@@ -67,7 +67,7 @@ def _scene(h, w, seed=0):
     img[y < 0.4 * h] = (200, 170, 140)
     lane = np.abs(x - (0.5 * w + 0.6 * (y - 0.4 * h))) < 0.01 * w + 1
     img[lane & (y >= 0.4 * h)] = (230, 230, 230)
-    for k in range(20):
+    for _ in range(20):
         c0, r0 = rng.integers(0, w), rng.integers(0, h - 20)
         img[r0:r0 + 15, c0] = 250
     img += rng.normal(0.0, 2.0, img.shape)
