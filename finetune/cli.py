@@ -23,7 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     from finetune.augment import STRENGTHS
     from finetune.loss import PRESETS
     from finetune.sampling import BALANCE_MODES
-    from finetune.train import FINETUNE, FREEZE_MODES, PERTURBED_MODES, SCRATCH
+    from finetune.train import FINETUNE, FREEZE_MODES, PERTURBED_MODES, PRECISIONS, SCRATCH
 
     p = argparse.ArgumentParser(prog="finetune", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", nargs="+", help="recorded-run folders (or folders of runs) and/or CARLA .h5 files/folders")
@@ -51,7 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hold out contiguous blocks of FRAMES instead of whole runs (a single long run)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers for augmentation (0 = in process)")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = cores / ranks)")
+    p.add_argument("--threads", type=parse_threads, default=0, metavar="N|auto",
+                   help="torch threads: 0 = cores / ranks (default); auto = time each step and use the faster of "
+                        "cores, cores/2, 1 (for shared machines; results then vary in the last bits between reruns)")
     p.add_argument("--max-frames", type=int, help="use at most this many frames of --data")
     p.add_argument("--max-memory-mb", type=float, default=4000.0, help="preloaded-frame budget")
     p.add_argument("--on-bad", default="skip", choices=("skip", "fatal"), help="bad rows/images: skip or stop")
@@ -59,12 +61,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--crop-bottom", type=int, help="override each run's meta.json camera crop_bottom")
     p.add_argument("--include-policy", action="store_true",
                    help="also train on rows the policy drove without intervention (normally skipped)")
-    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16"),
-                   help="bf16: training forward in bfloat16 autocast (about 2x faster on AMX/AVX512-BF16 CPUs)")
+    p.add_argument("--precision", default="auto", choices=PRECISIONS,
+                   help="training forward pass: bf16 autocast or fp32; auto (default) = bf16 where the CPU has "
+                        "AMX-BF16, else fp32. The exported model is fp32 either way")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="count", default=1, help="-v is the default (INFO); -vv debug")
     p.add_argument("-q", "--quiet", action="store_true", help="warnings only")
     return p
+
+
+def parse_threads(text: str) -> int:
+    """--threads N (N >= 0) or auto (-1)."""
+    if text.strip().lower() == "auto":
+        return -1
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError("%r: give a thread count >= 0 (0 = cores / ranks) or auto" % text)
+    return n
 
 
 def parse_arch_sets(items: List[str]):

@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 
 FREEZE_MODES = ("none", "perception", "perception+speed")
 PERTURBED_MODES = ("keep", "drop-steer", "drop")
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("auto", "fp32", "bf16")
 # Parameter-name prefixes of the image pathway of every architecture in models/ (cil: image, image_fc;
 # supercam: image, image_fc, lstm, attn_*) and of the speed pathway (input embedding and speed head).
 PERCEPTION_PREFIXES = ("image.", "image_fc.", "lstm.", "attn_")
@@ -75,7 +75,7 @@ class TrainConfig:
     split_block: int = 0  # >0: hold out contiguous blocks of this many frames (a single long run)
     seed: int = 0
     workers: int = 0  # DataLoader workers for augmentation; 0 = in the training process
-    threads: int = 0  # torch intra-op threads; 0 = CPU cores / ranks
+    threads: int = 0  # torch intra-op threads; 0 = CPU cores / ranks; -1 = auto (ThreadTuner)
     max_frames: Optional[int] = None
     max_memory_mb: float = 4000.0
     on_bad: str = "skip"
@@ -84,10 +84,9 @@ class TrainConfig:
     progress: bool = True
     export: bool = True
     # "bf16": the training forward pass under CPU autocast to bfloat16 (weights, gradients, optimizer and
-    # validation stay float32). Measured on this AMX-BF16 Xeon: one training step of the full cil, batch 32,
-    # one thread, 56 -> 95-126 frames per CPU-second; the whole 700x10 job of bench_finetune on the shared
-    # 2 cores 395 s -> 336 s wall. CPUs without AVX512-BF16/AMX gain nothing or lose.
-    precision: str = "fp32"
+    # validation stay float32; the export is float32). "auto" (default): bf16 where the CPU has AMX-BF16
+    # (oneDNN then runs the bf16 convs and GEMMs on the AMX tiles), fp32 elsewhere -- see resolve_precision.
+    precision: str = "auto"
 
     @property
     def finetuning(self) -> bool:
@@ -97,7 +96,29 @@ class TrainConfig:
         d = FINETUNE if self.finetuning else SCRATCH
         return replace(self, lr=self.lr if self.lr is not None else d["lr"],
                        batch_size=self.batch_size if self.batch_size is not None else d["batch_size"],
-                       epochs=self.epochs if self.epochs is not None else d["epochs"])
+                       epochs=self.epochs if self.epochs is not None else d["epochs"],
+                       precision=resolve_precision(self.precision)[0])
+
+
+def cpu_has_amx_bf16() -> bool:
+    """True where oneDNN can run bf16 convolutions/GEMMs on AMX tiles (Sapphire Rapids and later Xeons)."""
+    try:
+        return bool(torch.cpu.get_capabilities().get("amx_bf16"))
+    except AttributeError:  # torch without torch.cpu.get_capabilities: ask the older private probe
+        probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
+        return bool(probe and probe())
+
+
+def resolve_precision(requested: str) -> Tuple[str, str]:
+    """(fp32|bf16, why). "auto" is bf16 only on AMX-BF16 CPUs: on this Sapphire Rapids Xeon the full cil's
+    conv stack trains about 4x faster per frame in bf16 than fp32 (one thread, channels_last), and 10 epochs
+    of the 700-frame bench reach the same validation loss (bench_finetune). Without AMX, bf16 runs on AVX512
+    emulation or not at all, so auto stays fp32; --precision bf16 forces it anyway."""
+    if requested != "auto":
+        return requested, "requested"
+    if cpu_has_amx_bf16():
+        return "bf16", "auto: the CPU has AMX-BF16"
+    return "fp32", "auto: no AMX-BF16 on this CPU"
 
 
 # -- distributed -----------------------------------------------------------------------------------------------
@@ -278,6 +299,17 @@ def frozen_modules(module: nn.Module) -> List[nn.Module]:
     return out
 
 
+def conv2d_channels_last(module: nn.Module) -> int:
+    """Put every Conv2d's weight in channels_last (NHWC) layout; returns how many. Conv3d (sequence models) and
+    the rest stay as they are: channels_last is measured for the cil's 2-D stack only."""
+    n = 0
+    for m in module.modules():
+        if isinstance(m, nn.Conv2d):
+            m.to(memory_format=torch.channels_last)
+            n += 1
+    return n
+
+
 def set_train(module: nn.Module, frozen: Sequence[nn.Module]) -> None:
     module.train()
     for m in frozen:
@@ -326,6 +358,68 @@ class Samples(torch.utils.data.Dataset):
         return (torch.from_numpy(np.ascontiguousarray(self.image(i))), torch.from_numpy(self.f.controls[i]),
                 torch.tensor(self.f.speed_mps[i]), torch.tensor(self.f.command[i]),
                 torch.tensor(self.steer_mask[i]))
+
+
+class ThreadTuner:
+    """Chooses torch's intra-op thread count while training, from the measured time per frame of each step.
+
+    All cores win on an idle machine. When other jobs share the cores, every OpenMP parallel region waits
+    for whichever of its threads was descheduled: on the 2 shared cores here (load 4-5) a bf16 step of the
+    full cil took 3.7 s with 2 threads and 1.2 s with 1. Each candidate is timed on two steps (the first at a
+    new count is dropped: oneDNN builds its kernels per thread count), then the fastest by the median of its
+    last ``keep`` steps is used; the others are re-timed after 4, 8, 16 ... steps (back to 4 after a probe
+    that beat the current choice), so a change of load is followed at a small cost. Results then depend on
+    the chosen counts in their last bits (reductions split differently): --threads N reruns bit-identically."""
+
+    def __init__(self, choices: Sequence[int], first_probe: int = 4, keep: int = 3):
+        self.choices = list(dict.fromkeys(int(c) for c in choices))
+        self.first_probe = first_probe
+        self.keep = keep
+        self.times: Dict[int, List[float]] = {c: [] for c in self.choices}
+        self.seen: Dict[int, int] = {c: 0 for c in self.choices}
+        self.used: Dict[int, int] = {c: 0 for c in self.choices}
+        self.interval = first_probe
+        self.since_probe = 0
+        self.probing: Optional[int] = None
+
+    def best(self) -> int:
+        timed = [c for c in self.choices if self.times[c]]
+        if not timed:
+            return self.choices[0]
+        return min(timed, key=lambda c: (float(np.median(self.times[c])), self.choices.index(c)))
+
+    def next(self) -> int:
+        """The thread count for the next step."""
+        for c in self.choices:
+            if self.seen[c] < 2:
+                return c
+        best = self.best()
+        if len(self.choices) > 1 and self.since_probe >= self.interval:
+            others = [c for c in self.choices if c != best]
+            self.probing = min(others, key=lambda c: self.seen[c])
+            return self.probing
+        return best
+
+    def record(self, threads: int, seconds_per_frame: float) -> None:
+        self.used[threads] = self.used.get(threads, 0) + 1
+        self.seen[threads] += 1
+        if self.seen[threads] > 1:  # the first step at a count builds the kernels
+            self.times[threads] = (self.times[threads] + [float(seconds_per_frame)])[-self.keep:]
+        if self.probing is None:
+            if all(n >= 2 for n in self.seen.values()):  # counted from the end of the first timings
+                self.since_probe += 1
+            return
+        # A probe that beat the current choice (switching or not yet, by the median) is re-timed soon.
+        others = [float(np.median(t)) for c, t in self.times.items() if c != threads and t]
+        promising = self.best() == threads or (others and seconds_per_frame < min(others))
+        self.interval = self.first_probe if promising else self.interval * 2
+        self.since_probe, self.probing = 0, None
+
+    def summary(self) -> Dict[str, Any]:
+        return {"steps_per_threads": {str(c): n for c, n in self.used.items()},
+                "median_ms_per_frame": {str(c): round(1e3 * float(np.median(t)), 2)
+                                        for c, t in self.times.items() if t},
+                "chosen": self.best()}
 
 
 def _worker_init(worker_id: int) -> None:
@@ -468,11 +562,17 @@ def write_report(out: Path, report: Dict[str, Any]) -> None:
                  r["val_summary"]["groups"], r["split"]),
              "- epochs run: %d, best epoch %d (validation loss %.4f), stopped: %s" % (
                  r["epochs_run"], r["best_epoch"], r["after"]["loss"], r["stop_reason"]),
-             "- %s, lr %g, batch %d, freeze %s, balance %s, augment %s, perturbed %s, loss weights %s, seed %d" % (
-                 r["config"]["precision"], r["config"]["lr"], r["config"]["batch_size"], r["config"]["freeze"], r["config"]["balance"],
+             "- %s training (%s), lr %g, batch %d, freeze %s, balance %s, augment %s, perturbed %s, "
+             "loss weights %s, seed %d" % (
+                 r["config"]["precision"], r["precision"]["why"], r["config"]["lr"], r["config"]["batch_size"],
+                 r["config"]["freeze"], r["config"]["balance"],
                  r["config"]["augment"], r["config"]["perturbed"], r["config"]["loss_weights"], r["config"]["seed"]),
-             "- wall %.1f s, training throughput %.1f frames/s on %d rank(s)" % (
-                 r["wall_s"], r["train_frames_per_s"], r["world_size"]),
+             "- wall %.1f s, training throughput %.1f frames/s on %d rank(s); data load %.1f s, training steps "
+             "%.1f s, waiting for batches %.1f s, validation %.1f s, export %.1f s; threads %s" % (
+                 r["wall_s"], r["train_frames_per_s"], r["world_size"], r["timing_s"]["load_s"],
+                 r["timing_s"]["step_s"], r["timing_s"]["batch_wait_s"], r["timing_s"]["eval_s"],
+                 r["timing_s"]["export_s"], ", ".join("%s for %d steps" % kv for kv in
+                                                       r["threads"]["steps_per_threads"].items() if kv[1])),
              ""] + ["**Warning:** %s" % w for w in r.get("warnings", [])] + [
              "", "## Validation before / after (commanded branch, MAE)", ""]
     lines += _metrics_table(r["before"], r["after"])
@@ -488,9 +588,29 @@ def write_report(out: Path, report: Dict[str, Any]) -> None:
 
 # -- training --------------------------------------------------------------------------------------------------
 
+def thread_choices(threads: int, world: int) -> List[int]:
+    """``--threads``: N > 0 fixed; 0 = the cores per rank; -1 (auto) = ThreadTuner over cores, cores/2, 1."""
+    cores = max(1, (os.cpu_count() or 1) // world)
+    if threads > 0:
+        return [threads]
+    if threads == 0:
+        return [cores]
+    return list(dict.fromkeys([cores, max(1, cores // 2), 1]))
+
+
+def make_adam(params: List[nn.Parameter], lr: float) -> torch.optim.Optimizer:
+    """Adam with the fused CPU kernel (torch >= 2.4): one pass over all parameters instead of ~10 tensor ops
+    per parameter (the for-loop Adam took 0.2-0.3 s per step of the 7 M-parameter cil on the shared cores)."""
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):  # an older torch without fused CPU Adam
+        return torch.optim.Adam(params, lr=lr)
+
+
 def train(cfg: TrainConfig) -> Dict[str, Any]:
     """Run the whole job; returns the report dict (also written to ``cfg.out`` on rank 0)."""
     t_start = time.perf_counter()
+    precision_why = resolve_precision(cfg.precision)[1]
     cfg = cfg.resolved()
     dist_ = init_distributed()
     for name, value, allowed in (("--perturbed", cfg.perturbed, PERTURBED_MODES),
@@ -502,7 +622,8 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
     out = check_out_dir(cfg)
     dist_.barrier()  # every rank has checked --out before rank 0 creates it
     weights = weights_named(cfg.loss_weights)
-    torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // dist_.world))
+    tuner = ThreadTuner(thread_choices(cfg.threads, dist_.world))
+    torch.set_num_threads(tuner.next())
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
 
@@ -513,11 +634,16 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
     frozen_names = apply_freeze(module, cfg.freeze)
     frozen = frozen_modules(module)
     trainable = [p for p in module.parameters() if p.requires_grad]
+    # NHWC activations and weights: oneDNN's direct (brgemm) convs, forward and backward, need no reorders
+    # (fp32 conv time per step -37% measured, and the layout the AMX bf16 kernels take). The scaler's
+    # movedim of the uint8 (B,H,W,3) batch already is a channels_last view. Back to NCHW before export.
+    conv2d_channels_last(module)
 
     # ---- data
     # Whole runs/episodes are split first (from the row counts on disk, nothing decoded yet). Under torchrun
     # each rank then decodes only its share of the training and validation runs, so memory scales with the
     # ranks; a block split (one long run) needs the frames first, so there every rank holds all of them.
+    t_data = time.perf_counter()
     common = dict(on_bad=cfg.on_bad, crop=cfg.crop, include_policy=cfg.include_policy,
                   max_memory_mb=cfg.max_memory_mb)
     refs = scan_groups(cfg.data)
@@ -552,6 +678,8 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
         split_desc = "held out %s%s" % (", ".join(split.val_units),
                                         "; %d guard frames unused" % split.dropped if split.dropped else "")
     data_hash = combine_hashes(dist_.gather_hashes(train_set.group_hashes + val_set.group_hashes, sharded))
+    timing = {"load_s": time.perf_counter() - t_data, "batch_wait_s": 0.0, "step_s": 0.0, "eval_s": 0.0,
+              "export_s": 0.0}
     train_summary = global_summary(train_set.summary, dist_, sharded)
     val_summary = global_summary(val_set.summary, dist_, sharded)
     if cfg.perturbed == "drop":
@@ -572,14 +700,16 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
         log.info("validation: %d frames (%s)", val_summary.frames, split_desc)
 
     # ---- before
+    t_eval = time.perf_counter()
     before = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded)
+    timing["eval_s"] += time.perf_counter() - t_eval
     log.info("validation loss before: %.4f", before["loss"])
 
     # ---- loop
     net: nn.Module = module
     if dist_.world > 1:
         net = nn.parallel.DistributedDataParallel(module)
-    opt = torch.optim.Adam(trainable, lr=cfg.lr)
+    opt = make_adam(trainable, cfg.lr)
     best = {"loss": math.inf, "epoch": 0, "state": copy.deepcopy(module.state_dict())}
     history: List[Dict[str, Any]] = []
     bad_epochs, stop_reason, trained_frames, train_time = 0, "epochs done", 0, 0.0
@@ -609,7 +739,13 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
         total, count = 0.0, 0
         bar = tqdm(loader, desc="epoch %d/%d" % (epoch, cfg.epochs), disable=not (cfg.progress and dist_.main),
                    leave=False, unit="batch")
+        t_fetch = time.perf_counter()
         for img, ctl, spd, cmd, smask in bar:
+            t_step = time.perf_counter()
+            timing["batch_wait_s"] += t_step - t_fetch
+            threads = tuner.next()
+            if threads != torch.get_num_threads():
+                torch.set_num_threads(threads)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
                 _, branches, speed_pred = net(scaler(img), spd.view(-1, 1), cmd)  # (B,3) (B,4,3) (B,1)
             out_l = branch_masked_loss(branches.float(), speed_pred.float(), ctl, spd, cmd, weights,
@@ -619,13 +755,19 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             opt.step()
             total += float(out_l["loss"].detach()) * len(cmd)
             count += len(cmd)
+            t_fetch = time.perf_counter()
+            timing["step_s"] += t_fetch - t_step
+            tuner.record(threads, (t_fetch - t_step) / len(cmd))
             bar.set_postfix(loss="%.4f" % (total / max(count, 1)))
         bar.close()
         train_time += time.perf_counter() - t0
+        torch.set_num_threads(tuner.best())
         sums = dist_.all_sum(torch.tensor([total, float(count)], dtype=torch.float64))
         trained_frames += int(sums[1])
         train_loss = float(sums[0] / max(float(sums[1]), 1.0))
+        t_eval = time.perf_counter()
         val = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded)
+        timing["eval_s"] += time.perf_counter() - t_eval
         improved = val["loss"] < best["loss"]
         history.append({"epoch": epoch, "train_loss": train_loss, "val": val, "improved": improved,
                         "epoch_s": time.perf_counter() - t0})
@@ -646,7 +788,10 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
 
     # ---- after (the best epoch's weights)
     module.load_state_dict(best["state"])
+    t_eval = time.perf_counter()
     after = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded)
+    timing["eval_s"] += time.perf_counter() - t_eval
+    module.to(memory_format=torch.contiguous_format)
     warnings = []
     if after["loss"] >= before["loss"]:
         warnings.append("validation loss did not improve on the initial model (%.4f -> %.4f): check the labels, "
@@ -662,8 +807,10 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             provenance = {"data_hash": data_hash, "init_model": init_desc, "epochs": best["epoch"],
                           "epochs_run": len(history), "frames": train_summary.frames, "val_frames": val_summary.frames,
                           "val_loss": after["loss"], "data": list(cfg.data), "tool": "finetune",
-                          "freeze": cfg.freeze, "seed": cfg.seed}
+                          "freeze": cfg.freeze, "seed": cfg.seed, "training_precision": cfg.precision}
+            t_export = time.perf_counter()
             export_onnx(module.eval(), out / "model.onnx", provenance=provenance, check_parity=True)
+            timing["export_s"] = time.perf_counter() - t_export
             outputs.append("model.onnx")
         plot_curves(history, before, out / "curves.png")
         outputs += ["curves.png", "report.md", "report.json"]
@@ -679,6 +826,8 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             "wall_s": time.perf_counter() - t_start, "train_s": train_time,
             "train_frames": trained_frames, "train_frames_per_s": trained_frames / max(train_time, 1e-9),
             "outputs": outputs, "warnings": warnings, "output_bias_init": bias_init,
+            "precision": {"used": cfg.precision, "why": precision_why}, "threads": tuner.summary(),
+            "timing_s": {k: round(v, 2) for k, v in timing.items()},
         }
         write_report(out, report)
         log.info("wrote %s", ", ".join(str(out / o) for o in outputs))

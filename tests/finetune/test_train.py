@@ -56,6 +56,10 @@ def test_scratch_run_writes_every_output_and_the_runtime_loads_the_model(trained
     prov = pol.meta.provenance
     assert prov["data_hash"] == report["data_hash"] and len(prov["data_hash"]) == 64
     assert prov["init_model"].startswith("scratch:cil") and prov["epochs"] == report["best_epoch"]
+    # The precision the weights were trained in (auto: bf16 on an AMX-BF16 CPU) is recorded; the model is fp32.
+    assert prov["training_precision"] == report["config"]["precision"] == report["precision"]["used"]
+    assert report["precision"]["used"] in ("fp32", "bf16") and report["precision"]["why"].startswith("auto")
+    assert pol.meta.precision == "fp32"
     pred = pol.predict(np.zeros((3, 88, 200), np.float32), 1.0, CommandCode.RIGHT)
     assert pred.branch == 2 and -1.0 <= pred.steer <= 1.0
     doc = json.loads((out / "report.json").read_text())
@@ -63,7 +67,11 @@ def test_scratch_run_writes_every_output_and_the_runtime_loads_the_model(trained
         assert set(doc[when]["per_command"]) == {"FOLLOW", "LEFT", "RIGHT", "STRAIGHT"}
         assert doc[when]["per_command"]["LEFT"]["n"] > 0 and "steer_mae" in doc[when]["per_command"]["LEFT"]
     assert doc["train_summary"]["perturbed"] > 0
-    assert "| LEFT |" in (out / "report.md").read_text()
+    md = (out / "report.md").read_text()
+    assert "| LEFT |" in md and ("%s training (auto" % report["precision"]["used"]) in md
+    t = doc["timing_s"]
+    assert t["step_s"] > 0 and t["eval_s"] > 0 and t["export_s"] > 0 and t["load_s"] > 0
+    assert t["step_s"] + t["batch_wait_s"] <= doc["train_s"] + 1e-6
     # Validation runs are whole runs, disjoint from the training runs.
     assert doc["val_summary"]["groups"] >= 1 and doc["train_summary"]["groups"] >= 1
     assert doc["val_summary"]["frames"] + doc["train_summary"]["frames"] == 120
@@ -179,3 +187,19 @@ def test_scratch_output_biases_start_at_the_data_means(runs):
     with torch.no_grad():
         _, branches, speed = module(x, torch.ones(4, 1), torch.tensor([2, 3, 4, 5]))
     assert float(branches[:, :, 2].mean()) < 0.2  # brake no longer starts at sigmoid(0) = 0.5
+
+
+def test_threads_auto_times_both_counts_and_trains(runs, tmp_path, monkeypatch):
+    import finetune.train as train_mod
+
+    monkeypatch.setattr(train_mod.os, "cpu_count", lambda: 2)
+    r = train(cfg(runs, tmp_path / "auto", export=False, epochs=2, threads=-1, augment="none"))
+    used = r["threads"]["steps_per_threads"]
+    assert set(used) == {"2", "1"} and used["2"] >= 2 and used["1"] >= 2  # each count warmed up and timed
+    assert set(r["threads"]["median_ms_per_frame"]) == {"2", "1"}
+    assert r["threads"]["chosen"] in (1, 2) and math.isfinite(r["after"]["loss"])
+
+
+def test_fp32_forced_on_any_cpu(runs, tmp_path):
+    r = train(cfg(runs, tmp_path / "fp", export=False, epochs=1, augment="none", precision="fp32"))
+    assert r["config"]["precision"] == "fp32" and r["precision"]["why"] == "requested"
