@@ -215,6 +215,8 @@ def quantize_int8(fp32_path: Union[str, Path], out_path: Union[str, Path], calib
     if heldout_dir is None:
         calib, held = split(load_samples(calib_dir, meta))
     else:
+        if Path(heldout_dir).resolve() == Path(calib_dir).resolve():
+            log.warning("int8: the held-out folder is the calibration folder: the reported deviation flatters int8")
         calib = thin([s for r in load_samples(calib_dir, meta) for s in r], CALIB_MAX)
         held = thin([s for r in load_samples(heldout_dir, meta) for s in r], HELDOUT_MAX)
     log.info("int8: calibrating on %d samples, evaluating on %d held-out", len(calib), len(held))
