@@ -18,7 +18,9 @@ weights; figures in bench/results, bench_models):
   another such layer (cil: each branch's FC 256 -> 3 and the speed head's FC 256 -> 1). Quantizing them
   puts steer, gas and brake logits on one per-tensor scale set by the widest of them (brake logits
   reach large magnitudes), so steer, the smallest, loses most. They are a tiny share of the FLOPs.
-  The command selection (Mul, ReduceSum), tanh and sigmoid are never quantized; the LSTM stays float
+  The input convolution (3 input channels, reading the image) stays fp32 too: ONNX Runtime's fp32 NCHWc kernel for a
+  few-channel conv beats its QLinearConv there (bundled model: int8 1.64x -> 1.93x fp32 at p50, same
+  deviation). The command selection (Mul, ReduceSum), tanh and sigmoid are never quantized; the LSTM stays float
   (ONNX Runtime has no static int8 LSTM). Conv, Gemm, MatMul and Relu are the quantized op types.
 - MinMax calibration on CALIB_MAX samples. Percentile and Entropy (``method=``) gave the same steer
   deviation within 0.0005 on the bundled model; more frames did not help either.
@@ -73,7 +75,7 @@ class Int8Report:
     controls_max_abs: float  # worst single deviation of steer/gas/brake
     activations: str = "u8"
     method: str = "minmax"
-    fp32_layers: Tuple[str, ...] = ()  # Conv/Gemm/MatMul nodes left in fp32 (the output layers)
+    fp32_layers: Tuple[str, ...] = ()  # Conv/Gemm/MatMul nodes left in fp32 (output layers, input conv)
     heldout: str = "tail"  # "tail" (the last HELDOUT_FRACTION of each calibration run) or the held-out folder
 
 
@@ -171,6 +173,28 @@ def output_layers(model: onnx.ModelProto) -> List[str]:
             and any(reaches_output(o, set()) for o in n.output)]
 
 
+def input_convs(model: onnx.ModelProto) -> List[str]:
+    """Names of the Conv nodes that read a graph input through no other layer with weights (the RGB input
+    conv; a Reshape or Transpose may sit between)."""
+    consumers: Dict[str, List[onnx.NodeProto]] = {}
+    for n in model.graph.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    found: List[str] = []
+    seen: set = set()
+    todo = [i.name for i in model.graph.input]
+    while todo:
+        for c in consumers.get(todo.pop(), []):
+            if id(c) in seen:
+                continue
+            seen.add(id(c))
+            if c.op_type == "Conv":
+                found.append(c.name)
+            elif c.op_type not in LAYER_OPS:
+                todo.extend(c.output)
+    return [n.name for n in model.graph.node if n.name in found]
+
+
 def _feeds(s: Sample) -> Dict[str, np.ndarray]:
     img, speed, cmd = s
     return {"image": img[None].astype(np.float32), "speed": np.array([[speed]], np.float32),
@@ -193,12 +217,13 @@ class _Reader:
 
 def quantize_int8(fp32_path: Union[str, Path], out_path: Union[str, Path], calib_dir: Union[str, Path], *,
                   heldout_dir: Optional[Union[str, Path]] = None, activations: str = "u8",
-                  method: str = "minmax", quantize_outputs: bool = False) -> Int8Report:
+                  method: str = "minmax", quantize_outputs: bool = False,
+                  quantize_input: bool = False) -> Int8Report:
     """Write the int8 model and ``<out>.json`` (the report); returns the report.
 
     ``activations`` "u8" (default) or "s8" (symmetric, TensorRT's form); ``method`` the calibration
     (minmax, percentile, entropy); ``quantize_outputs`` also quantizes the output layers (less accurate,
-    kept for comparison); ``heldout_dir`` evaluates on that folder's frames instead of each run's tail."""
+    kept for comparison); ``quantize_input`` also the input conv (slower on ONNX Runtime CPU); ``heldout_dir`` evaluates on that folder's frames instead of each run's tail."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
@@ -224,7 +249,9 @@ def quantize_int8(fp32_path: Union[str, Path], out_path: Union[str, Path], calib
     with tempfile.TemporaryDirectory() as tmp:
         pre = os.path.join(tmp, "pre.onnx")
         quant_pre_process(str(fp32_path), pre, skip_symbolic_shape=True)
-        keep = [] if quantize_outputs else output_layers(onnx.load(pre))
+        pre_model = onnx.load(pre)
+        keep = ([] if quantize_input else input_convs(pre_model)) + \
+            ([] if quantize_outputs else output_layers(pre_model))
         q_tmp = os.path.join(tmp, "q.onnx")
         quantize_static(pre, q_tmp, _Reader(calib), quant_format=QuantFormat.QDQ, per_channel=True,
                         activation_type=QuantType.QUInt8 if u8 else QuantType.QInt8,
@@ -237,9 +264,9 @@ def quantize_int8(fp32_path: Union[str, Path], out_path: Union[str, Path], calib
         qmodel = onnx.load(q_tmp)
     prov = dict(meta.provenance)
     prov.update({"quantization": "onnxruntime static QDQ; weights int8 symmetric per channel; activations %s; "
-                                 "%s calibration; output layers %s"
+                                 "%s calibration; output layers %s; input conv %s"
                                  % ("uint8 asymmetric" if u8 else "int8 symmetric", method,
-                                    "int8" if quantize_outputs else "fp32"),
+                                    "int8" if quantize_outputs else "fp32", "int8" if quantize_input else "fp32"),
                  "calib_dir": os.path.basename(os.path.normpath(str(calib_dir))), "calib_frames": len(calib)})
     meta8 = ModelMetadata.from_dict(dict(asdict(meta), precision="int8", provenance=prov))
     set_metadata(qmodel, meta8)

@@ -9,7 +9,7 @@ from inference.errors import UserError
 from models.export import export_onnx, get_metadata, ort_session, run_session
 from models.fixtures import build_tiny
 from models.inputs import example_batch
-from models.quantize import HELDOUT_FRACTION, load_samples, output_layers, quantize_int8, split
+from models.quantize import HELDOUT_FRACTION, input_convs, load_samples, output_layers, quantize_int8, split
 
 pytestmark = pytest.mark.needs_torch
 
@@ -49,15 +49,18 @@ def test_int8_is_qdq_and_close_to_fp32(tmp_path, recorded_run):
     assert out[0].shape == (4, 3) and np.isfinite(out[0]).all()
 
 
-def test_output_layers_stay_fp32(tmp_path, recorded_run):
+def test_output_layers_and_input_conv_stay_fp32(tmp_path, recorded_run):
     path = export_onnx(build_tiny("cil"), tmp_path / "m.onnx")
     fp32 = onnx.load(str(path))
     heads = sorted(output_layers(fp32))
     # the four branches' last FC and the speed head's last FC, nothing upstream
     assert len(heads) == 5 and all(h.endswith(".1/Gemm") for h in heads)
     assert sum("/branches/heads." in h for h in heads) == 4 and sum("/speed_head/" in h for h in heads) == 1
+    assert input_convs(fp32) == ["/image/convs/convs.0/Conv"]  # the RGB input conv only
     report = quantize_int8(path, tmp_path / "m.int8.onnx", recorded_run)
-    assert sorted(report.fp32_layers) == heads
+    # names after quant_pre_process (batch norm folded) are those of the export
+    assert sorted(report.fp32_layers) == sorted(heads + ["/image/convs/convs.0/Conv"])
+    heads = list(report.fp32_layers)
     model = onnx.load(report.path)
     inits = {i.name for i in model.graph.initializer}
     producers = {o: n for n in model.graph.node for o in n.output}
@@ -70,7 +73,8 @@ def test_output_layers_stay_fp32(tmp_path, recorded_run):
                 assert n.input[1] in inits  # float weight
     # and the output of an fp32 head is never squeezed through a QuantizeLinear
     qin = {n.input[0] for n in model.graph.node if n.op_type == "QuantizeLinear"}
-    assert not any(n.output[0] in qin for n in model.graph.node if n.name in heads)
+    assert not any(n.output[0] in qin for n in model.graph.node if n.name in heads and "/convs." not in n.name)
+    assert "image" not in qin  # the input conv reads the float image
 
 
 def test_int8_options(tmp_path, recorded_run):
@@ -78,12 +82,13 @@ def test_int8_options(tmp_path, recorded_run):
     held = recorded_run.parent / "held"
     shutil.copytree(recorded_run, held / "run")
     rep = quantize_int8(path, tmp_path / "s.int8.onnx", recorded_run, heldout_dir=held, activations="s8",
-                        method="percentile", quantize_outputs=True)
+                        method="percentile", quantize_outputs=True, quantize_input=True)
     model = onnx.load(rep.path)
     assert rep.heldout == "held" and rep.calib_frames == 30 and rep.heldout_frames == 30 and rep.fp32_layers == ()
     zps = _zero_points(model, False) + _zero_points(model, True)
     assert zps and all(z.dtype == np.int8 and not z.any() for z in zps)  # all symmetric: TensorRT's form
-    assert "int8 symmetric; percentile calibration; output layers int8" in get_metadata(model).provenance["quantization"]
+    assert "int8 symmetric; percentile calibration; output layers int8; input conv int8" in \
+        get_metadata(model).provenance["quantization"]
     assert np.isfinite(rep.steer_mad)
     with pytest.raises(UserError, match="activations 'u16'"):
         quantize_int8(path, tmp_path / "x.onnx", recorded_run, activations="u16")
