@@ -128,7 +128,8 @@ def test_cli_int8_options(tmp_path, capsys, recorded_run):
                             "--int8-calib-method", "entropy", "--int8-quantize-outputs"] + sets, capsys)
     assert rc == 0, err
     report = json.loads((tmp_path / "c.int8.json").read_text())
-    assert report["activations"] == "s8" and report["method"] == "entropy" and report["fp32_layers"] == []
+    assert report["activations"] == "s8" and report["method"] == "entropy"
+    assert report["fp32_layers"] == ["/image/convs/convs.0/Conv"]  # outputs quantized, the input conv not
     assert report["heldout"] == "run" and report["heldout_frames"] == 30 and "s8 activations" in stdout
 
 
