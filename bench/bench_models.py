@@ -234,7 +234,7 @@ def _bench_bundled(tmp: Path) -> List[dict]:
          "brake_mad": rep.brake_mad, "max_abs": rep.controls_max_abs, "calib_frames": rep.calib_frames,
          "heldout_frames": rep.heldout_frames,
          "frames": "sitl: calibrated on town1 train weathers (seed 101), evaluated on town2 test weathers (seed 202)",
-         "scheme": "%s activations, %s, output layers fp32" % (rep.activations, rep.method),
+         "scheme": "%s activations, %s, output layers and input conv fp32" % (rep.activations, rep.method),
          "target": "<= 0.02", "met": rep.steer_mad <= 0.02},
     ]
     return rows

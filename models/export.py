@@ -5,7 +5,7 @@
 Writes ``--out`` (fp32); ``--fp16`` also writes ``<out>.fp16.onnx``; ``--int8`` also writes
 ``<out>.int8.onnx`` calibrated on the frames of a recorded run, and ``<out>.int8.json`` with its
 deviation from fp32 on held-out frames (each run's tail, or ``--int8-heldout DIR``). The int8 scheme is
-models.quantize's: uint8 activations, per-channel int8 weights, output layers in fp32;
+models.quantize's: uint8 activations, per-channel int8 weights, output layers and input conv in fp32;
 ``--int8-activations s8`` gives TensorRT's symmetric form, ``--int8-calib-method`` another calibration. Every file carries the metadata JSON (inference.metadata),
 passes onnx.checker, and is checked against PyTorch in ONNX Runtime (fp32 and fp16) before it is kept.
 
