@@ -7,8 +7,11 @@ ORT fp32 >= 2x eager at p50; int8 >= 1.5x fp32 with steer mean abs deviation <= 
   .venv/bin/python -m bench.run --only models
 
 Timing is fair between engines: one thread each (torch.set_num_threads and ORT intra-op), WARMUP calls
-each, then RUNS rounds in which every engine runs once, in an order that rotates from round to round, so
-load from other users of the machine hits all engines alike. Eager runs under ``torch.inference_mode``
+each, then RUNS calls each, alternated in blocks of BLOCK calls whose order rotates from round to round,
+so load from other users of the machine hits all engines alike (a block lasts well under a second)
+while each engine runs warm, as the policy does in the drive loop (in strict turn, BLOCK = 1, each engine
+would start every call with its weights evicted by the others'). On the shared 2-core machine the
+fp32-vs-eager ratio still moves by +-0.3 between runs at load 4-5: read it with the load average. Eager runs under ``torch.inference_mode``
 (its fastest stock mode); ORT at its default graph optimisation level (all, with the NCHWc layout pass).
 
 The roofline bound is max(FLOPs / fp32 GEMM peak, fp32 weight bytes / copy bandwidth): the best an fp32
@@ -35,7 +38,8 @@ log = logging.getLogger(__name__)
 # The bench machine is shared (2 cores, several users): one thread for every engine gives stable,
 # comparable figures; the TX2 runs the policy on its GPU anyway.
 THREADS = 1
-RUNS = 500  # rounds, each engine once per round, after WARMUP (issue 3: >= 500)
+RUNS = 500  # calls per engine after WARMUP (issue 3: >= 500)
+BLOCK = 25  # consecutive calls of one engine before the next engine's block
 WARMUP = 20
 GEMM_N = 1024  # 2 GFLOP per product: long enough to time, short enough to repeat
 CALIB_FRAMES = 60
@@ -54,20 +58,24 @@ def _stats(times: List[float], runs: int) -> Dict[str, float]:
             "runs": runs}
 
 
-def _interleaved(fns: Dict[str, Callable[[], object]], runs: int = RUNS) -> Dict[str, Dict[str, float]]:
-    """p50/p99 of each engine over ``runs`` rounds; each round calls every engine once, the order rotating."""
+def _interleaved(fns: Dict[str, Callable[[], object]], runs: int = RUNS, block: int = BLOCK
+                 ) -> Dict[str, Dict[str, float]]:
+    """p50/p99 of each engine over ``runs`` calls; rounds of one ``block`` of calls per engine, the engine
+    order rotating from round to round."""
     names = list(fns)
     for name in names:
         for _ in range(WARMUP):
             fns[name]()
     times: Dict[str, List[float]] = {n: [] for n in names}
-    for r in range(runs):
+    rounds = -(-runs // block)
+    for r in range(rounds):
         k = r % len(names)
         for name in names[k:] + names[:k]:
             fn = fns[name]
-            t0 = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t0)
+            for _ in range(min(block, runs - r * block)):
+                t0 = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - t0)
     return {n: _stats(times[n], runs) for n in names}
 
 

@@ -30,12 +30,16 @@ def test_flops_scale_with_sequence_length():
     assert 3 * f1 < f4 < 5 * f1  # four frames through the same conv stack
 
 
-def test_engines_are_timed_interleaved_in_rotating_order(monkeypatch):
+def test_engines_are_timed_alternately_in_rotating_order(monkeypatch):
     import bench.bench_models as bm
 
     monkeypatch.setattr(bm, "WARMUP", 1)
     calls = []
-    stats = bm._interleaved({k: (lambda k=k: calls.append(k)) for k in "abc"}, runs=3)
+    fns = {k: (lambda k=k: calls.append(k)) for k in "abc"}
+    stats = bm._interleaved(fns, runs=3, block=1)
     assert calls[:3] == list("abc")  # warm-up, one each
     assert calls[3:] == list("abc" "bca" "cab")  # each round every engine once, the first one rotating
     assert all(s["runs"] == 3 and s["p99_ms"] >= s["p50_ms"] >= 0 for s in stats.values())
+    calls.clear()
+    bm._interleaved(fns, runs=5, block=2)
+    assert calls[3:] == list("aabbcc" "bbccaa" "cab")  # blocks of 2, the last round short: 5 calls each
