@@ -110,10 +110,11 @@ def cpu_has_amx_bf16() -> bool:
 
 
 def resolve_precision(requested: str) -> Tuple[str, str]:
-    """(fp32|bf16, why). "auto" is bf16 only on AMX-BF16 CPUs: on this Sapphire Rapids Xeon the full cil's
-    conv stack trains about 4x faster per frame in bf16 than fp32 (one thread, channels_last), and 10 epochs
-    of the 700-frame bench reach the same validation loss (bench_finetune). Without AMX, bf16 runs on AVX512
-    emulation or not at all, so auto stays fp32; --precision bf16 forces it anyway."""
+    """(fp32|bf16, why). "auto" is bf16 only on AMX-BF16 CPUs. Measured on this Sapphire Rapids Xeon, one
+    thread, channels_last: the full cil's 8 convs (forward + both backwards, batch 120) 1.71 s fp32 -> 0.44 s
+    bf16; bench_finetune's whole 700 x 10 job 123-129 -> 50-55 CPU-seconds; validation loss after its 10
+    epochs, seeds 0/1/2, fp32 0.055/0.065/0.041 vs bf16 0.070/0.043/0.040 (seed-to-seed noise, no bias).
+    Without AMX, bf16 convs run on slower paths, so auto stays fp32; --precision bf16 forces it anyway."""
     if requested != "auto":
         return requested, "requested"
     if cpu_has_amx_bf16():
@@ -600,7 +601,7 @@ def thread_choices(threads: int, world: int) -> List[int]:
 
 def make_adam(params: List[nn.Parameter], lr: float) -> torch.optim.Optimizer:
     """Adam with the fused CPU kernel (torch >= 2.4): one pass over all parameters instead of ~10 tensor ops
-    per parameter (the for-loop Adam took 0.2-0.3 s per step of the 7 M-parameter cil on the shared cores)."""
+    per parameter (torch.profiler, full cil, shared cores: the for-loop Adam 0.2-0.33 s a step, fused 17 ms)."""
     try:
         return torch.optim.Adam(params, lr=lr, fused=True)
     except (RuntimeError, TypeError, ValueError):  # an older torch without fused CPU Adam
