@@ -38,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, help="default %d / %d" % (SCRATCH["batch_size"], FINETUNE["batch_size"]))
     p.add_argument("--lr", type=float, help="Adam learning rate; default %g / %g" % (SCRATCH["lr"], FINETUNE["lr"]))
     p.add_argument("--patience", type=int, default=5, help="early stop after this many epochs without improvement")
-    p.add_argument("--loss-weights", default="coiltraine", choices=sorted(PRESETS))
+    p.add_argument("--loss-weights", default="coiltraine", metavar="|".join(sorted(PRESETS)) + "|steer=W,gas=W,...",
+                   help="a preset, or explicit weights such as steer=0.6,gas=0.35,brake=0.05; default %(default)s")
     p.add_argument("--freeze", default="none", choices=FREEZE_MODES)
     p.add_argument("--balance", default="upsample", choices=BALANCE_MODES,
                    help="upsample: repeat the last third of LEFT/RIGHT segments (thesis 6.6.3); sampler: "
@@ -105,8 +106,10 @@ def _train_main(argv: List[str]) -> int:
         raise UserError("--data is required: give recorded-run folders or CARLA .h5 files")
     if not args.out:
         raise UserError("--out is required: give a new output folder")
+    from finetune.loss import weights_named
     from finetune.train import TrainConfig, train
 
+    weights_named(args.loss_weights)  # a bad --loss-weights fails now, not after loading the data
     crop = None
     if args.crop_top is not None or args.crop_bottom is not None:
         crop = (int(args.crop_top or 0), int(args.crop_bottom or 0))

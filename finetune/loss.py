@@ -9,7 +9,7 @@ sample. Per sample:
 Speed is compared in the model's normalised units (m/s / ``speed_norm_mps``, as coiltraine does with its
 SPEED_FACTOR) so that a 1 m/s error does not outweigh the controls, which live in [-1, 1] / [0, 1].
 """
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Dict, Optional
 
 import torch
@@ -38,10 +38,26 @@ PRESETS: Dict[str, LossWeights] = {"coiltraine": COILTRAINE, "thesis": THESIS, "
 
 
 def weights_named(name: str) -> LossWeights:
-    try:
+    """A preset by name, or explicit weights ``steer=0.6,gas=0.35,brake=0.05`` (any of steer, gas, brake,
+    branch, speed; the rest from coiltraine's)."""
+    if name in PRESETS:
         return PRESETS[name]
-    except KeyError:
-        raise UserError("unknown loss weights %r: use one of %s" % (name, ", ".join(sorted(PRESETS)))) from None
+    if "=" in name:
+        values = asdict(COILTRAINE)
+        for part in name.split(","):
+            key, _, val = part.partition("=")
+            key = key.strip()
+            try:
+                v = float(val)
+            except ValueError:
+                v = -1.0
+            if key not in values or not (0.0 <= v <= 10.0):
+                raise UserError("loss weights %r: %r is not NAME=VALUE with NAME one of %s and VALUE 0..10"
+                                % (name, part, ", ".join(values)))
+            values[key] = v
+        return LossWeights(**values)
+    raise UserError("unknown loss weights %r: use one of %s, or e.g. steer=0.6,gas=0.35,brake=0.05"
+                    % (name, ", ".join(sorted(PRESETS))))
 
 
 def select_branch(branches: torch.Tensor, command: torch.Tensor) -> torch.Tensor:

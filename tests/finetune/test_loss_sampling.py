@@ -74,3 +74,17 @@ def test_shard_is_equal_length_and_disjoint():
     order = np.arange(11)
     a, b = shard(order, 0, 2), shard(order, 1, 2)
     assert len(a) == len(b) == 5 and set(a).isdisjoint(b)
+
+
+def test_loss_weights_by_name_or_explicit():
+    import pytest
+
+    from finetune.loss import COILTRAINE, STEER, weights_named
+    from inference.errors import UserError
+
+    assert weights_named("steer") == STEER
+    w = weights_named("steer=0.6,gas=0.35,brake=0.05")
+    assert (w.steer, w.gas, w.brake, w.branch, w.speed) == (0.6, 0.35, 0.05, COILTRAINE.branch, COILTRAINE.speed)
+    for bad in ("nonsense", "steer=abc", "wheel=0.3", "gas=-1"):
+        with pytest.raises(UserError, match="loss weights"):
+            weights_named(bad)
