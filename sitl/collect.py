@@ -15,7 +15,7 @@ the goal, after ``--frames-per-episode`` frames, or when the truck leaves the ro
 traffic): they are drawn into the frames and the expert slows down and stops behind a car in its lane, so
 the data shows braking for traffic; ``--lead-cars 0.5`` starts half the episodes behind a slower car on
 the truck's own route, so that following and stopping are common in the data. ``--through F,J`` keeps to routes that turn or cross at those
-intersections (more data where a model is weak).
+intersections, ``--through F:RIGHT`` to routes that turn right at F (more data where a model is weak).
 """
 import argparse
 import logging
@@ -65,7 +65,8 @@ def add_collect_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lead-cars", type=float, default=0.0,
                    help="share of episodes (0..1) that start behind a slower car on the same route; default %(default)s")
     p.add_argument("--through", default="",
-                   help="comma list of intersection nodes every route must take (e.g. F,J); default any")
+                   help="comma list of intersections NODE or NODE:COMMAND (e.g. F,J or F:RIGHT); every route takes "
+                        "one of them; default any")
 
 
 def _pick_route(town: Town, rng: np.random.Generator, counts: Dict[str, int], through: Sequence[str] = ()) -> Route:
@@ -77,7 +78,8 @@ def _pick_route(town: Town, rng: np.random.Generator, counts: Dict[str, int], th
     for _ in range(2000 if through else 200):
         a, b = rng.choice(names, 2, replace=False)
         r = town.route(str(a), str(b))
-        if through and not any(m.node in through for m in r.manoeuvres):
+        if through and not any(m.node in through or "%s:%s" % (m.node, m.command.name) in through
+                               for m in r.manoeuvres):
             continue
         if r.length_m >= MIN_ROUTE_M and r.manoeuvres:
             found.append(r)
@@ -179,10 +181,11 @@ def main_collect(args: argparse.Namespace) -> int:
     if not (1 <= args.jpeg_quality <= 100):
         raise UserError("--jpeg-quality %d: give 1 .. 100" % args.jpeg_quality)
     town = load_town(args.town)
-    through = [n.strip() for n in args.through.split(",") if n.strip()]
-    unknown = [n for n in through if n not in town.intersections]
+    through = [n.strip().upper() for n in args.through.split(",") if n.strip()]
+    unknown = [n for n in through if n.split(":")[0] not in town.intersections or
+               (":" in n and n.split(":", 1)[1] not in ("LEFT", "RIGHT", "STRAIGHT"))]
     if unknown:
-        raise UserError("--through %s: no such intersection in %s: use some of %s"
+        raise UserError("--through %s: give intersections of %s (%s), each optionally :LEFT, :RIGHT or :STRAIGHT"
                         % (",".join(unknown), town.name, ",".join(sorted(town.intersections))))
     weathers = parse_weathers(args.weathers)
     cfg = load_vehicle_config(args.vehicle, getattr(args, "overrides", []) or [])

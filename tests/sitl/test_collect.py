@@ -90,6 +90,8 @@ def test_never_overwrites_and_user_errors(tmp_path):
         main_collect(args("--episodes", "0", "--out", str(out)))
     with pytest.raises(UserError, match="--through Z"):
         main_collect(args("--through", "Z", "--out", str(out)))
+    with pytest.raises(UserError, match="--through F:UP"):
+        main_collect(args("--through", "F:UP", "--out", str(out)))
     with pytest.raises(UserError, match="lead-cars"):
         main_collect(args("--lead-cars", "0.5", "--out", str(out)))
 
@@ -97,7 +99,7 @@ def test_never_overwrites_and_user_errors(tmp_path):
 def test_traffic_lead_car_makes_the_expert_follow_and_through_picks_the_node(tmp_path, capsys):
     out = tmp_path / "t"
     main_collect(args("--town", "town1", "--weathers", "clear_noon", "--episodes", "2", "--out", str(out),
-                      "--seed", "5", "--fps", "10", "--traffic", "3", "--lead-cars", "1", "--through", "F"))
+                      "--seed", "5", "--fps", "10", "--traffic", "3", "--lead-cars", "1", "--through", "F:RIGHT"))
     printed = capsys.readouterr().out
     assert "0 collisions" in printed
     town = load_town("town1")
@@ -105,7 +107,7 @@ def test_traffic_lead_car_makes_the_expert_follow_and_through_picks_the_node(tmp
         meta = RunReader(path).meta
         assert meta["traffic"] == 3 and meta["lead_car"] is True
         r = town.route(meta["route"]["start"], meta["route"]["goal"])
-        assert "F" in [m.node for m in r.manoeuvres]
+        assert ("F", "RIGHT") in [(m.node, m.command.name) for m in r.manoeuvres]
         speeds = np.array([row.speed_mps for row in RunReader(path).rows])
         # Behind a 0.5-1.2 m/s car the expert (cruise 1.2-2.8 m/s) never gets faster than the car for long.
         assert np.median(speeds[20:]) < 1.25
