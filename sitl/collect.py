@@ -19,6 +19,7 @@ intersections, ``--through F:RIGHT`` to routes that turn right at F (more data w
 """
 import argparse
 import logging
+import math
 import random
 import time
 from pathlib import Path
@@ -64,6 +65,9 @@ def add_collect_args(p: argparse.ArgumentParser) -> None:
                    help="other cars in the town; the expert brakes for the one ahead (0 = none); default %(default)s")
     p.add_argument("--lead-cars", type=float, default=0.0,
                    help="share of episodes (0..1) that start behind a slower car on the same route; default %(default)s")
+    p.add_argument("--cover", action="store_true",
+                   help="balance the town's manoeuvres (intersection, approach, command) rather than only the "
+                        "commands: every turn of the town gets driven, the rare ones too")
     p.add_argument("--through", default="",
                    help="comma list of intersections NODE or NODE:COMMAND (e.g. F,J or F:RIGHT); every route takes "
                         "one of them; default any")
@@ -94,6 +98,54 @@ def _pick_route(town: Town, rng: np.random.Generator, counts: Dict[str, int], th
     for m in best.manoeuvres:
         counts[m.command.name] = counts.get(m.command.name, 0) + 1
     return best
+
+
+def manoeuvre_key(route: Route, m) -> Tuple[str, int, str]:
+    """(intersection, approach heading in whole degrees rounded to 10, command): one turn of the town."""
+    _, _, yaw = route.pose_at(max(0.0, m.s_path_m - 6.0))
+    return m.node, int(round(math.degrees(yaw) / 10.0)) * 10 % 360, m.command.name
+
+
+class ManoeuvreCover:
+    """All routes between the town's places (of at least MIN_ROUTE_M) by the manoeuvres they hold; each
+    ``pick`` takes a route with the manoeuvre driven least so far. Shortest-path routes between random
+    places hardly ever take some turns (in town1, 10 of 2,450 place pairs turn right at F from the
+    diagonal road), and a model never shown a turn cannot drive it."""
+
+    def __init__(self, town: Town, through: Sequence[str] = ()) -> None:
+        self.by_key: Dict[Tuple[str, int, str], List[Tuple[str, str]]] = {}
+        self.keys_of: Dict[Tuple[str, str], List[Tuple[str, int, str]]] = {}
+        names = sorted(town.places)
+        for a in names:
+            for b in names:
+                if a == b:
+                    continue
+                try:
+                    r = town.route(a, b)
+                except Exception:  # noqa: BLE001 - no U-turn-free route between these two
+                    continue
+                if r.length_m < MIN_ROUTE_M or not r.manoeuvres:
+                    continue
+                keys = [manoeuvre_key(r, m) for m in r.manoeuvres]
+                if through and not any(k[0] in through or "%s:%s" % (k[0], k[2]) in through for k in keys):
+                    continue
+                self.keys_of[(a, b)] = keys
+                for k in keys:
+                    self.by_key.setdefault(k, []).append((a, b))
+        if not self.by_key:
+            raise UserError("%s: no route of %.0f m with an intersection%s: check the town and --through"
+                            % (town.name, MIN_ROUTE_M, " at %s" % ",".join(through) if through else ""))
+        self.counts: Dict[Tuple[str, int, str], int] = {k: 0 for k in self.by_key}
+
+    def pick(self, town: Town, rng: np.random.Generator) -> Route:
+        low = min(self.counts.values())
+        rare = sorted(k for k, n in self.counts.items() if n == low)
+        key = rare[int(rng.integers(len(rare)))]
+        pairs = self.by_key[key]
+        a, b = pairs[int(rng.integers(len(pairs)))]
+        for k in self.keys_of[(a, b)]:
+            self.counts[k] += 1
+        return town.route(a, b)
 
 
 def drive_episode(town: Town, route: Route, renderer: Renderer, writer, rng: np.random.Generator, *,
@@ -200,6 +252,7 @@ def main_collect(args: argparse.Namespace) -> int:
         raise UserError("%s: exists and is not a folder: give --out a folder" % out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(args.seed)
+    cover = ManoeuvreCover(town, through) if getattr(args, "cover", False) else None
     renderers: Dict[str, Renderer] = {}
     camera_meta = dict(cam.as_dict(), crop_top=cfg.camera.crop_top, crop_bottom=cfg.camera.crop_bottom, fps=fps,
                        source="sitl")
@@ -210,7 +263,12 @@ def main_collect(args: argparse.Namespace) -> int:
         weather = weathers[ep % len(weathers)]
         if weather.name not in renderers:
             renderers[weather.name] = Renderer(town, weather, cam)
-        route = _pick_route(town, rng, manoeuvres, through)
+        if cover is not None:
+            route = cover.pick(town, rng)
+            for m in route.manoeuvres:
+                manoeuvres[m.command.name] = manoeuvres.get(m.command.name, 0) + 1
+        else:
+            route = _pick_route(town, rng, manoeuvres, through)
         traffic = None
         if args.traffic:
             x0, y0, _ = route.pose_at(0.0)
@@ -236,6 +294,10 @@ def main_collect(args: argparse.Namespace) -> int:
     frames = sum(s["frames"] for _, s in totals)
     off = sum(s["outcome"] == "off_road" for _, s in totals)
     hit = sum(s["outcome"] == "collision" for _, s in totals)
+    if cover is not None:
+        driven = sum(n > 0 for n in cover.counts.values())
+        print("sitl collect: --cover drove %d of the town's %d manoeuvres (intersection, approach, command)"
+              % (driven, len(cover.counts)))
     print("sitl collect: %d episodes, %d frames (%.0f%% perturbed, %d with a car ahead), intersections %s, "
           "%d off-road, %d collisions, %.1f s (%.0f frames/s) -> %s"
           % (len(totals), frames, 100.0 * sum(s["perturbed"] for _, s in totals) / max(frames, 1),

@@ -113,3 +113,22 @@ def test_traffic_lead_car_makes_the_expert_follow_and_through_picks_the_node(tmp
         assert np.median(speeds[20:]) < 1.25
     n_ahead = int(printed.split("with a car ahead")[0].rsplit("(", 1)[1].split("% perturbed, ")[1])
     assert n_ahead > 50
+
+
+def test_cover_drives_every_manoeuvre_of_the_town():
+    from sitl.collect import ManoeuvreCover, manoeuvre_key
+
+    town = load_town("town2")
+    cover = ManoeuvreCover(town)
+    rng = np.random.default_rng(0)
+    n_keys = len(cover.counts)
+    assert n_keys >= 10
+    picks = 0
+    while min(cover.counts.values()) == 0:
+        r = cover.pick(town, rng)
+        assert [manoeuvre_key(r, m) for m in r.manoeuvres]  # every route turns or crosses somewhere
+        picks += 1
+        assert picks <= n_keys  # each pick drives at least one manoeuvre not driven before
+    restricted = ManoeuvreCover(town, through=["%s:RIGHT" % sorted(town.intersections)[0]])
+    assert all(any(k[0] == sorted(town.intersections)[0] and k[2] == "RIGHT" for k in keys)
+               for keys in restricted.keys_of.values())
