@@ -127,8 +127,10 @@ class ManoeuvreCover:
                 if r.length_m < MIN_ROUTE_M or not r.manoeuvres:
                     continue
                 keys = [manoeuvre_key(r, m) for m in r.manoeuvres]
-                if through and not any(k[0] in through or "%s:%s" % (k[0], k[2]) in through for k in keys):
-                    continue
+                if through:  # balance only the manoeuvres asked for
+                    keys = [k for k in keys if k[0] in through or "%s:%s" % (k[0], k[2]) in through]
+                    if not keys:
+                        continue
                 self.keys_of[(a, b)] = keys
                 for k in keys:
                     self.by_key.setdefault(k, []).append((a, b))

@@ -130,5 +130,6 @@ def test_cover_drives_every_manoeuvre_of_the_town():
         picks += 1
         assert picks <= n_keys  # each pick drives at least one manoeuvre not driven before
     restricted = ManoeuvreCover(town, through=["%s:RIGHT" % sorted(town.intersections)[0]])
-    assert all(any(k[0] == sorted(town.intersections)[0] and k[2] == "RIGHT" for k in keys)
-               for keys in restricted.keys_of.values())
+    node = sorted(town.intersections)[0]
+    assert restricted.counts and all(k[0] == node and k[2] == "RIGHT" for k in restricted.counts)
+    assert all(keys for keys in restricted.keys_of.values())
