@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Rebuild the bundled model models/zoo/cil_sim.onnx with the project's own pipeline only:
 # sitl collect (expert + noise injection, town1, the four training weathers) -> finetune --arch cil from
-# scratch -> two continuation stages -> export (done by finetune). Retrain whenever the renderer, the
+# scratch -> four continuation stages -> export (done by finetune). Retrain whenever the renderer, the
 # camera config (deploy/vehicles/sim.toml) or the model contract changes. See models/zoo/README.md.
 #
-#   models/zoo/train_cil_sim.sh [WORK_DIR]      (default data/zoo; about 50 min on 2 free CPU cores)
+#   models/zoo/train_cil_sim.sh [WORK_DIR]      (default data/zoo; about 60 min on 2 free CPU cores)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 work=${1:-data/zoo}
@@ -27,7 +27,42 @@ $bin/finetune --data "${data[@]}" --init "$work/stage1/ckpt.pt" --batch-size 32 
 $bin/finetune --data "${data[@]}" --init "$work/stage2/ckpt.pt" --batch-size 32 --lr 3e-4 --epochs 5 --patience 2 \
   --loss-weights steer --arch-set branch_dropout=0.1 --arch-set join_dropout=0.1 --arch-set speed_fc_dropout=0.1 \
   --arch-set image_fc_dropout=0.1 --threads 2 --seed 1 --no-progress --out "$work/stage3"
-cp "$work/stage3/model.onnx" models/zoo/cil_sim.onnx
+# Stage 4: traffic and the F intersection. 24 episodes through F (where stage 3 left the road) and 24 with six
+# reacting cars, 40% of them behind a slower car (the expert brakes for it); gas gets a larger loss share
+# (stage 3 drove at ~0.6 m/s where the expert cruised at 1.2-2.8).
+[ -d "$work/town1_f" ] || $bin/sitl collect --town town1 --weathers train --episodes 24 --fps 10 --through F --out "$work/town1_f" --seed 21
+[ -d "$work/town1_traffic" ] || $bin/sitl collect --town town1 --weathers train --episodes 24 --fps 10 --traffic 6 --lead-cars 0.4 \
+  --out "$work/town1_traffic" --seed 22
+data+=("$work/town1_f" "$work/town1_traffic")
+arch_sets=(--arch-set branch_dropout=0.1 --arch-set join_dropout=0.1 --arch-set speed_fc_dropout=0.1 --arch-set image_fc_dropout=0.1)
+$bin/finetune --data "${data[@]}" --init "$work/stage3/ckpt.pt" --batch-size 32 --lr 1e-4 --epochs 2 --patience 2 \
+  --loss-weights steer=0.6,gas=0.35,brake=0.05 "${arch_sets[@]}" --threads auto --seed 1 --no-progress --out "$work/stage4"
+# Stage 5: the sharp right turn at F from the diagonal road, which stage 4 still missed at sunset. Random
+# shortest-path routes take it almost never (10 of town1's 2,450 place pairs); --cover --through F:RIGHT
+# balances F's four right-turn approaches. Runs on a start/goal pair that the README's sitl bench drives are
+# dropped, so the benchmark's own routes stay out of the training data.
+for seed in 26 27; do
+  d="$work/town1_fr_s$seed"
+  if [ ! -d "$d" ]; then
+    $bin/sitl collect --town town1 --weathers train --episodes 30 --fps 10 --cover --through F:RIGHT --out "$d" --seed $seed
+    $bin/python - "$d" <<'PY'
+import json, shutil, sys
+from pathlib import Path
+from sitl.bench import make_tasks
+from sitl.world import load_town
+bench = {(t.start, t.goal) for t in make_tasks(load_town("town1"), "corl2017", 3, 0)}
+for meta in sorted(Path(sys.argv[1]).glob("*/meta.json")):
+    route = json.loads(meta.read_text())["route"]
+    if (route["start"], route["goal"]) in bench:
+        shutil.rmtree(meta.parent)
+        print("dropped", meta.parent.name, "(a benchmark start/goal pair)")
+PY
+  fi
+  data+=("$d")
+done
+$bin/finetune --data "${data[@]}" --init "$work/stage4/ckpt.pt" --batch-size 32 --lr 1e-4 --epochs 1 \
+  --loss-weights steer=0.6,gas=0.35,brake=0.05 "${arch_sets[@]}" --threads auto --seed 1 --no-progress --out "$work/stage5"
+cp "$work/stage5/model.onnx" models/zoo/cil_sim.onnx
 $bin/sitl bench --model models/zoo/cil_sim.onnx --suite corl2017 --towns town1,town2 --weathers all \
   --episodes-per-task 3 --out "$work/bench"
 echo "new bundled model: models/zoo/cil_sim.onnx; update models/zoo/README.md from $work/stage*/report.md and $work/bench/bench.md"
