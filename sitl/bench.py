@@ -199,7 +199,10 @@ class LockstepEpisode:
                                 (x, y), clear_m=TRAFFIC_CLEAR_M) if task.name == "navigation_dynamic" else None)
         self.renderer.traffic = self.traffic
         self.sim_s = 0.0
-        self.steps_per_drive = max(1, int(round(1.0 / cfg.loop_rate_hz / AUTOPILOT_DT_S)))
+        # One drive step is 1 / loop rate of simulated time (50 ms at 20 Hz = 2.5 autopilot steps): the
+        # autopilot advances whole AUTOPILOT_DT_S steps while the drive loop's clock is ahead of it.
+        self.drive_period_s = 1.0 / cfg.loop_rate_hz
+        self._sim_due_s = 0.0
         # Wall time per stage of the closed loop (the drive step includes the camera's render).
         self.stage_s: Dict[str, float] = {"autopilot": 0.0, "link": 0.0, "drive_step": 0.0, "checks": 0.0}
 
@@ -217,7 +220,10 @@ class LockstepEpisode:
         pc = time.perf_counter
         tm = self.stage_s
         t0 = pc()
-        for _ in range(self.steps_per_drive):
+        if self._sim_due_s < self.sim_s - self.drive_period_s:  # time went on outside (connect, arm): resync
+            self._sim_due_s = self.sim_s
+        self._sim_due_s += self.drive_period_s
+        while self.sim_s < self._sim_due_s - 1e-9:
             self._advance_one()
         t1 = pc()
         self.link.poll()

@@ -272,3 +272,14 @@ def test_run_bench_tasks_filter_keeps_the_same_episodes():
     assert (rep.episodes[0].start, rep.episodes[0].goal) == (t.start, t.goal)
     with pytest.raises(UserError, match="--tasks"):
         run_bench(str(TINY), tasks=["parking"])
+
+
+def test_a_drive_step_is_one_loop_period_of_simulated_time(town, cfg, renderer):
+    # 20 Hz = 2.5 autopilot steps of 20 ms: the autopilot alternates 2 and 3, never rounds the loop to 25 Hz.
+    task = make_tasks(town, "corl2017", 1, seed=0)[0]
+    ep = LockstepEpisode(town, get_weather("clear_noon"), task, Policy(TINY, cfg.policy), cfg, renderer=renderer)
+    ep.prepare()
+    t0 = ep.sim_s
+    for _ in range(40):
+        ep.drive_step()
+    assert ep.sim_s - t0 == pytest.approx(40 / cfg.loop_rate_hz, abs=0.021)
