@@ -18,6 +18,7 @@ p50 <= 1 ms, p99 <= 3 ms, zero overruns at 30 Hz; preprocess well under 1 ms at 
 
   .venv/bin/python -m bench.run --only inference                 # 120 s loop (the issue's 2 minutes)
   BENCH_INFERENCE_DURATION_S=20 .venv/bin/python -m bench.run --only inference   # a quick look
+  BENCH_INFERENCE_SET="policy.intra_op_threads=1" ...                            # config overrides (A/B)
 """
 import os
 import socket
@@ -131,7 +132,8 @@ def run(duration_s: float = None) -> List[dict]:
         cfg = load_vehicle_config("maxx", [f"camera.fps={CAMERA_FPS:g}", "loop.rate_hz=0",
                                            f"link.connection=udp:127.0.0.1:{port}",
                                            f"loop.run_log={Path(tmp) / 'run.jsonl'}",
-                                           'policy.providers=["CPUExecutionProvider"]'])
+                                           'policy.providers=["CPUExecutionProvider"]']
+                                  + [o for o in os.environ.get("BENCH_INFERENCE_SET", "").split() if o])
         policy = Policy(model_path, cfg.policy)
         policy.warmup()
 
