@@ -73,6 +73,11 @@ def add_collect_args(p: argparse.ArgumentParser) -> None:
                         "one of them; default any")
 
 
+def _wanted(node: str, command: str, through: Sequence[str]) -> bool:
+    """Is the manoeuvre (intersection ``node``, ``command``) one of ``--through``'s NODE or NODE:COMMAND?"""
+    return node in through or "%s:%s" % (node, command) in through
+
+
 def _pick_route(town: Town, rng: np.random.Generator, counts: Dict[str, int], through: Sequence[str] = ()) -> Route:
     """A random route of at least MIN_ROUTE_M through an intersection (one of ``through`` if given); of
     ROUTE_CANDIDATES such routes the one with the most of the manoeuvre collected least so far (shortest
@@ -82,8 +87,7 @@ def _pick_route(town: Town, rng: np.random.Generator, counts: Dict[str, int], th
     for _ in range(2000 if through else 200):
         a, b = rng.choice(names, 2, replace=False)
         r = town.route(str(a), str(b))
-        if through and not any(m.node in through or "%s:%s" % (m.node, m.command.name) in through
-                               for m in r.manoeuvres):
+        if through and not any(_wanted(m.node, m.command.name, through) for m in r.manoeuvres):
             continue
         if r.length_m >= MIN_ROUTE_M and r.manoeuvres:
             found.append(r)
@@ -128,7 +132,7 @@ class ManoeuvreCover:
                     continue
                 keys = [manoeuvre_key(r, m) for m in r.manoeuvres]
                 if through:  # balance only the manoeuvres asked for
-                    keys = [k for k in keys if k[0] in through or "%s:%s" % (k[0], k[2]) in through]
+                    keys = [k for k in keys if _wanted(k[0], k[2], through)]
                     if not keys:
                         continue
                 self.keys_of[(a, b)] = keys
@@ -167,13 +171,13 @@ def drive_episode(town: Town, route: Route, renderer: Renderer, writer, rng: np.
     frames = perturbed = 0
     outcome = "goal"
     max_lat = 0.0
-    braked = 0
+    car_ahead = 0
     while True:
         st = vehicle.state
         ego = (st.x_m, st.y_m, st.yaw_rad)
         gap = traffic.gap_ahead_m(ego) if traffic is not None else None
         act = expert.act(st, dt, gap_ahead_m=gap)
-        braked += gap is not None
+        car_ahead += gap is not None
         if traffic is not None:
             image = renderer.render(st.x_m, st.y_m, st.yaw_rad, t_s=st.t_s, others=traffic.prisms())
         else:
@@ -205,7 +209,7 @@ def drive_episode(town: Town, route: Route, renderer: Renderer, writer, rng: np.
         if traffic is not None and traffic.nearest_m(vehicle.state.x_m, vehicle.state.y_m) < COLLISION_M:
             outcome = "collision"
             break
-    return {"frames": frames, "perturbed": perturbed, "car_ahead": braked, "outcome": outcome,
+    return {"frames": frames, "perturbed": perturbed, "car_ahead": car_ahead, "outcome": outcome,
             "route_m": route.length_m,
             "progress_m": expert.s_m, "max_lateral_m": max_lat, "sim_s": vehicle.state.t_s}
 
@@ -254,7 +258,7 @@ def main_collect(args: argparse.Namespace) -> int:
         raise UserError("%s: exists and is not a folder: give --out a folder" % out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(args.seed)
-    cover = ManoeuvreCover(town, through) if getattr(args, "cover", False) else None
+    cover = ManoeuvreCover(town, through) if args.cover else None
     renderers: Dict[str, Renderer] = {}
     camera_meta = dict(cam.as_dict(), crop_top=cfg.camera.crop_top, crop_bottom=cfg.camera.crop_bottom, fps=fps,
                        source="sitl")

@@ -19,6 +19,7 @@ from typing import Optional
 import numpy as np
 
 from inference.types import CommandCode
+from sitl.traffic import speed_for_gap
 from sitl.vehicle import VehicleParams, VehicleState
 from sitl.world import SAMPLE_STEP_M, Route
 
@@ -164,8 +165,6 @@ class Expert:
         # Creep the last metres at CREEP_MPS: the braking profile ends at zero exactly on the goal.
         target = min(self._cruise, max(float(self.v_profile[i]), CREEP_MPS))
         if gap_ahead_m is not None:
-            from sitl.traffic import speed_for_gap
-
             target = min(target, speed_for_gap(self._cruise, gap_ahead_m))
         if self.done:
             target = 0.0

@@ -126,7 +126,7 @@ class Traffic:
                 continue
             x, y, _ = r.pose_at(0.0)
             if math.hypot(x - avoid_xy[0], y - avoid_xy[1]) >= clear_m and all(
-                    math.hypot(x - c.pose()[0], y - c.pose()[1]) >= 2.0 * STOP_GAP_M for c in self.cars):
+                    math.hypot(x - cx, y - cy) >= 2.0 * STOP_GAP_M for cx, cy, _ in self.poses()):
                 v = rng.uniform(*CRUISE_MPS)
                 self.cars.append(Car(r, 0.0, v, v))
 
