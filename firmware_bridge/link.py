@@ -190,6 +190,20 @@ class VehicleLink:
             mav.send(msg)
         self._stats["messages_sent"] += 1
 
+    def _send_packed(self, packer: mh.FramePacker, *values) -> None:
+        """What ``_send(packer.cls(*values))`` sends, without building the message object (hot path)."""
+        mav = self._codec()
+        if mav.signing.sign_outgoing:
+            self._send(packer.cls(*values))
+            return
+        with self._send_lock:
+            buf = packer.pack(mav, *values)
+            mav.file.write(buf)
+            mav.seq = (mav.seq + 1) % 256
+            mav.total_packets_sent += 1
+            mav.total_bytes_sent += len(buf)
+        self._stats["messages_sent"] += 1
+
     @property
     def transport(self) -> Optional[Transport]:
         return self._transport
@@ -746,12 +760,12 @@ class VehicleLink:
                 y, z = int(round(steer * 1000)), int(round(500 + throttle * 500))
             else:
                 y, z = self._ardupilot_axis(steer, st), self._ardupilot_axis(throttle, th)
-            self._send(mavlink2.MAVLink_manual_control_message(ts, mh.INT16_MAX, y, z, mh.INT16_MAX, 0))
+            self._send_packed(_MANUAL_CONTROL, ts, mh.INT16_MAX, y, z, mh.INT16_MAX, 0)
             return
         chans = _override_ignore()
         chans[st.channel - 1] = value_to_pwm(steer, st)
         chans[th.channel - 1] = value_to_pwm(throttle, th)
-        self._send(mavlink2.MAVLink_rc_channels_override_message(ts, tc, *chans))
+        self._send_packed(_RC_OVERRIDE, ts, tc, *chans)
 
     @staticmethod
     def _ardupilot_axis(value: float, ch: ServoChannel) -> int:
@@ -768,15 +782,14 @@ class VehicleLink:
         if self.cfg.control_message == "manual_control":
             if self._autopilot != mavlink2.MAV_AUTOPILOT_PX4:
                 # INT16_MAX on an axis = "invalid": ArduPilot clears that channel's override.
-                self._send(mavlink2.MAVLink_manual_control_message(
-                    ts, mh.INT16_MAX, mh.INT16_MAX, mh.INT16_MAX, mh.INT16_MAX, 0))
+                self._send_packed(_MANUAL_CONTROL, ts, mh.INT16_MAX, mh.INT16_MAX, mh.INT16_MAX, mh.INT16_MAX, 0)
             # PX4 has no release message: it returns to RC when MANUAL_CONTROL stops (COM_RC_IN_MODE).
             return
         chans = _override_ignore()
         for ch in (self.channels.steering.channel, self.channels.throttle.channel):
             # MAVLink: channels 1-8 release with 0; channels 9-18 release with UINT16_MAX - 1.
             chans[ch - 1] = 0 if ch <= 8 else mh.UINT16_MAX - 1
-        self._send(mavlink2.MAVLink_rc_channels_override_message(ts, tc, *chans))
+        self._send_packed(_RC_OVERRIDE, ts, tc, *chans)
 
     # ------------------------------------------------------------------ commands
 
@@ -874,7 +887,7 @@ class VehicleLink:
 
     def send_named_float(self, name: str, value: float) -> None:
         """NAMED_VALUE_FLOAT (ground stations plot it); ``name`` at most 10 characters."""
-        self._send(mavlink2.MAVLink_named_value_float_message(self._boot_ms(), _name10(name), float(value)))
+        self._send_packed(_NAMED_FLOAT, self._boot_ms(), _name10(name), float(value))
 
     def send_named_int(self, name: str, value: int) -> None:
         self._send(mavlink2.MAVLink_named_value_int_message(self._boot_ms(), _name10(name), int(value)))
@@ -899,6 +912,12 @@ class _CodecSink:
 
     def write(self, data: bytes) -> None:
         self._link._write_out(data)
+
+
+# The messages of every drive step (FramePacker: same bytes as pymavlink, a fifth of the time).
+_RC_OVERRIDE = mh.FramePacker(mavlink2.MAVLink_rc_channels_override_message)
+_MANUAL_CONTROL = mh.FramePacker(mavlink2.MAVLink_manual_control_message)
+_NAMED_FLOAT = mh.FramePacker(mavlink2.MAVLink_named_value_float_message)
 
 
 def _override_ignore() -> List[int]:

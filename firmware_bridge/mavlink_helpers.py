@@ -1,13 +1,16 @@
 """MAVLink facts shared by the bridge and the simulated autopilot (``sitl``): mode-number tables,
-autopilot/vehicle-type names, unit conversions of the scaled integer fields, and a codec factory.
+autopilot/vehicle-type names, unit conversions of the scaled integer fields, a codec factory and a
+direct frame packer for the messages sent every drive step.
 
 Mode numbers are ArduPilot Rover's ``Mode::Number`` (also pymavlink's ``mode_mapping_rover``) and
 PX4's ``px4_custom_mode.h`` main/sub modes packed into ``custom_mode`` (main << 16 | sub << 24).
 """
 import math
+import struct
 from typing import Dict, Optional, Tuple
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from pymavlink.generator.mavcrc import x25crc
 
 # ArduPilot Rover: rover/mode.h Mode::Number
 ROVER_MODES: Dict[int, str] = {
@@ -84,6 +87,44 @@ def new_codec(file, system_id: int, component_id: int) -> "mavlink2.MAVLink":
     mav = mavlink2.MAVLink(file, srcSystem=system_id, srcComponent=component_id)
     mav.robust_parsing = True
     return mav
+
+
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
+
+
+class FramePacker:
+    """Unsigned MAVLink 2 frames of one message type, packed straight from its field values.
+
+    The drive loop sends RC_CHANNELS_OVERRIDE (or MANUAL_CONTROL) and NAMED_VALUE_FLOATs every step.
+    pymavlink builds a message object per frame (20 attributes for an override), re-derives the header
+    and copies the buffer three times: about 0.2 ms on the drive thread at 30 Hz here. This packs the
+    same bytes with the same struct layout, payload truncation, CRC and the codec's sequence number and
+    ids (tests compare both for random values). Signing is left to pymavlink (it keeps the signature state).
+    Values are in pymavlink's constructor order (``cls.fieldnames``); missing trailing ones are 0.
+    """
+
+    def __init__(self, cls) -> None:
+        # array_lengths is in wire order, fieldtypes in constructor order (orders maps one to the other)
+        if any(cls.array_lengths[pos] and cls.fieldtypes[i] != "char" for i, pos in enumerate(cls.orders)):
+            raise ValueError(f"FramePacker: {cls.msgname} has array fields; use the pymavlink message")
+        self.cls = cls
+        self._struct = cls.unpacker  # wire order
+        self._wire_pos = tuple(cls.orders)  # constructor field i goes to wire position orders[i]
+        self._n = len(cls.fieldnames)
+        self._crc_extra = bytes((cls.crc_extra,))
+        self._msgid = (cls.id & 0xFFFF, cls.id >> 16)
+
+    def pack(self, mav: "mavlink2.MAVLink", *values) -> bytes:
+        """The frame with ``mav.seq`` (the caller sends it and advances the sequence, as ``mav.send`` does)."""
+        wire = [0] * self._n
+        for pos, v in zip(self._wire_pos, values):
+            wire[pos] = v.encode("ascii") if isinstance(v, str) else v
+        payload = self._struct.pack(*wire).rstrip(b"\0") or b"\0"  # MAVLink 2 drops trailing zeros, keeps one byte
+        header = _V2_HEADER.pack(mavlink2.PROTOCOL_MARKER_V2, len(payload), 0, 0, mav.seq, mav.srcSystem,
+                                 mav.srcComponent, *self._msgid)
+        body = header[1:] + payload
+        crc = x25crc(body + self._crc_extra).crc
+        return header[:1] + body + struct.pack("<H", crc)
 
 
 # --- scaled integer fields -> SI (the one place they are converted) ---
