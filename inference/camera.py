@@ -10,6 +10,12 @@ Each source runs one capture thread that only fills a "newest frame" slot with t
 capture time on this machine's monotonic clock and an id: frames the consumer was too slow to take
 are dropped, never queued. ``stalled()`` says no new frame arrived for ``camera.stall_timeout_s``.
 A live source (device, pipeline, stream) that fails is closed and reopened until ``close()``.
+
+``prepare`` (set by the drive loop to the model's preprocess) runs in the capture thread on every
+new frame, after its capture time is stamped, and its result rides along as ``Frame.prepared``: the
+work is done once per frame, while the drive thread waits for the frame, on an image still in cache.
+If it raises, the frame goes out with ``prepared=None`` and the consumer's own preprocess meets the
+error on its thread (where the drive loop's fail-safe is).
 """
 import logging
 import os
@@ -67,6 +73,7 @@ class CameraSource:
         self.dropped = 0  # frames overwritten before anyone took them
         self.reopens = 0
         self.failures = 0
+        self.prepare: Optional[Callable[[np.ndarray], np.ndarray]] = None
 
     # ------------------------------------------------------------------ subclass hooks
     def _open(self) -> None:
@@ -143,11 +150,21 @@ class CameraSource:
 
     # ------------------------------------------------------------------ thread
     def _publish(self, image: np.ndarray, t_source_ns: int) -> None:
-        now = self._clock()
+        now = self._clock()  # capture time: before ``prepare``, so frame age and latency include it
+        prepared, took = None, 0.0
+        prepare = self.prepare
+        if prepare is not None:
+            t = time.perf_counter()
+            try:
+                prepared = prepare(image)
+                took = time.perf_counter() - t
+            except Exception:  # noqa: BLE001 - the consumer's preprocess raises it on the drive thread
+                log.debug("camera %s: prepare failed", self.uri, exc_info=True)
         with self._cond:
             if self._frame is not None and self._frame.frame_id != self._taken_id:
                 self.dropped += 1
-            self._frame = Frame(image=image, t_mono_ns=now, frame_id=self._next_id, t_source_ns=t_source_ns)
+            self._frame = Frame(image=image, t_mono_ns=now, frame_id=self._next_id, t_source_ns=t_source_ns,
+                                prepared=prepared, prepare_s=took)
             self._next_id += 1
             self.frames += 1
             self._cond.notify_all()

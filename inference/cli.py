@@ -88,13 +88,24 @@ def _route_source(args: argparse.Namespace, cfg: VehicleConfig, link: Any, polic
 
 
 def _drive(args: argparse.Namespace, cfg: VehicleConfig) -> int:
+    from inference.realtime import enter_realtime
+
+    if not args.model and not args.record:
+        raise UserError("nothing to do: give --model M.onnx to drive, --record DIR to record, or both")
+
+    # Before the model session, the camera and the link start their threads: they inherit it.
+    restore_scheduling = enter_realtime(cfg.loop.realtime_priority)
+    try:
+        return _drive_loop(args, cfg)
+    finally:
+        restore_scheduling()
+
+
+def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig) -> int:
     from inference.camera import open_camera
     from inference.drive import DriveLoop, DryRunLink
     from inference.policy import Policy
     from inference.recording import RunWriter
-
-    if not args.model and not args.record:
-        raise UserError("nothing to do: give --model M.onnx to drive, --record DIR to record, or both")
 
     policy = None
     if args.model:

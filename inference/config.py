@@ -45,6 +45,11 @@ class LoopConfig:
     rate_hz: float = spec(0.0, min=0.0, max=200.0, help="drive loop rate; 0 = the camera rate")
     status_period_s: float = spec(2.0, min=0.1, max=600.0)
     run_log: str = spec("", help="JSONL run log path; empty = none")
+    # The capture thread turns each new frame into the model input as it arrives (once per frame, while the
+    # drive thread waits for it, on an image still in cache); the step then starts at the ONNX run.
+    preprocess_in_capture: bool = spec(True, help="preprocess each frame in the camera's capture thread")
+    realtime_priority: int = spec(0, min=0, max=99, help="SCHED_FIFO priority of the drive process's threads "
+                                  "(inference/realtime.py); 0 = normal scheduling")
     # Leaving the truck armed after drive exits lets the human drive it home on the radio; disarming is opt-in.
     disarm_on_exit: bool = spec(False, help="disarm the autopilot when drive exits (SIGINT/SIGTERM, goal)")
 

@@ -15,6 +15,7 @@
 is the camera's) and counts overruns. Any exception inside ``step()`` sends neutral and releases the
 channels first, then logs, then re-raises (the CLI exits non-zero so systemd restarts it).
 """
+import gc
 import json
 import logging
 import math
@@ -194,6 +195,8 @@ class DriveLoop:
         self._next_gcs_ns = 0
         self._gcs_pending: List[Tuple[str, float]] = []  # the current snapshot's values not yet sent
         self._x: Optional[np.ndarray] = None  # preprocess output, reused every step
+        if policy is not None and cfg.loop.preprocess_in_capture and hasattr(camera, "prepare"):
+            camera.prepare = self._prepare
         self._finished = False
         self._speed_mps = float("nan")
         self._step_times: Deque[int] = deque(maxlen=64)  # for the loop rate on the status line
@@ -214,6 +217,11 @@ class DriveLoop:
             except Exception:  # noqa: BLE001 - the fail-safe path must not raise over the original error
                 log.exception("fail-safe: %s failed", what)
         self._previous = NEUTRAL
+
+    def _prepare(self, image: np.ndarray) -> np.ndarray:
+        """The model input for one frame: the camera's capture thread calls this (a new array each frame)."""
+        cam = self.config.camera
+        return preprocess(image, self.policy.meta, cam.crop_top, cam.crop_bottom)
 
     # ------------------------------------------------------------------ one step
     def step(self) -> StepResult:
@@ -280,15 +288,19 @@ class DriveLoop:
             reason = reason or "no valid command from the route"
         elif not reason:
             t = time.perf_counter()
-            # Into the same buffer every step (the ONNX run is synchronous; the FrameBuffer copies it).
-            if self._x is None:
-                self._x = np.empty((3, self.policy.meta.input_height, self.policy.meta.input_width), np.float32)
-            x = preprocess(frame.image, self.policy.meta, cfg.camera.crop_top, cfg.camera.crop_bottom, out=self._x)
+            x = frame.prepared
+            if x is None:
+                # Into the same buffer every step (the ONNX run is synchronous; the FrameBuffer copies it).
+                if self._x is None:
+                    self._x = np.empty((3, self.policy.meta.input_height, self.policy.meta.input_width), np.float32)
+                x = preprocess(frame.image, self.policy.meta, cfg.camera.crop_top, cfg.camera.crop_bottom,
+                               out=self._x)
             if self._seq is not None:
                 if new_frame:
                     self._seq.push(x)
                 x = self._seq.stacked()
-            timings["preprocess"] = time.perf_counter() - t
+            # Where the capture thread prepared the input, its cost counts here too (it is on the latency path).
+            timings["preprocess"] = time.perf_counter() - t + frame.prepare_s
             pred = self.policy.predict(x, speed, cmd.code)
             timings["inference"] = pred.inference_s
             # post
@@ -458,6 +470,11 @@ class DriveLoop:
         """Repeat ``step()`` until ``max_steps``, ``duration_s``, ``stop()``, the route's goal or the source's end."""
         period_ns = int(self.period_s * 1e9)
         on_camera = self.config.loop.rate_hz == 0 and hasattr(self.camera, "wait_frame")
+        # Everything alive now (imports, the model session, config) stays alive: move it out of the cyclic
+        # collector's sight, so a full collection during the loop scans only what the loop made (~1 ms)
+        # instead of the whole heap (30-80 ms with a big import graph: an overrun each time).
+        gc.collect()
+        gc.freeze()
         start = self.clock()
         deadline = start + int(duration_s * 1e9) if duration_s is not None else None
         next_ns = start
@@ -488,6 +505,7 @@ class DriveLoop:
                     if not on_camera:
                         next_ns = self.clock()  # do not try to catch up with a burst
         finally:
+            gc.unfreeze()
             self.finish()
         timings = {}
         for k, v in self.timings.items():
@@ -504,6 +522,8 @@ class DriveLoop:
         if self._finished:
             return
         self._finished = True
+        if getattr(self.camera, "prepare", None) == self._prepare:
+            self.camera.prepare = None
         try:
             self.link.release()
         except Exception:  # noqa: BLE001 - still close the files

@@ -5,6 +5,7 @@ STRAIGHT=5, and branch index = code - 2 (written into every exported model's met
 """
 import enum
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
@@ -49,6 +50,9 @@ class Frame:
     # When the source stamps frames itself (the simulator's render time, a camera's hardware
     # timestamp), that stamp on this machine's monotonic clock; 0 = unknown.
     t_source_ns: int = 0
+    # The model input made from ``image`` in the capture thread (``CameraSource.prepare``), or None.
+    prepared: Optional[np.ndarray] = field(default=None, repr=False)
+    prepare_s: float = 0.0  # how long making ``prepared`` took
 
 
 @dataclass(frozen=True)

@@ -111,6 +111,40 @@ def test_slow_consumer_never_sees_an_old_frame():
     assert src.dropped >= 7 * 2
 
 
+def test_prepare_runs_in_the_capture_thread_after_the_capture_stamp():
+    src = _Burst("burst", CFG)
+    started = []
+
+    def prepare(image):
+        started.append((time.monotonic_ns(), threading.current_thread().name))
+        time.sleep(0.01)
+        return image.astype(np.float32) * 2.0
+
+    src.prepare = prepare
+    with src:
+        frames = _collect(src, 3)
+    assert len(frames) == 3
+    for f in frames:
+        assert f.prepared is not None and f.prepared.dtype == np.float32
+        np.testing.assert_array_equal(f.prepared, f.image * 2.0)
+        assert f.prepare_s >= 0.009
+    assert {name for _, name in started} == {"camera"}
+    # The capture time is stamped before prepare: frame age and capture->send latency include its cost.
+    assert all(any(t <= s for s, _ in started) for t in (f.t_mono_ns for f in frames))
+
+
+def test_prepare_that_raises_leaves_the_frame_unprepared():
+    src = _Burst("burst", CFG)
+
+    def prepare(image):
+        raise ValueError("bad crop")
+
+    src.prepare = prepare
+    with src:
+        frames = _collect(src, 2)
+    assert len(frames) == 2 and all(f.prepared is None and f.prepare_s == 0.0 for f in frames)
+
+
 class _Stalling(CameraSource):
     """Delivers frames, then hangs without failing until ``resume`` is set."""
 

@@ -1,4 +1,5 @@
 import dataclasses
+import gc
 import io
 import json
 import math
@@ -314,3 +315,54 @@ def test_ground_station_values_are_spread_over_steps():
     # Each value keeps its cadence: a snapshot every GCS_PERIOD_S, or as soon as the previous one is out.
     steps_per_snapshot = max(GCS_PERIOD_S / loop.period_s, math.ceil(len(want) / GCS_SENDS_PER_STEP))
     assert names.count("bp_rstop") >= int(60 / steps_per_snapshot) - 1
+
+
+class _PreparingCamera(FakeCamera):
+    """A fake camera with the capture-thread hook: ``prepare`` runs on each new frame, as CameraSource does."""
+
+    prepare = None
+
+    def latest(self):
+        before = self._frame
+        f = super().latest()
+        if f is not None and f is not before and self.prepare is not None:
+            f = dataclasses.replace(f, prepared=self.prepare(f.image), prepare_s=0.0005)
+            self._frame = f
+        return f
+
+
+def test_capture_thread_preprocess_drives_the_same_as_the_step():
+    pol = probe("probe_cil")
+    sent = {}
+    for in_capture in (True, False):
+        clock = FakeClock()
+        config = cfg(preprocess_in_capture=in_capture)
+        cam = _PreparingCamera(clock, slow_wave)
+        link = FakeLink(clock, config.channels)
+        loop = DriveLoop(cam, pol, FixedCommand("FOLLOW"), link, clock, config)
+        assert (cam.prepare is not None) == in_capture
+        results = [loop.step() for _ in range(60)]
+        assert all(r.sent.engaged for r in results)
+        if in_capture:
+            assert cam._frame.prepared is not None
+            assert results[-1].timings_s["preprocess"] >= 0.0005  # the capture thread's cost is counted
+        loop.finish()
+        assert cam.prepare is None  # the hook goes with the loop
+        sent[in_capture] = list(link.pwm)
+    assert sent[True] == sent[False]
+
+
+def test_run_keeps_the_startup_heap_out_of_the_collector():
+    loop, cam, link, clock = make(probe("probe_cil"))
+    seen = []
+    inner = loop.step
+
+    def step():
+        seen.append(gc.get_freeze_count())
+        return inner()
+
+    loop.step = step
+    before = gc.get_freeze_count()
+    loop.run(max_steps=3, sleep=clock.sleep)
+    assert min(seen) > before  # frozen during the loop: a full collection scans only what the loop made
+    assert gc.get_freeze_count() == before
