@@ -6,13 +6,19 @@ ORT fp32 >= 2x eager at p50; int8 >= 1.5x fp32 with steer mean abs deviation <= 
 
   .venv/bin/python -m bench.run --only models
 
-Timing is fair between engines: one thread each (torch.set_num_threads and ORT intra-op), WARMUP calls
+Timing is fair between engines: the same thread count (torch.set_num_threads and ORT intra-op), WARMUP calls
 each, then RUNS calls each, alternated in blocks of BLOCK calls whose order rotates from round to round,
 so load from other users of the machine hits all engines alike (a block lasts well under a second)
 while each engine runs warm, as the policy does in the drive loop (in strict turn, BLOCK = 1, each engine
 would start every call with its weights evicted by the others'). On the shared 2-core machine the
 fp32-vs-eager ratio still moves by +-0.3 between runs at load 4-5: read it with the load average. Eager runs under ``torch.inference_mode``
 (its fastest stock mode); ORT at its default graph optimisation level (all, with the NCHWc layout pass).
+
+Thread counts: every engine runs at one thread (the stable comparison on a shared machine, and the
+fp16/int8 rows), and eager and ORT fp32 also at all cores (``ALL_THREADS``: what ``drive`` gives ORT,
+``policy.intra_op_threads = 0``, and PyTorch's default). The fp32-vs-eager target row compares each
+engine at its fastest thread count on this CPU (batch-1 eager is often *slower* on two threads: its
+per-op parallel regions cost more than they save); the same-thread ratios are rows of their own.
 
 The roofline bound is max(FLOPs / fp32 GEMM peak, fp32 weight bytes / copy bandwidth): the best an fp32
 engine could do; int8 kernels (VNNI) have a higher peak and may beat it (frac_of_fp32_roofline > 1).
@@ -24,6 +30,7 @@ renders in town2, so the bench needs no recorded data.
 """
 import argparse
 import logging
+import os
 import statistics
 import tempfile
 import time
@@ -38,6 +45,7 @@ log = logging.getLogger(__name__)
 # The bench machine is shared (2 cores, several users): one thread for every engine gives stable,
 # comparable figures; the TX2 runs the policy on its GPU anyway.
 THREADS = 1
+ALL_THREADS = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 RUNS = 500  # calls per engine after WARMUP (issue 3: >= 500)
 BLOCK = 25  # consecutive calls of one engine before the next engine's block
 WARMUP = 20
@@ -145,8 +153,10 @@ def _calibration_run(root: Path) -> Path:
     return w.path
 
 
-def _eager(m: torch.nn.Module, image, speed, command) -> Callable[[], object]:
+def _eager(m: torch.nn.Module, image, speed, command, threads: int = THREADS) -> Callable[[], object]:
     def fn():
+        if torch.get_num_threads() != threads:  # engines at other thread counts run in between
+            torch.set_num_threads(threads)
         with torch.inference_mode():
             m(image, speed, command)
     return fn
@@ -172,26 +182,46 @@ def _bench_arch(arch: str, tmp: Path, calib: Path, peak_gflops: float, bw_gbs: f
     p16 = export_onnx(m, tmp / (arch + ".fp16.onnx"), fp16=True)
     rep = quantize_int8(p32, tmp / (arch + ".int8.onnx"), calib)
     feeds = {"image": image.numpy(), "speed": speed.numpy(), "command": command.numpy()}
-    files = {"torch_eager": p32, "ort_fp32": p32, "ort_fp16": p16, "ort_int8": Path(rep.path)}
+    allt = "_%dthreads" % ALL_THREADS
+    files = {"torch_eager": p32, "ort_fp32": p32, "ort_fp16": p16, "ort_int8": Path(rep.path),
+             "torch_eager" + allt: p32, "ort_fp32" + allt: p32}
+    threads = {name: ALL_THREADS if name.endswith(allt) else THREADS for name in files}
     engines = {
         "torch_eager": _eager(m, image, speed, command),
         "ort_fp32": _ort(ort_session(p32, threads=THREADS), feeds),
         "ort_fp16": _ort(ort_session(p16, fp16=True, threads=THREADS), feeds),
         "ort_int8": _ort(ort_session(rep.path, threads=THREADS), feeds),
     }
+    if ALL_THREADS > THREADS:
+        engines["torch_eager" + allt] = _eager(m, image, speed, command, ALL_THREADS)
+        engines["ort_fp32" + allt] = _ort(ort_session(p32, threads=ALL_THREADS), feeds)
     roofline_ms = 1e3 * max(flops / (peak_gflops * 1e9), weight_bytes / (bw_gbs * 1e9))
     timed = _interleaved(engines)
+    torch.set_num_threads(THREADS)
     rows, p50 = [], {}
     weights = "random (seed 0), full width"
     for name, r in timed.items():
         p50[name] = r["p50_ms"]
-        rows.append(dict(name="%s/%s" % (arch, name), **r, gflop=flops / 1e9, params_m=n_params / 1e6,
-                         fp32_roofline_ms=roofline_ms, frac_of_fp32_roofline=roofline_ms / r["p50_ms"],
+        # The roofline is one core's (the GEMM peak is measured on one thread): only one-thread rows get it.
+        one = threads[name] == 1
+        rows.append(dict(name="%s/%s" % (arch, name), **r, threads=threads[name], gflop=flops / 1e9,
+                         params_m=n_params / 1e6, fp32_roofline_ms=roofline_ms if one else None,
+                         frac_of_fp32_roofline=roofline_ms / r["p50_ms"] if one else None,
                          size_mb=files[name].stat().st_size / 1e6, weights=weights))
-    s_fp32 = p50["torch_eager"] / p50["ort_fp32"]
     s_int8 = p50["ort_fp32"] / p50["ort_int8"]
+    best_eager = min((p50[n], threads[n]) for n in p50 if n.startswith("torch_eager"))
+    best_ort = min((p50[n], threads[n]) for n in p50 if n.startswith("ort_fp32"))
+    s_fp32 = best_eager[0] / best_ort[0]
     rows += [
-        {"name": "%s/ort_fp32_vs_eager_p50" % arch, "ratio": s_fp32, "target": ">= 2", "met": s_fp32 >= 2.0},
+        {"name": "%s/ort_fp32_vs_eager_p50" % arch, "ratio": s_fp32, "eager_threads": best_eager[1],
+         "ort_threads": best_ort[1], "compared": "each engine at its fastest thread count",
+         "target": ">= 2", "met": s_fp32 >= 2.0},
+        {"name": "%s/ort_fp32_vs_eager_p50_1thread" % arch, "ratio": p50["torch_eager"] / p50["ort_fp32"]},
+    ]
+    if ALL_THREADS > THREADS:
+        rows.append({"name": "%s/ort_fp32_vs_eager_p50%s" % (arch, allt),
+                     "ratio": p50["torch_eager" + allt] / p50["ort_fp32" + allt]})
+    rows += [
         {"name": "%s/ort_fp16_vs_fp32_p50" % arch, "ratio": p50["ort_fp32"] / p50["ort_fp16"]},
         {"name": "%s/ort_int8_vs_fp32_p50" % arch, "ratio": s_int8, "target": ">= 1.5", "met": s_int8 >= 1.5},
         {"name": "%s/int8_steer_mad_random_weights" % arch, "value": rep.steer_mad, "gas_mad": rep.gas_mad,
