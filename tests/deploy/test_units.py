@@ -45,6 +45,14 @@ def test_service_stops_cleanly():
     assert 1 <= float(svc["TimeoutStopSec"]) <= 10
 
 
+def test_service_grants_the_vehicle_configs_realtime_priority():
+    from inference.config import load_vehicle_config
+
+    # The unprivileged service user may use SCHED_FIFO up to LimitRTPRIO; maxx.toml asks for no more.
+    want = load_vehicle_config("maxx").loop.realtime_priority
+    assert want > 0 and int(unit()["Service"]["LimitRTPRIO"]) >= want
+
+
 def rules():
     out = []
     for n, line in enumerate((JETSON / "99-branchpilot.rules").read_text().splitlines(), 1):
