@@ -142,15 +142,15 @@ def run(duration_s: float = None) -> List[dict]:
                                   + [o for o in os.environ.get("BENCH_INFERENCE_SET", "").split() if o])
         # As `drive` does: the maxx config's realtime priority before the model session and the threads start
         # (the autopilot subprocess puts itself back on normal scheduling: it stands for the Pixhawk).
-        restore_scheduling = enter_realtime(cfg.loop.realtime_priority)
+        sched = enter_realtime(cfg.loop.realtime_priority)
         try:
-            rows.extend(_measure(cfg, model_path, port, duration_s))
+            rows.extend(_measure(cfg, model_path, port, duration_s, sched.active))
         finally:
-            restore_scheduling()
+            sched.restore()
     return rows
 
 
-def _measure(cfg, model_path: Path, port: int, duration_s: float) -> List[dict]:
+def _measure(cfg, model_path: Path, port: int, duration_s: float, realtime: bool) -> List[dict]:
     from firmware_bridge.link import VehicleLink
     from inference.drive import DriveLoop, FixedCommand
     from inference.policy import Policy
@@ -232,7 +232,7 @@ def _measure(cfg, model_path: Path, port: int, duration_s: float) -> List[dict]:
                          **_pcts([r.timings_s[stage] for _, r in driven if stage in r.timings_s])))
     rows.append(dict(name="loop_30hz", steps=summary.steps, driven=len(driven), engaged=engaged,
                      overruns=summary.overruns, duration_s=round(summary.duration_s, 1),
-                     camera_dropped=summary.camera.get("dropped", 0), realtime_priority=cfg.loop.realtime_priority,
+                     camera_dropped=summary.camera.get("dropped", 0), realtime_priority=cfg.loop.realtime_priority if realtime else 0,
                      target="0 overruns",
                      met=summary.overruns == 0))
     return rows

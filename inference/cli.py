@@ -94,17 +94,18 @@ def _drive(args: argparse.Namespace, cfg: VehicleConfig) -> int:
         raise UserError("nothing to do: give --model M.onnx to drive, --record DIR to record, or both")
 
     # Before the model session, the camera and the link start their threads: they inherit it.
-    restore_scheduling = enter_realtime(cfg.loop.realtime_priority)
+    sched = enter_realtime(cfg.loop.realtime_priority)
     try:
-        return _drive_loop(args, cfg)
+        return _drive_loop(args, cfg, sched)
     finally:
-        restore_scheduling()
+        sched.restore()
 
 
-def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig) -> int:
+def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int:
     from inference.camera import open_camera
     from inference.drive import DriveLoop, DryRunLink
     from inference.policy import Policy
+    from inference.realtime import report as report_scheduling
     from inference.recording import RunWriter
 
     policy = None
@@ -144,8 +145,11 @@ def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig) -> int:
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             old_handlers[sig] = signal.signal(sig, on_signal)
+        report_scheduling(sched)  # now that everything opened: a failure above is its own one line
         try:
             summary = loop.run(duration_s=args.duration)
+        except UserError:
+            raise  # step() already sent neutral and released; a config/input fault is its one line (exit 2)
         except Exception:  # noqa: BLE001 - step() already sent neutral, released and logged it
             log.critical("drive loop failed (neutral sent, channels released); exiting non-zero")
             return 1

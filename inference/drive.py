@@ -27,6 +27,7 @@ from typing import Any, Callable, Deque, Dict, List, Optional, TextIO, Tuple
 
 import numpy as np
 
+from firmware_bridge.errors import UserError
 from firmware_bridge.pwm import pwm_to_value
 from firmware_bridge.safety import apply_safety, neutral_reason
 from firmware_bridge.types import NEUTRAL, Controls, Telemetry, age_s
@@ -227,6 +228,9 @@ class DriveLoop:
     def step(self) -> StepResult:
         try:
             return self._step()
+        except UserError:
+            self.fail_safe()  # a fault the user can fix (bad crop for this camera...): its message is the report
+            raise
         except BaseException:
             self.fail_safe()
             log.exception("drive step failed: sent neutral and released the channels")

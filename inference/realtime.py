@@ -15,49 +15,69 @@ threads, which are clones too). ``drive`` starts no processes; a benchmark's sim
 which stands for other hardware, puts itself back on normal scheduling (``normal_scheduling()``).
 
 Needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO of at least the priority (the systemd unit sets
-``LimitRTPRIO``). Where it is not permitted, or not Linux, the process says so in one line and
-runs at normal priority.
+``LimitRTPRIO``). Where it is not permitted, or not Linux, the process says so in one line (once the
+loop starts) and runs at normal priority.
 """
 import logging
 import os
-from typing import Callable
+from typing import Optional, Tuple
 
 log = logging.getLogger(__name__)
 
 
-def _noop() -> None:
-    return None
+class Scheduling:
+    """What ``enter_realtime`` did: ``active`` (SCHED_FIFO is on), ``refused`` (why not, one line; empty
+    when it is on or was not asked for), and ``restore()``, which puts the calling thread back on the
+    policy it had (threads started meanwhile keep theirs; they end with the drive)."""
 
+    def __init__(self, priority: int) -> None:
+        self.priority = priority
+        self.active = False
+        self.refused = ""
+        self._old: Optional[Tuple[int, object]] = None
 
-def enter_realtime(priority: int) -> Callable[[], None]:
-    """SCHED_FIFO at ``priority`` (1..99) for the calling thread and the threads it starts from now on.
-
-    Returns a function that puts the calling thread back on the policy it had (threads started
-    meanwhile keep theirs; they end with the drive). ``priority`` 0 does nothing.
-    """
-    if priority <= 0:
-        return _noop
-    if not hasattr(os, "sched_setscheduler"):
-        log.warning("realtime priority %d: not available on this OS; running at normal priority", priority)
-        return _noop
-    try:
-        old_policy = os.sched_getscheduler(0)
-        old_param = os.sched_getparam(0)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, ValueError) as exc:
-        log.warning("realtime priority %d not permitted (%s): running at normal priority; allow it with "
-                    "LimitRTPRIO=%d in the systemd unit, CAP_SYS_NICE, or set loop.realtime_priority = 0",
-                    priority, getattr(exc, "strerror", None) or exc, priority)
-        return _noop
-    log.info("drive loop at realtime priority SCHED_FIFO %d", priority)
-
-    def restore() -> None:
+    def restore(self) -> None:
+        if self._old is None:
+            return
         try:
-            os.sched_setscheduler(0, old_policy, old_param)
+            os.sched_setscheduler(0, *self._old)
         except (OSError, ValueError):
             log.debug("could not restore the scheduling policy", exc_info=True)
+        self._old = None
+        self.active = False
 
-    return restore
+
+def enter_realtime(priority: int) -> Scheduling:
+    """SCHED_FIFO at ``priority`` (1..99) for the calling thread and the threads it starts from now on.
+
+    Nothing is logged here: the caller reports ``refused`` once the drive really starts, so a bad model
+    or camera still fails with its one line. ``priority`` 0 does nothing.
+    """
+    sched = Scheduling(priority)
+    if priority <= 0:
+        return sched
+    if not hasattr(os, "sched_setscheduler"):
+        sched.refused = "realtime priority %d: not available on this OS; running at normal priority" % priority
+        return sched
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, ValueError) as exc:
+        sched.refused = ("realtime priority %d not permitted (%s): running at normal priority; allow it with "
+                         "LimitRTPRIO=%d in the systemd unit, CAP_SYS_NICE, or set loop.realtime_priority = 0"
+                         % (priority, getattr(exc, "strerror", None) or exc, priority))
+        return sched
+    sched._old = old
+    sched.active = True
+    return sched
+
+
+def report(sched: Scheduling) -> None:
+    """One log line: the realtime priority in force, or why there is none."""
+    if sched.refused:
+        log.warning("%s", sched.refused)
+    elif sched.active:
+        log.info("drive loop at realtime priority SCHED_FIFO %d", sched.priority)
 
 
 def normal_scheduling() -> None:

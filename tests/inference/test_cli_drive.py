@@ -17,11 +17,11 @@ MODEL = DATA / "probe_cil.onnx"
 CPU = ["--set", 'policy.providers=["CPUExecutionProvider"]', "--set", "policy.warmup_runs=1"]
 
 
-def _frames(tmp_path, n=40):
+def _frames(tmp_path, n=40, shape=(120, 160, 3)):
     d = tmp_path / "frames"
     d.mkdir()
     for i in range(n):
-        cv2.imwrite(str(d / f"{i:03d}.jpg"), np.full((120, 160, 3), 100 + i, np.uint8))
+        cv2.imwrite(str(d / f"{i:03d}.jpg"), np.full(shape, 100 + i, np.uint8))
     return d
 
 
@@ -114,3 +114,40 @@ def test_video_replay_ends_with_the_file_and_records_with_the_model(tmp_path, ro
     assert run.meta["model"] == model
     # The dry-run link drives (engaged) so the rows are the policy's, one per new frame.
     assert len(run.rows) >= 10 and all(r.source == "policy" and r.command == 2 for r in run.rows)
+
+
+def test_refused_realtime_priority_does_not_add_to_a_one_line_error(capsys, monkeypatch):
+    # maxx asks for SCHED_FIFO; where that is refused (no root, no LimitRTPRIO) a bad model is still one line.
+    def refuse(*a):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse, raising=False)
+    assert main(["--vehicle", "maxx", "--dry-run", "--model", "/nope.onnx", "--command", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("drive: error: ") and "no such model file" in err and "\n" not in err
+
+
+def test_refused_realtime_priority_is_one_warning_when_the_drive_starts(tmp_path, model, caplog, monkeypatch):
+    import logging
+
+    def refuse(*a):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse, raising=False)
+    frames = _frames(tmp_path, 5, shape=(480, 640, 3))  # maxx crops 120 + 40 rows
+    with caplog.at_level(logging.WARNING, logger="inference.realtime"):
+        assert main(["--vehicle", "maxx", "--model", model, "--camera", str(frames), "--camera-fps", "20",
+                     "--command", "FOLLOW", "--dry-run", "--duration", "0.5"] + CPU) == 0
+    msgs = [r.getMessage() for r in caplog.records if r.name == "inference.realtime"]
+    assert len(msgs) == 1 and "LimitRTPRIO=10" in msgs[0]
+
+
+def test_a_crop_that_does_not_fit_the_camera_is_neutral_then_one_line(tmp_path, model, capsys):
+    frames = _frames(tmp_path, 5)  # 120 rows: maxx's crop of 120 + 40 leaves none
+    argv = ["--vehicle", "maxx", "--set", "loop.realtime_priority=0", "--model", model, "--camera", str(frames),
+            "--camera-fps", "20", "--command", "FOLLOW", "--dry-run", "--duration", "2"] + CPU
+    assert main(argv) == 2
+    out, err = capsys.readouterr()
+    assert "release" in out.splitlines()  # the dry-run link printed the fail-safe release
+    err = err.strip()
+    assert err.startswith("drive: error: ") and "crop" in err and "\n" not in err

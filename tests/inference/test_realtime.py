@@ -36,9 +36,9 @@ def _in_thread(fn):
 def test_priority_zero_changes_nothing(monkeypatch):
     calls = []
     monkeypatch.setattr(os, "sched_setscheduler", lambda *a: calls.append(a), raising=False)
-    restore = realtime.enter_realtime(0)
-    restore()
-    assert calls == []
+    sched = realtime.enter_realtime(0)
+    sched.restore()
+    assert calls == [] and not sched.active and not sched.refused
 
 
 def test_not_permitted_is_one_warning_and_normal_priority(monkeypatch, caplog):
@@ -48,12 +48,15 @@ def test_not_permitted_is_one_warning_and_normal_priority(monkeypatch, caplog):
     monkeypatch.setattr(os, "sched_setscheduler", refuse, raising=False)
     monkeypatch.setattr(os, "sched_getscheduler", lambda pid: 0, raising=False)
     monkeypatch.setattr(os, "sched_getparam", lambda pid: None, raising=False)
-    with caplog.at_level(logging.WARNING, logger="inference.realtime"):
-        restore = realtime.enter_realtime(10)
-    restore()  # a no-op, does not raise
+    with caplog.at_level(logging.INFO, logger="inference.realtime"):
+        sched = realtime.enter_realtime(10)
+        assert caplog.records == []  # nothing yet: drive reports it once everything opened
+        realtime.report(sched)
+    sched.restore()  # a no-op, does not raise
+    assert not sched.active
     msgs = [r.getMessage() for r in caplog.records]
     assert len(msgs) == 1 and "not permitted" in msgs[0] and "LimitRTPRIO=10" in msgs[0]
-    assert "\n" not in msgs[0]
+    assert "\n" not in msgs[0] and caplog.records[0].levelno == logging.WARNING
 
 
 def _permitted() -> bool:
@@ -76,7 +79,8 @@ def _permitted() -> bool:
 def test_fifo_for_the_thread_and_its_threads_not_for_children_and_restored():
     def body():
         before = os.sched_getscheduler(0)
-        restore = realtime.enter_realtime(5)
+        sched = realtime.enter_realtime(5)
+        assert sched.active and not sched.refused
         mine = os.sched_getscheduler(0) & ~RESET
         prio = os.sched_getparam(0).sched_priority
         inherited = {}
@@ -88,7 +92,7 @@ def test_fifo_for_the_thread_and_its_threads_not_for_children_and_restored():
                 "print(a, os.sched_getscheduler(0))" % ROOT)
         child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                check=True).stdout.split()
-        restore()
+        sched.restore()
         return before, mine, prio, inherited["policy"], [int(x) for x in child], os.sched_getscheduler(0)
 
     before, mine, prio, inherited, child, after = _in_thread(body)
