@@ -469,6 +469,23 @@ def check_disk(path: Path, frame_bytes: int, cfg: VehicleConfig, *, minutes: flo
     return CheckResult("disk", PASS, detail)
 
 
+def check_realtime(cfg: VehicleConfig, enter: Optional[Callable[[int], Any]] = None) -> CheckResult:
+    """Would ``drive`` get its SCHED_FIFO priority (``loop.realtime_priority``)? Tried and undone at once."""
+    prio = cfg.loop.realtime_priority
+    if prio <= 0:
+        return CheckResult("realtime", SKIP, "loop.realtime_priority = 0: normal scheduling")
+    if enter is None:
+        from inference.realtime import enter_realtime as enter
+    sched = enter(prio)
+    try:
+        if sched.active:
+            return CheckResult("realtime", PASS, f"SCHED_FIFO {prio} permitted for the drive loop")
+        # The truck drives without it, with more timing jitter: a warning, not a failure.
+        return CheckResult("realtime", WARN, sched.refused)
+    finally:
+        sched.restore()
+
+
 # --------------------------------------------------------------------------- the table
 
 # Width of the CHECK column: the longest row name the shipped configs produce ("param RC_OVERRIDE_TIME").
@@ -529,7 +546,8 @@ def run_preflight(cfg: VehicleConfig, model_path: Optional[str], out: Optional[I
                   make_link: Callable[[VehicleConfig], Any] = _default_link,
                   clock: Clock = time.monotonic_ns, sleep: Callable[[float], None] = time.sleep,
                   disk_usage: Callable[[str], Any] = shutil.disk_usage,
-                  settings: PreflightSettings = PreflightSettings()) -> int:
+                  settings: PreflightSettings = PreflightSettings(),
+                  enter_realtime: Optional[Callable[[int], Any]] = None) -> int:
     """Run every check, printing the table to ``out`` (default sys.stdout) row by row as each check
     finishes (a first TensorRT start can take a while); 0 when nothing FAILed, 1 otherwise."""
     out = sys.stdout if out is None else out
@@ -586,6 +604,9 @@ def run_preflight(cfg: VehicleConfig, model_path: Optional[str], out: Optional[I
     where = Path(record_dir) if record_dir else Path.cwd()
     err, row = _guard("disk", lambda: check_disk(where, estimate_frame_bytes(cfg, sample, settings.record_jpeg_quality),
                                                  cfg, minutes=settings.record_minutes, disk_usage=disk_usage))
+    add(err or row)
+
+    err, row = _guard("realtime", lambda: check_realtime(cfg, enter_realtime))
     add(err or row)
 
     out.write(format_summary(results) + "\n")

@@ -489,3 +489,40 @@ def test_mode_switch(maxx):
     del missing["MODE3"]
     row = pf.check_mode_switch(missing.get, maxx)
     assert row.status == pf.FAIL and "MODE3" in row.detail
+
+
+class _Sched:
+    def __init__(self, active, refused=""):
+        self.active, self.refused, self.restored = active, refused, False
+
+    def restore(self):
+        self.restored = True
+
+
+def test_realtime_check_pass_warn_skip(maxx):
+    got = []
+
+    def permitted(prio):
+        got.append(_Sched(True))
+        return got[-1]
+
+    row = pf.check_realtime(maxx, permitted)
+    assert row.status == pf.PASS and "SCHED_FIFO 10" in row.detail and got[0].restored  # tried, then undone
+    refused = _Sched(False, "realtime priority 10 not permitted (...): allow it with LimitRTPRIO=10 ...")
+    row = pf.check_realtime(maxx, lambda prio: refused)
+    assert row.status == pf.WARN and "LimitRTPRIO=10" in row.detail and refused.restored
+    off = dataclasses.replace(maxx, loop=dataclasses.replace(maxx.loop, realtime_priority=0))
+    assert pf.check_realtime(off, permitted).status == pf.SKIP
+
+
+def test_run_preflight_has_a_realtime_row(maxx, clock):
+    out = io.StringIO()
+    rc = pf.run_preflight(
+        maxx, "m.onnx", out, record_dir="/tmp", open_camera=lambda uri, c: FakeCamera(clock),
+        load_policy=lambda p, c: FakePolicy(clock, provider="TensorrtExecutionProvider"),
+        make_link=lambda c: FakeLink(shipped_params()), clock=clock, sleep=clock.sleep,
+        disk_usage=lambda p: Usage(0, 0, 10**12), settings=FAST,
+        enter_realtime=lambda prio: _Sched(False, "realtime priority 10 not permitted"))
+    text = out.getvalue()
+    assert rc == 0, text  # a WARN does not make the truck NOT READY
+    assert any(line.startswith("realtime ") and " WARN " in line for line in text.splitlines())
