@@ -42,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--town", help="with --sim: town name")
     p.add_argument("--weather", help="with --sim: weather name")
     p.add_argument("--out", help="report folder (with --sim)")
+    p.add_argument("--web", metavar="[HOST:]PORT",
+                   help="serve the read-only live view (camera, command, controls, branches, map, timing) on "
+                        "localhost:PORT or HOST:PORT (0 = a free port); off by default, on with --sim "
+                        "(--web off to disable)")
     p.add_argument("--run-log", metavar="FILE", help="JSONL log of every step (overrides loop.run_log)")
     add_config_args(p, default_vehicle=None)
     return p
@@ -87,6 +91,20 @@ def _route_source(args: argparse.Namespace, cfg: VehicleConfig, link: Any, polic
     return None  # record-only: no command labels unless a route is given
 
 
+def start_live_view(spec: Optional[str], cfg: VehicleConfig, route: Any, loop: Any, map_dir: Any = None):
+    """``--web [HOST:]PORT``: the live view attached to ``loop`` and started, its URL printed; None if off."""
+    if not spec or spec.strip().lower() == "off":
+        return None
+    from inference.web import LiveView, parse_address
+
+    host, port = parse_address(spec)
+    view = LiveView(cfg, route, host=host, port=port, map_dir=map_dir)
+    view.attach(loop)
+    view.start()
+    print("drive: live view at %s (read-only)" % view.url, file=sys.stderr, flush=True)
+    return view
+
+
 def _drive(args: argparse.Namespace, cfg: VehicleConfig) -> int:
     from inference.realtime import enter_realtime
 
@@ -123,6 +141,7 @@ def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int
         link = VehicleLink(cfg.link, cfg.channels)
     recorder = None
     loop = None
+    view = None
     old_handlers = {}
     try:
         if not args.dry_run:
@@ -139,6 +158,7 @@ def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int
                 cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, run_log=step_log))
         loop = DriveLoop(camera, policy, route, link, config=cfg, recorder=recorder,
                          status=lambda line: print("drive: " + line, file=sys.stderr, flush=True))
+        view = start_live_view(args.web, cfg, route, loop)
 
         def on_signal(signum, _frame):
             loop.stop(f"signal {signal.Signals(signum).name}")
@@ -164,6 +184,8 @@ def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int
     finally:
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
+        if view is not None:
+            view.close()
         if loop is not None:
             loop.finish()
         elif recorder is not None:

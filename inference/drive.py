@@ -202,6 +202,9 @@ class DriveLoop:
         self._speed_mps = float("nan")
         self._step_times: Deque[int] = deque(maxlen=64)  # for the loop rate on the status line
         self._warned_no_rc = False
+        # The live view's snapshot handoff (inference.web.LiveView.publish), or None: called once per step
+        # with the step's immutable result, telemetry and frame; it only appends to a deque (~1 us).
+        self.publish: Optional[Callable[[StepResult, Telemetry, Optional[Frame]], None]] = None
 
     # ------------------------------------------------------------------ control
     def stop(self, reason: str = "stopped") -> None:
@@ -383,6 +386,12 @@ class DriveLoop:
             if self._next_status_ns:
                 self.status(self.status_line(r))
             self._next_status_ns = now + int(self.config.loop.status_period_s * 1e9)
+        if self.publish is not None:
+            try:
+                self.publish(r, tel, frame)
+            except Exception:  # noqa: BLE001 - the live view is best effort, never stops the truck
+                self.publish = None
+                log.exception("live view publish failed: the live view is off for the rest of the run")
 
     def _gcs_snapshot(self, r: StepResult) -> List[Tuple[str, float]]:
         """The ground-station values now (sent over the next steps, ``GCS_SENDS_PER_STEP`` at a time)."""

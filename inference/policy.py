@@ -120,7 +120,11 @@ class Policy:
         log.info("policy %s (%s, %s) on %s (session providers %s)", self.path.name, self.meta.architecture,
                  self.meta.precision, self.provider, ",".join(self.session.get_providers()))
         self._check_io(where)
-        self._out_names = ["controls", "speed_pred"]
+        # All four branches too where the graph has the output the metadata describes (one more output
+        # fetched: the graph computes every branch anyway); a model without it still drives.
+        outs = {o.name for o in self.session.get_outputs()}
+        self.has_branches = "branches" in self.meta.output_names and "branches" in outs
+        self._out_names = ["controls", "speed_pred"] + (["branches"] if self.has_branches else [])
         self._speed = np.zeros((1, 1), np.float32)
         self._command = np.zeros((1,), np.int64)
         self._image_dtype = np.float16 if self._input_type("image") == "tensor(float16)" else np.float32
@@ -158,15 +162,15 @@ class Policy:
             raise UserError(f"{where}: input command is {ins['command'].type} {ins['command'].shape}, expected "
                             "int64 [B]: re-export the model")
 
-    def _run(self, image: np.ndarray, speed_mps: float, code: int) -> Tuple[np.ndarray, np.ndarray]:
+    def _run(self, image: np.ndarray, speed_mps: float, code: int) -> Tuple[np.ndarray, ...]:
+        """(controls, speed_pred[, branches])"""
         self._speed[0, 0] = speed_mps
         self._command[0] = code
         batch = image[None]
         if batch.dtype != self._image_dtype:
             batch = batch.astype(self._image_dtype)
-        controls, speed_pred = self.session.run(self._out_names, {"image": batch, "speed": self._speed,
-                                                                  "command": self._command})
-        return controls, speed_pred
+        return tuple(self.session.run(self._out_names, {"image": batch, "speed": self._speed,
+                                                        "command": self._command}))
 
     def warmup(self) -> None:
         """Run every command on a blank input ``warmup_runs`` times (at least once); refuse NaN/inf output.
@@ -178,7 +182,7 @@ class Policy:
         t0 = time.perf_counter()
         for _ in range(runs):
             for code in CommandCode:
-                controls, speed_pred = self._run(blank, 0.0, int(code))
+                controls, speed_pred = self._run(blank, 0.0, int(code))[:2]
                 if controls.shape[-1] != 3 or not (np.all(np.isfinite(controls)) and np.all(np.isfinite(speed_pred))):
                     what = "NaN/inf" if controls.shape[-1] == 3 else f"controls of shape {controls.shape}"
                     raise UserError(f"{self.path}: model outputs {what} at warm-up (command {code.name}): it is "
@@ -194,12 +198,13 @@ class Policy:
             raise ValueError(f"image shape {image.shape!r}, the model expects {self.meta.image_shape!r}")
         speed = float(speed_mps) if math.isfinite(speed_mps) else 0.0
         t0 = time.perf_counter()
-        controls, speed_pred = self._run(image, speed, code)
+        out = self._run(image, speed, code)
         dt = time.perf_counter() - t0
-        c = controls.reshape(-1)
+        c = out[0].reshape(-1)
+        branches = out[2].reshape(4, 3) if len(out) > 2 and out[2].size == 12 else None
         return Prediction(steer=float(c[0]), gas=float(c[1]), brake=float(c[2]),
-                          speed_pred_mps=float(speed_pred.reshape(-1)[0]), branch=self.meta.branch_of(code),
-                          t_mono_ns=self._clock(), inference_s=dt)
+                          speed_pred_mps=float(out[1].reshape(-1)[0]), branch=self.meta.branch_of(code),
+                          t_mono_ns=self._clock(), inference_s=dt, branches=branches)
 
     def describe(self) -> Dict[str, Any]:
         return {"path": str(self.path), "architecture": self.meta.architecture, "precision": self.meta.precision,

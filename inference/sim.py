@@ -279,7 +279,7 @@ def main(args: Any, cfg: VehicleConfig) -> int:
         cfg, link=dataclasses.replace(cfg.link, connection="udp:127.0.0.1:%d" % mav_port),
         camera=dataclasses.replace(cfg.camera, source="http://127.0.0.1:%d/stream.mjpg" % cam_port),
         loop=dataclasses.replace(cfg.loop, run_log=str(out / "drive.jsonl")))
-    link = camera = loop = None
+    link = camera = loop = view = None
     summary_in: Dict[str, Any] = {"town": town, "weather": weather, "route": route_name, "model": str(model),
                                   "goal_reached": False}
     t_start = time.monotonic()
@@ -300,12 +300,17 @@ def main(args: Any, cfg: VehicleConfig) -> int:
         camera.start()
         loop = DriveLoop(camera, policy, route, link, config=cfg,
                          status=lambda line: print("drive: " + line, file=sys.stderr, flush=True))
+        from inference.cli import start_live_view
+
+        view = start_live_view(getattr(args, "web", None) or "127.0.0.1:0", cfg, route, loop, map_dir=out)
         summary = loop.run(duration_s=duration_s)
         summary_in.update({"reason": summary.reason, "overruns": summary.overruns,
                            "duration_s": round(summary.duration_s, 2),
                            "loop_rate_hz": round(summary.steps / summary.duration_s, 2) if summary.duration_s else None,
                            "goal_reached": summary.reason == "goal reached"})
     finally:
+        if view is not None:
+            view.close()
         if loop is not None:
             loop.finish()
         if link is not None:

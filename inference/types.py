@@ -80,3 +80,7 @@ class Prediction:
     branch: int = 0  # branch that produced steer/gas/brake (= command - 2)
     t_mono_ns: int = 0
     inference_s: float = 0.0
+    # Every branch's (steer, gas, brake), shape (4, 3), branch index = code - 2, where the model has the
+    # ``branches`` output its metadata describes (all exported models do); None otherwise. Read-only use:
+    # what LEFT would have done while FOLLOW drives (the live view).
+    branches: Optional[np.ndarray] = field(default=None, repr=False, compare=False)

@@ -1,0 +1,422 @@
+"""The live view: ``drive --web [HOST:]PORT`` serves one read-only page of what the truck sees and thinks.
+
+Threads, and what the drive loop pays:
+  * the loop calls ``LiveView.publish(result, telemetry, frame)`` once per step: one ``deque.append`` of
+    three references it already has (immutable step result and telemetry, the frame it used);
+  * an aggregator thread (``AGG_PERIOD_S``) drains that deque, keeps short histories (latency, step time,
+    loop rate, the GPS trail) and, only while a page is watching, builds the state document;
+  * ``ThreadingHTTPServer`` answers the page: ``/`` (the page), ``/state.json`` (the newest state),
+    ``/frame.jpg`` (the newest frame the policy used, JPEG-encoded on request only and shared by all
+    clients: a slow client simply gets fewer frames), ``/route.json`` (the route, once), ``/map.png``.
+
+Read-only: only GET and HEAD; nothing here reaches the link. Binds to localhost unless told otherwise.
+Runs on the truck's Python 3.8 with the core dependencies (stdlib http.server, numpy, cv2).
+"""
+import json
+import logging
+import math
+import threading
+import time
+from collections import deque
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any, Callable, Deque, Dict, List, Optional, Tuple
+
+from firmware_bridge.errors import UserError
+from inference.types import CommandCode
+
+log = logging.getLogger(__name__)
+
+STATIC = Path(__file__).resolve().parent / "static"
+# The aggregator's period: the page polls state at about this rate (10 Hz is smooth to the eye).
+AGG_PERIOD_S = 0.1
+# A page counts as watching for this long after its last request: state is built and frames encoded
+# only then.
+WATCH_S = 2.0
+# Sparkline length: 300 steps = 10 s at 30 Hz (the loop's own percentile window).
+HISTORY = 300
+# The trail: a point every TRAIL_STEP_M of travel, the last TRAIL_POINTS of them (600 x 0.5 m = 300 m).
+TRAIL_STEP_M = 0.5
+TRAIL_POINTS = 600
+# JPEG quality of the frame: 80 keeps the 640x480 frame ~30-50 kB and its encode ~2 ms (in the server thread).
+JPEG_QUALITY = 80
+INBOX = 512  # steps kept for the aggregator if it falls behind (17 s at 30 Hz)
+
+
+def parse_address(text: str, what: str = "--web") -> Tuple[str, int]:
+    """``PORT`` (localhost) or ``HOST:PORT`` -> (host, port); port 0 picks a free one."""
+    t = str(text).strip()
+    host, sep, port_text = t.rpartition(":")
+    if not sep:
+        host, port_text = "127.0.0.1", t
+    host = host.strip("[]") or "127.0.0.1"
+    try:
+        port = int(port_text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise UserError("%s %r: give [HOST:]PORT, e.g. 8080 (localhost) or 0.0.0.0:8080 (every interface)"
+                        % (what, text))
+    return host, port
+
+
+def _num(x: Any, nd: int = 4) -> Optional[float]:
+    try:
+        f = float(x)
+    except (TypeError, ValueError):
+        return None
+    return round(f, nd) if math.isfinite(f) else None
+
+
+def _pcts(values: List[float]) -> Dict[str, Optional[float]]:
+    vals = sorted(v for v in values if v is not None and math.isfinite(v))
+    if not vals:
+        return {"p50": None, "p99": None}
+
+    def q(p: float) -> float:
+        pos = (len(vals) - 1) * p
+        lo = int(pos)
+        hi = min(lo + 1, len(vals) - 1)
+        return vals[lo] + (vals[hi] - vals[lo]) * (pos - lo)
+
+    return {"p50": round(q(0.50), 3), "p99": round(q(0.99), 3)}
+
+
+class _Server(ThreadingHTTPServer):
+    daemon_threads = True
+    allow_reuse_address = True
+
+
+def make_server(host: str, port: int, handler: type, what: str = "--web") -> ThreadingHTTPServer:
+    try:
+        return _Server((host, port), handler)
+    except OSError as exc:
+        raise UserError("%s %s:%d: cannot listen there (%s): pick another port, or 0 for a free one"
+                        % (what, host, port, exc.strerror or exc)) from None
+
+
+def url_of(server: ThreadingHTTPServer) -> str:
+    host, port = server.server_address[:2]
+    shown = "127.0.0.1" if host in ("0.0.0.0", "") else host
+    return "http://%s:%d/" % (shown, port)
+
+
+class StaticHandler(BaseHTTPRequestHandler):
+    """GET/HEAD only; subclasses map paths to bytes in ``route()``."""
+
+    server_version = "branchpilot"
+    protocol_version = "HTTP/1.1"
+
+    def log_message(self, fmt: str, *args: Any) -> None:  # noqa: D102 - quiet: debug only
+        log.debug("web %s: " + fmt, self.address_string(), *args)
+
+    def route(self, path: str, query: Dict[str, str]) -> Optional[Tuple[bytes, str]]:  # pragma: no cover
+        raise NotImplementedError
+
+    def _query(self) -> Tuple[str, Dict[str, str]]:
+        path, _, qs = self.path.partition("?")
+        query = {}
+        for part in qs.split("&"):
+            k, _, v = part.partition("=")
+            if k:
+                query[k] = v
+        return path, query
+
+    def _send(self, status: int, body: bytes, ctype: str, head: bool = False) -> None:
+        self.send_response(status)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        self.end_headers()
+        if not head:
+            try:
+                self.wfile.write(body)
+            except (BrokenPipeError, ConnectionResetError):
+                pass
+
+    def _get(self, head: bool) -> None:
+        path, query = self._query()
+        try:
+            got = self.route(path, query)
+        except Exception:  # noqa: BLE001 - a page request must never take the process down
+            log.exception("web: %s failed", path)
+            self._send(500, b"internal error\n", "text/plain", head)
+            return
+        if got is None:
+            self._send(404, b"not found\n", "text/plain", head)
+        else:
+            self._send(200, got[0], got[1], head)
+
+    def do_GET(self) -> None:  # noqa: N802 - http.server's naming
+        self._get(False)
+
+    def do_HEAD(self) -> None:  # noqa: N802
+        self._get(True)
+
+    def _refuse(self) -> None:
+        self._send(405, b"read-only\n", "text/plain")
+
+    do_POST = do_PUT = do_DELETE = do_PATCH = _refuse  # noqa: N815
+
+
+def static_file(name: str) -> bytes:
+    return (STATIC / name).read_bytes()
+
+
+class LiveView:
+    """The live view of one drive loop. ``attach(loop)``, ``start()``, ``close()``."""
+
+    def __init__(self, config: Any, route: Any = None, host: str = "127.0.0.1", port: int = 0,
+                 map_dir: Optional[Path] = None, title: str = "", clock: Callable[[], int] = time.monotonic_ns) -> None:
+        self.config = config
+        self._clock = clock
+        self._inbox: Deque[Tuple[Any, Any, Any]] = deque(maxlen=INBOX)
+        self._loop: Any = None
+        self._title = title or getattr(config, "name", "") or "truck"
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._watch_until = 0.0
+        # aggregated (aggregator thread only, read under _lock by handlers)
+        self._latest: Optional[Tuple[Any, Any, Any]] = None
+        self._lat_ms: Deque[Optional[float]] = deque(maxlen=HISTORY)
+        self._step_ms: Deque[Optional[float]] = deque(maxlen=HISTORY)
+        self._rate_hz: Deque[Optional[float]] = deque(maxlen=HISTORY)
+        self._prev_t_ns = 0
+        self._t0_ns = 0
+        self._trail: Deque[Tuple[float, float]] = deque(maxlen=TRAIL_POINTS)
+        self._last_reason = ("", None)  # (reason, t_s)
+        self._reason_now = ""
+        self._engaged_since: Optional[float] = None
+        self._steps_seen = 0
+        self._state = b"{}"
+        self._frame_cache: Tuple[int, bytes] = (-2, b"")
+        self._encode_lock = threading.Lock()
+        self._agg_lock = threading.Lock()  # the aggregator thread and a first page request both aggregate
+        self.frames_encoded = 0
+        self.states_built = 0
+        self._frame = None  # LocalFrame for the map
+        self._route_doc = self._route_json(route, map_dir)
+        self._map_png = (map_dir / "map.png").read_bytes() if map_dir and (map_dir / "map.png").is_file() else None
+        self._server = make_server(host, port, self._handler())
+        self._threads: List[threading.Thread] = []
+
+    # ------------------------------------------------------------------ the loop's side
+    def attach(self, loop: Any) -> None:
+        self._loop = loop
+        loop.publish = self.publish
+
+    def publish(self, result: Any, telemetry: Any, frame: Any) -> None:
+        """Called by the drive loop once per step: a deque append, nothing else."""
+        self._inbox.append((result, telemetry, frame))
+
+    # ------------------------------------------------------------------ life cycle
+    @property
+    def url(self) -> str:
+        return url_of(self._server)
+
+    def start(self) -> "LiveView":
+        for name, target in (("web-http", self._server.serve_forever), ("web-agg", self._aggregate_forever)):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._server.shutdown()
+        self._server.server_close()
+        for t in self._threads:
+            t.join(timeout=2)
+        if self._loop is not None and getattr(self._loop, "publish", None) == self.publish:
+            self._loop.publish = None
+
+    @property
+    def watching(self) -> bool:
+        return time.monotonic() < self._watch_until
+
+    # ------------------------------------------------------------------ aggregation
+    def _route_json(self, route: Any, map_dir: Optional[Path]) -> bytes:
+        from inference.geodesy import LocalFrame
+
+        wps = []
+        r = getattr(route, "route", None)
+        if r is not None and getattr(r, "waypoints", None):
+            wps = [(w.lat_deg, w.lon_deg) for w in r.waypoints]
+        geo = None
+        if map_dir is not None and (map_dir / "map.json").is_file():
+            try:
+                geo = json.loads((map_dir / "map.json").read_text())
+            except ValueError:
+                geo = None
+        if geo is not None:
+            self._frame = LocalFrame(geo["home_lat_deg"], geo["home_lon_deg"])
+        elif wps:
+            self._frame = LocalFrame(wps[0][0], wps[0][1])
+        doc: Dict[str, Any] = {"title": self._title, "route": [], "map": None}
+        if self._frame is not None:
+            doc["route"] = [[round(v, 2) for v in self._frame.to_enu(lat, lon)] for lat, lon in wps]
+        if geo is not None:
+            w, h, m = geo["width_px"], geo["height_px"], geo["m_per_px"]
+            doc["map"] = {"url": "map.png", "east0_m": geo["origin_east_m"], "north0_m": geo["origin_north_m"],
+                          "width_m": w * m, "height_m": h * m}
+        cam = self.config.camera
+        doc["camera"] = {"width": cam.width, "height": cam.height, "crop_top": cam.crop_top,
+                         "crop_bottom": cam.crop_bottom}
+        return json.dumps(doc).encode()
+
+    def _aggregate_forever(self) -> None:
+        while not self._stop.wait(AGG_PERIOD_S):
+            try:
+                self.aggregate()
+            except Exception:  # noqa: BLE001 - the view degrades, the drive goes on
+                log.exception("live view aggregation failed")
+
+    def aggregate(self) -> None:
+        """Drain the loop's deque into the histories; build the state while a page watches."""
+        with self._agg_lock:
+            self._aggregate()
+
+    def _aggregate(self) -> None:
+        got = False
+        while True:
+            try:
+                item = self._inbox.popleft()
+            except IndexError:
+                break
+            got = True
+            self._take(*item)
+        if self.watching and (got or self.states_built == 0):
+            state = json.dumps(self.state(), separators=(",", ":")).encode()
+            with self._lock:
+                self._state = state
+            self.states_built += 1
+
+    def _take(self, r: Any, tel: Any, frame: Any) -> None:
+        self._steps_seen += 1
+        t = r.t_mono_ns
+        if not self._t0_ns:
+            self._t0_ns = t
+        if self._prev_t_ns and t > self._prev_t_ns:
+            self._rate_hz.append(1e9 / (t - self._prev_t_ns))
+        self._prev_t_ns = t
+        lat = r.timings_s.get("latency")
+        self._lat_ms.append(1e3 * lat if lat is not None else None)
+        st = r.timings_s.get("step")
+        self._step_ms.append(1e3 * st if st is not None else None)
+        t_s = (t - self._t0_ns) / 1e9
+        if r.reason and r.reason != self._reason_now:
+            self._last_reason = (r.reason, t_s)
+        self._reason_now = r.reason
+        if r.sent.engaged and self._engaged_since is None:
+            self._engaged_since = t_s
+        elif not r.sent.engaged:
+            self._engaged_since = None
+        if self._frame is not None and getattr(tel, "has_fix", False):
+            e, n = self._frame.to_enu(tel.lat_deg, tel.lon_deg)
+            if not self._trail or math.hypot(e - self._trail[-1][0], n - self._trail[-1][1]) >= TRAIL_STEP_M:
+                self._trail.append((e, n))
+        self._latest = (r, tel, frame)
+
+    def state(self) -> Dict[str, Any]:
+        """The page's document: everything shown, SI units, None for unknown."""
+        latest = self._latest
+        loop = self._loop
+        doc: Dict[str, Any] = {"title": self._title, "steps": self._steps_seen,
+                               "overruns": int(getattr(loop, "overruns", 0)) if loop is not None else 0}
+        lat_hist, step_hist, rate_hist = list(self._lat_ms), list(self._step_ms), list(self._rate_hz)
+        doc["timing"] = {
+            "latency_ms": dict(_pcts(lat_hist), spark=[_num(v, 2) for v in lat_hist]),
+            "step_ms": dict(_pcts(step_hist), spark=[_num(v, 2) for v in step_hist]),
+            "rate_hz": dict(_pcts(rate_hist), spark=[_num(v, 1) for v in rate_hist],
+                            target=_num(getattr(self.config, "loop_rate_hz", None), 1)),
+        }
+        doc["trail"] = [[round(e, 2), round(n, 2)] for e, n in self._trail]
+        doc["last_reason"] = {"reason": self._last_reason[0], "t_s": _num(self._last_reason[1], 1)}
+        if latest is None:
+            doc["step"] = None
+            return doc
+        r, tel, frame = latest
+        t_s = (r.t_mono_ns - self._t0_ns) / 1e9
+        cmd = r.command
+        pred = r.prediction
+        doc["step"] = {"t_s": round(t_s, 2), "frame_id": r.frame_id, "frame_age_ms": _num(1e3 * r.frame_age_s, 1),
+                       "fired": list(r.fired)}
+        doc["command"] = None if cmd is None else {
+            "name": CommandCode(int(cmd.code)).name, "code": int(cmd.code), "valid": bool(cmd.valid),
+            "distance_to_turn_m": _num(cmd.distance_to_turn_m, 1), "stop": bool(cmd.stop),
+            "goal_reached": bool(cmd.goal_reached), "reason": cmd.reason}
+        doc["controls"] = {k: {"steer": _num(c.steer), "throttle": _num(c.throttle), "engaged": bool(c.engaged)}
+                           for k, c in (("requested", r.requested), ("applied", r.applied), ("sent", r.sent))}
+        doc["raw"] = None if pred is None else {"steer": _num(pred.steer), "gas": _num(pred.gas),
+                                               "brake": _num(pred.brake), "branch": int(pred.branch)}
+        branches = getattr(pred, "branches", None) if pred is not None else None
+        doc["branches"] = None if branches is None else [
+            {"name": c.name, "steer": _num(branches[c.branch][0]), "gas": _num(branches[c.branch][1]),
+             "brake": _num(branches[c.branch][2]), "active": pred.branch == c.branch} for c in CommandCode]
+        doc["speed"] = {"measured_mps": _num(tel.ground_speed_mps, 2),
+                        "predicted_mps": _num(pred.speed_pred_mps, 2) if pred is not None else None}
+        ch = getattr(self.config, "channels", None)
+        switch = tel.rc_pwm(ch.autonomy_switch_channel) if ch is not None and hasattr(tel, "rc_pwm") else None
+        doc["engagement"] = {"engaged": bool(r.sent.engaged), "armed": bool(tel.armed), "mode": tel.mode,
+                             "link_alive": bool(tel.link_alive), "autonomy_switch_pwm": switch,
+                             "reason": r.reason, "engaged_for_s": _num(t_s - self._engaged_since, 1)
+                             if self._engaged_since is not None else None}
+        heading = tel.heading_deg if math.isfinite(tel.heading_deg) else tel.course_deg
+        pos = None
+        if self._frame is not None and getattr(tel, "has_fix", False):
+            e, n = self._frame.to_enu(tel.lat_deg, tel.lon_deg)
+            pos = {"east_m": round(e, 2), "north_m": round(n, 2), "heading_deg": _num(heading, 1),
+                   "lat_deg": _num(tel.lat_deg, 7), "lon_deg": _num(tel.lon_deg, 7)}
+        doc["position"] = pos
+        return doc
+
+    # ------------------------------------------------------------------ HTTP
+    def _state_bytes(self) -> bytes:
+        first = not self.watching
+        self._watch_until = time.monotonic() + WATCH_S
+        if first:  # the first request after a quiet spell: build it now rather than send a stale one
+            self.aggregate()
+        with self._lock:
+            return self._state
+
+    def _frame_jpeg(self) -> Optional[bytes]:
+        import cv2
+
+        self._watch_until = time.monotonic() + WATCH_S
+        latest = self._latest
+        if latest is None or latest[2] is None:
+            return None
+        frame = latest[2]
+        with self._encode_lock:  # clients share one encode per frame
+            if self._frame_cache[0] != frame.frame_id:
+                ok, buf = cv2.imencode(".jpg", frame.image, [int(cv2.IMWRITE_JPEG_QUALITY), JPEG_QUALITY])
+                if not ok:
+                    return None
+                self._frame_cache = (frame.frame_id, buf.tobytes())
+                self.frames_encoded += 1
+            return self._frame_cache[1]
+
+    def _handler(self) -> type:
+        view = self
+
+        class Handler(StaticHandler):
+            def route(self, path: str, query: Dict[str, str]) -> Optional[Tuple[bytes, str]]:
+                if path in ("/", "/index.html"):
+                    return static_file("live.html"), "text/html; charset=utf-8"
+                if path == "/state.json":
+                    return view._state_bytes(), "application/json"
+                if path == "/route.json":
+                    return view._route_doc, "application/json"
+                if path == "/frame.jpg":
+                    jpg = view._frame_jpeg()
+                    return (jpg, "image/jpeg") if jpg is not None else None
+                if path == "/map.png" and view._map_png is not None:
+                    return view._map_png, "image/png"
+                if path.startswith("/static/") and "/" not in path[len("/static/"):]:
+                    name = path[len("/static/"):]
+                    if (STATIC / name).is_file():
+                        ctype = "text/css" if name.endswith(".css") else "application/javascript"
+                        return static_file(name), ctype
+                return None
+
+        return Handler
