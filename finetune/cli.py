@@ -5,6 +5,7 @@
   finetune --data carla/ --arch cil --max-frames 20000 --out pre/   pretrain on CARLA CoRL2017 .h5 files
   torchrun --nproc_per_node 2 -m finetune --data ... --out ...      DistributedDataParallel (gloo)
   finetune label RUN_DIR --set LEFT 120:180 [--propose ROUTE] [--list-unlabelled] [--sheets]
+  finetune label RUN_DIR --web 8090 [--propose ROUTE]                 label in the browser
 
 The output folder gets model.onnx (exported and parity-checked, with provenance), ckpt.pt (best epoch by
 validation loss), report.md / report.json (before/after validation metrics per command) and curves.png.
@@ -132,7 +133,7 @@ def _train_main(argv: List[str]) -> int:
 
 def _main(argv: List[str]) -> int:
     if argv and argv[0] == "label":
-        from finetune.label import main as label_main
+        from finetune.labelweb import main as label_main  # finetune.label's CLI, plus --web
 
         return label_main(argv[1:])
     return _train_main(argv)

@@ -122,11 +122,16 @@ class StaticHandler(BaseHTTPRequestHandler):
                 query[k] = v
         return path, query
 
+    def cacheable(self, path: str) -> bool:
+        """Whether the browser may keep this response (immutable files such as recorded frames)."""
+        return False
+
     def _send(self, status: int, body: bytes, ctype: str, head: bool = False) -> None:
         self.send_response(status)
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
-        self.send_header("Cache-Control", "no-store")
+        cache = status == 200 and self.cacheable(self.path.partition("?")[0])
+        self.send_header("Cache-Control", "max-age=3600" if cache else "no-store")
         self.end_headers()
         if not head:
             try:

@@ -1,0 +1,95 @@
+"""The live view in a real headless Chromium, against a running ``sitl`` + ``drive`` (``drive --sim``
+starts the simulator as its own process and the live view on a free port, printing its URL)."""
+import json
+import re
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import pytest
+
+pytestmark = pytest.mark.e2e
+
+
+@pytest.fixture(scope="module")
+def live_drive(root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("live") / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "inference.cli", "--sim", "--web", "127.0.0.1:0",
+                             "--duration", "40", "--out", str(out)], cwd=root, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    lines = []
+    found = threading.Event()
+
+    def read():
+        for line in proc.stderr:
+            lines.append(line)
+            if "live view at" in line:
+                found.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    try:
+        assert found.wait(120), "".join(lines[-20:])
+        url = re.search(r"live view at (http://\S+)", "".join(lines)).group(1)
+        yield url, proc, lines
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+@pytest.fixture(scope="module")
+def root():
+    from pathlib import Path
+
+    return Path(__file__).resolve().parent.parent.parent
+
+
+def _shown(browser):
+    return browser.js("""
+        const t = (id) => document.getElementById(id).textContent;
+        const img = document.getElementById('frame');
+        return {t: t('t-s'), frame: t('frame-id'), steps: t('steps'), speed: t('speed-measured'),
+                cmd: t('cmd-name'), dist: t('cmd-dist'), steer: t('steer-sent'), engaged: t('engaged'),
+                trail: +(document.getElementById('trail').dataset.n || 0),
+                img_w: img.naturalWidth, img_src: img.src,
+                branches: [...document.querySelectorAll('.branch')].map((b) => b.querySelector('.name span').textContent),
+                active: [...document.querySelectorAll('.branch.active')].map((b) => b.id),
+                truck: document.getElementById('truck').getAttribute('transform'),
+                lat: t('lat-pct'), rate: t('rate-pct'), crop: t('crop-note')};""")
+
+
+def test_live_page_follows_the_drive(browser, live_drive, artefacts):
+    url, proc, lines = live_drive
+    browser.get(url)
+    browser.wait("return /^\\d+$/.test(document.getElementById('frame-id').textContent) && "
+                 "document.getElementById('frame').naturalWidth > 0", 60)
+    # the page shows what the server says, and the server what the loop did
+    first = _shown(browser)
+    state = json.loads(urllib.request.urlopen(url + "state.json", timeout=5).read())
+    assert first["cmd"] == state["command"]["name"]
+    assert first["branches"] == ["FOLLOW", "LEFT", "RIGHT", "STRAIGHT"]
+    assert first["active"] == ["branch-" + state["command"]["name"]] or not state["engagement"]["engaged"]
+    assert first["crop"].startswith("policy input: rows 46")  # the sim vehicle's crop_top
+    browser.wait("return document.getElementById('engaged').textContent === 'ENGAGED'", 60)
+    time.sleep(4.0)
+    later = _shown(browser)
+    browser.screenshot(artefacts / "live.png")
+    assert float(later["t"]) > float(first["t"]) + 2.0
+    assert int(later["frame"]) > int(first["frame"])
+    assert int(later["steps"]) > int(first["steps"])
+    assert later["img_src"] != first["img_src"]  # new frames keep coming
+    assert later["speed"] != first["speed"] and later["speed"].endswith("m/s")
+    assert later["trail"] > first["trail"] and later["truck"] != first["truck"]
+    assert later["dist"] != first["dist"] and later["dist"].endswith(" m")
+    assert re.match(r"p50 \d+\.\d · p99 \d+\.\d", later["lat"]) and re.match(r"p50 \d+\.\d", later["rate"])
+    # read-only: the server refuses anything but GET/HEAD
+    req = urllib.request.Request(url + "state.json", data=b"{}", method="POST")
+    with pytest.raises(urllib.error.HTTPError) as err:
+        urllib.request.urlopen(req, timeout=5)
+    assert err.value.code == 405
+    assert proc.poll() is None, "".join(lines[-20:])
