@@ -241,6 +241,12 @@ def write_report(out: Path, steps: List[Dict[str, Any]], route_latlon: List[Tupl
         log.warning("trajectory picture not drawn: %s", exc)
     draw_histogram(latency, out / "latency.png", "capture -> MAVLink sent latency (%d frames)" % len(latency))
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    try:
+        from inference.report import write_drive_report
+
+        write_drive_report(out, steps, route_latlon, summary)
+    except Exception as exc:  # noqa: BLE001 - the page is a view of the files above, never the result
+        log.warning("report page not written: %s", exc)
     return summary
 
 
@@ -327,7 +333,7 @@ def main(args: Any, cfg: VehicleConfig) -> int:
     report = write_report(out, _read_steps(out / "drive.jsonl"), route_latlon, summary_in)
     print(json.dumps({k: report[k] for k in ("goal_reached", "reason", "distance_driven_m", "duration_s",
                                              "latency_ms") if k in report}, sort_keys=True))
-    print("drive --sim: report in %s (trajectory.png, latency.png, summary.json)" % out, file=sys.stderr)
+    print("drive --sim: report in %s (index.html, trajectory.png, latency.png, summary.json)" % out, file=sys.stderr)
     return 0 if report.get("goal_reached") else 1
 
 

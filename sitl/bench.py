@@ -205,6 +205,8 @@ class LockstepEpisode:
         self._sim_due_s = 0.0
         # Wall time per stage of the closed loop (the drive step includes the camera's render).
         self.stage_s: Dict[str, float] = {"autopilot": 0.0, "link": 0.0, "drive_step": 0.0, "checks": 0.0}
+        # The episode's trajectory for the report page (inference.report): one row per drive step.
+        self.trace: Dict[str, List] = {"path": [], "codes": [], "engaged": [], "speed": [], "steer": []}
 
     def _advance_one(self) -> None:
         """One autopilot step of simulated time (also what the link's blocking calls wait on)."""
@@ -258,6 +260,7 @@ class LockstepEpisode:
             t3 = pc()
             engaged += 1 if r.sent.engaged else 0
             st = self.vehicle.state
+            self._trace(r, st)
             s_hint, lateral = self.route.project(st.x_m, st.y_m, s_hint)
             if math.hypot(st.x_m - goal[0], st.y_m - goal[1]) <= GOAL_RADIUS_M:
                 outcome = "success"
@@ -284,6 +287,20 @@ class LockstepEpisode:
                              steps=self.loop.steps, engaged_steps=engaged, stop_reason=self.loop.stop_reason,
                              stage_ms=self._stage_ms())
 
+    def _trace(self, r, st) -> None:
+        tr = self.trace
+        tr["path"].append((round(st.x_m, 2), round(st.y_m, 2)))
+        tr["codes"].append(int(r.command.code) if r.command is not None and r.command.valid else None)
+        tr["engaged"].append(bool(r.sent.engaged))
+        tr["speed"].append(round(st.speed_mps, 3))
+        tr["steer"].append(round(r.sent.steer, 4))
+
+    def report_trace(self) -> Dict[str, object]:
+        """The trace plus the route and step period, as ``inference.report.write_bench_report`` takes it."""
+        path = self.route.path
+        route = [(round(float(p[0]), 2), round(float(p[1]), 2)) for p in list(path[::4]) + [path[-1]]]
+        return dict(self.trace, route=route, period_s=self.drive_period_s)
+
     def _stage_ms(self) -> Dict[str, float]:
         n = max(1, self.loop.steps)
         out = {k: round(1e3 * v / n, 3) for k, v in self.stage_s.items()}
@@ -296,6 +313,8 @@ class BenchReport:
     model: str
     suite: str
     episodes: List[EpisodeResult] = field(default_factory=list)
+    # Per episode, its trajectory for the report page (not in bench.json).
+    traces: List[Dict[str, object]] = field(default_factory=list, repr=False)
     created: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%S%z"))
 
     def table(self) -> List[Dict[str, object]]:
@@ -361,7 +380,22 @@ class BenchReport:
         j, m = out_dir / "bench.json", out_dir / "bench.md"
         j.write_text(json.dumps(self.to_json(), indent=2) + "\n", encoding="utf-8")
         m.write_text(self.to_markdown(), encoding="utf-8")
+        self.write_html(out_dir)
         return j, m
+
+    def write_html(self, out_dir: Path) -> Path:
+        """index.html (the table, each episode linked to its trajectory page), no server needed."""
+        from inference.report import encode_map, write_bench_report
+        from sitl.render import TEXEL_M, town_texture
+        from sitl.weather import get_weather
+        from sitl.world import load_town
+
+        maps = {}
+        for name in sorted({e.town for e in self.episodes}):
+            tex, _ = town_texture(load_town(name), get_weather("clear_noon"))
+            img = tex.levels[0]
+            maps[name] = encode_map(img, tex.x0, tex.y1 - img.shape[0] * TEXEL_M, TEXEL_M)
+        return write_bench_report(out_dir, self.to_json(), self.traces, maps)
 
 
 def run_bench(model_path: str, *, suite: str = "corl2017", towns: Sequence[str] = ("town1",),
@@ -396,5 +430,6 @@ def run_bench(model_path: str, *, suite: str = "corl2017", towns: Sequence[str] 
                                      seed=seed + i)
                 res = ep.run()
                 report.episodes.append(res)
+                report.traces.append(ep.report_trace())
                 progress(res)
     return report

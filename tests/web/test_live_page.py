@@ -1,5 +1,6 @@
 """The live view in a real headless Chromium, against a running ``sitl`` + ``drive`` (``drive --sim``
-starts the simulator as its own process and the live view on a free port, printing its URL)."""
+starts the simulator as its own process and the live view on a free port, printing its URL); then the
+same run's report page (index.html, opened from the file system)."""
 import json
 import re
 import subprocess
@@ -18,7 +19,7 @@ pytestmark = pytest.mark.e2e
 def live_drive(root, tmp_path_factory):
     out = tmp_path_factory.mktemp("live") / "run"
     proc = subprocess.Popen([sys.executable, "-m", "inference.cli", "--sim", "--web", "127.0.0.1:0",
-                             "--duration", "40", "--out", str(out)], cwd=root, stdout=subprocess.DEVNULL,
+                             "--duration", "30", "--out", str(out)], cwd=root, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     lines = []
     found = threading.Event()
@@ -33,7 +34,7 @@ def live_drive(root, tmp_path_factory):
     try:
         assert found.wait(120), "".join(lines[-20:])
         url = re.search(r"live view at (http://\S+)", "".join(lines)).group(1)
-        yield url, proc, lines
+        yield url, proc, lines, out
     finally:
         proc.terminate()
         try:
@@ -64,7 +65,7 @@ def _shown(browser):
 
 
 def test_live_page_follows_the_drive(browser, live_drive, artefacts):
-    url, proc, lines = live_drive
+    url, proc, lines, _ = live_drive
     browser.get(url)
     browser.wait("return /^\\d+$/.test(document.getElementById('frame-id').textContent) && "
                  "document.getElementById('frame').naturalWidth > 0", 60)
@@ -93,3 +94,37 @@ def test_live_page_follows_the_drive(browser, live_drive, artefacts):
         urllib.request.urlopen(req, timeout=5)
     assert err.value.code == 405
     assert proc.poll() is None, "".join(lines[-20:])
+
+
+def test_drive_report_page(browser, live_drive, artefacts):
+    _, proc, lines, out = live_drive
+    proc.wait(150)  # the drive ends by its --duration and writes the report
+    summary = json.loads((out / "summary.json").read_text())
+    browser.get((out / "index.html").as_uri())
+    browser.wait("return document.querySelector('svg.traj polyline') !== null")
+    got = browser.js("""
+        const cards = {};
+        document.querySelectorAll('.card').forEach((c) => { cards[c.querySelector('span').textContent] = c.querySelector('b').textContent; });
+        const tables = [...document.querySelectorAll('section')].reduce((acc, s) => {
+            const h = s.querySelector('h2'); if (h) acc[h.childNodes[0].textContent.trim()] = [...s.querySelectorAll('tr')].map((r) => [...r.children].map((c) => c.textContent)); return acc; }, {});
+        const img = document.querySelector('svg.traj image');
+        return {cards, tables, bars: document.querySelectorAll('svg.hist rect').length,
+                map: img ? img.getAttribute('href').slice(0, 22) : '', lines: document.querySelectorAll('svg.traj polyline').length,
+                map_w: img ? img.getBBox().width : 0};""")
+    browser.screenshot(artefacts / "report_drive.png")
+    assert got["cards"]["distance"] == "%.1f m" % summary["distance_driven_m"]
+    assert got["cards"]["engaged steps"] == "%d of %d" % (summary["engaged_steps"], summary["steps"])
+    assert got["map"] == "data:image/jpeg;base64" and got["map_w"] > 0  # self-contained: the map is inline
+    assert got["bars"] == 40 and got["lines"] >= 2  # the histogram and route + drive
+    per_cmd = {row[0]: int(row[1]) for row in got["tables"]["Steps per command"][1:]}
+    assert per_cmd == {k: v for k, v in _steps_per_command(out).items()}
+
+
+def _steps_per_command(out):
+    names = {2: "FOLLOW", 3: "LEFT", 4: "RIGHT", 5: "STRAIGHT"}
+    counts = {}
+    for line in (out / "drive.jsonl").read_text().splitlines():
+        s = json.loads(line)
+        name = names.get(s.get("command"), "none")
+        counts[name] = counts.get(name, 0) + 1
+    return counts
