@@ -14,12 +14,13 @@ STAMP38 := $(VENV38)/.installed
 TORCH := torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: help setup setup38 demo test test-fast test38 bench lint clean
+.PHONY: help setup setup38 browser demo test test-fast test38 bench lint clean
 
 help:
 	@echo "make demo   - set up .venv and drive the bundled model through the simulated town"
 	@echo "make test   - set up .venv and .venv38 and run all tests (+ the on-vehicle subset on Python 3.8)"
 	@echo "make bench  - run the benchmarks, writing bench/results/latest.{json,md}"
+	@echo "make browser - install Debian's chromium + chromium-driver for the browser tests (as root)"
 
 $(STAMP): pyproject.toml
 	@test -n "$(PY311)" || { echo "make: error: Python 3.11 not found: install it (pyenv install 3.11) or pass PY311=/path/to/python3.11" >&2; exit 1; }
@@ -41,10 +42,20 @@ $(STAMP38): pyproject.toml
 setup: $(STAMP)
 setup38: $(STAMP38)
 
+# The browser tests (tests/web) drive the pages in Debian's headless Chromium. Installed where missing when
+# this runs as root with apt-get (CI); anywhere else the tests skip, naming this target.
+browser:
+	@if command -v chromium >/dev/null && command -v chromedriver >/dev/null; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  echo "make: installing chromium + chromium-driver for the browser tests"; \
+	  { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium chromium-driver; } >/dev/null \
+	    || echo "make: warning: could not install chromium (tests/web will skip)" >&2; \
+	else echo "make: note: chromium/chromedriver missing and not root: tests/web will skip (sudo make browser)" >&2; fi
+
 demo: $(STAMP)
 	$(VENV)/bin/drive --sim
 
-test: $(STAMP) $(STAMP38)
+test: $(STAMP) $(STAMP38) browser
 	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
 	$(MAKE) --no-print-directory test38
 

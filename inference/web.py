@@ -7,7 +7,8 @@ Threads, and what the drive loop pays:
     loop rate, the GPS trail) and, only while a page is watching, builds the state document;
   * ``ThreadingHTTPServer`` answers the page: ``/`` (the page), ``/state.json`` (the newest state),
     ``/frame.jpg`` (the newest frame the policy used, JPEG-encoded on request only and shared by all
-    clients: a slow client simply gets fewer frames), ``/route.json`` (the route, once), ``/map.png``.
+    clients: a slow client simply gets fewer frames), ``/route.json`` (the route, once), ``/map.jpg``
+    (the simulator's town map).
 
 Read-only: only GET and HEAD; nothing here reaches the link. Binds to localhost unless told otherwise.
 Runs on the truck's Python 3.8 with the core dependencies (stdlib http.server, numpy, cv2).
@@ -38,8 +39,11 @@ HISTORY = 300
 # The trail: a point every TRAIL_STEP_M of travel, the last TRAIL_POINTS of them (600 x 0.5 m = 300 m).
 TRAIL_STEP_M = 0.5
 TRAIL_POINTS = 600
-# JPEG quality of the frame: 80 keeps the 640x480 frame ~30-50 kB and its encode ~2 ms (in the server thread).
-JPEG_QUALITY = 80
+# The frame as the page gets it: at most FRAME_MAX_W pixels wide (the page shows it ~560 px wide; a 640x480
+# frame is encoded at 480x360, 0.56 of the pixels), JPEG quality 75 (~20 kB). Encoding runs in the request's
+# thread with the interpreter lock released (OpenCV releases it), on a frame only when asked for.
+FRAME_MAX_W = 480
+JPEG_QUALITY = 75
 INBOX = 512  # steps kept for the aggregator if it falls behind (17 s at 30 Hz)
 
 
@@ -69,7 +73,7 @@ def _num(x: Any, nd: int = 4) -> Optional[float]:
 
 
 def _pcts(values: List[float]) -> Dict[str, Optional[float]]:
-    vals = sorted(v for v in values if v is not None and math.isfinite(v))
+    vals = sorted(filter(None.__ne__, values))
     if not vals:
         return {"p50": None, "p99": None}
 
@@ -198,10 +202,21 @@ class LiveView:
         self._encode_lock = threading.Lock()
         self._agg_lock = threading.Lock()  # the aggregator thread and a first page request both aggregate
         self.frames_encoded = 0
+        # CPU seconds of the view's own threads (aggregation, requests; JPEG encoding apart), in total and per
+        # call: the longest such call bounds how long the loop's thread can wait for the interpreter lock
+        # behind it (bench_web).
+        self.busy_s = 0.0
+        self.encode_s = 0.0  # of which resizing + JPEG encoding, done with the interpreter lock released
+        self.chunks_s: Deque[float] = deque(maxlen=4096)
         self.states_built = 0
         self._frame = None  # LocalFrame for the map
         self._route_doc = self._route_json(route, map_dir)
-        self._map_png = (map_dir / "map.png").read_bytes() if map_dir and (map_dir / "map.png").is_file() else None
+        self._map_jpg: Optional[bytes] = None
+        if map_dir is not None:
+            from inference.report import map_jpeg
+
+            got = map_jpeg(map_dir)  # the town map, downscaled once (the PNG is megabytes)
+            self._map_jpg = got[0] if got is not None else None
         self._server = make_server(host, port, self._handler())
         self._threads: List[threading.Thread] = []
 
@@ -220,6 +235,7 @@ class LiveView:
         return url_of(self._server)
 
     def start(self) -> "LiveView":
+        self._started = True
         for name, target in (("web-http", self._server.serve_forever), ("web-agg", self._aggregate_forever)):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -228,12 +244,17 @@ class LiveView:
 
     def close(self) -> None:
         self._stop.set()
-        self._server.shutdown()
+        if getattr(self, "_started", False):
+            self._server.shutdown()  # blocks until serve_forever returns: only once it runs
         self._server.server_close()
         for t in self._threads:
             t.join(timeout=2)
         if self._loop is not None and getattr(self._loop, "publish", None) == self.publish:
             self._loop.publish = None
+
+    def _chunk(self, dt_s: float) -> None:
+        self.busy_s += dt_s
+        self.chunks_s.append(dt_s)
 
     @property
     def watching(self) -> bool:
@@ -262,7 +283,7 @@ class LiveView:
             doc["route"] = [[round(v, 2) for v in self._frame.to_enu(lat, lon)] for lat, lon in wps]
         if geo is not None:
             w, h, m = geo["width_px"], geo["height_px"], geo["m_per_px"]
-            doc["map"] = {"url": "map.png", "east0_m": geo["origin_east_m"], "north0_m": geo["origin_north_m"],
+            doc["map"] = {"url": "map.jpg", "east0_m": geo["origin_east_m"], "north0_m": geo["origin_north_m"],
                           "width_m": w * m, "height_m": h * m}
         cam = self.config.camera
         doc["camera"] = {"width": cam.width, "height": cam.height, "crop_top": cam.crop_top,
@@ -271,10 +292,12 @@ class LiveView:
 
     def _aggregate_forever(self) -> None:
         while not self._stop.wait(AGG_PERIOD_S):
+            t = time.thread_time()
             try:
                 self.aggregate()
             except Exception:  # noqa: BLE001 - the view degrades, the drive goes on
                 log.exception("live view aggregation failed")
+            self._chunk(time.thread_time() - t)
 
     def aggregate(self) -> None:
         """Drain the loop's deque into the histories; build the state while a page watches."""
@@ -301,13 +324,14 @@ class LiveView:
         t = r.t_mono_ns
         if not self._t0_ns:
             self._t0_ns = t
+        # Rounded once here, so the state document is a C-speed list copy and json.dumps of plain floats.
         if self._prev_t_ns and t > self._prev_t_ns:
-            self._rate_hz.append(1e9 / (t - self._prev_t_ns))
+            self._rate_hz.append(round(1e9 / (t - self._prev_t_ns), 1))
         self._prev_t_ns = t
         lat = r.timings_s.get("latency")
-        self._lat_ms.append(1e3 * lat if lat is not None else None)
+        self._lat_ms.append(round(1e3 * lat, 2) if lat is not None and math.isfinite(lat) else None)
         st = r.timings_s.get("step")
-        self._step_ms.append(1e3 * st if st is not None else None)
+        self._step_ms.append(round(1e3 * st, 3) if st is not None and math.isfinite(st) else None)
         t_s = (t - self._t0_ns) / 1e9
         if r.reason and r.reason != self._reason_now:
             self._last_reason = (r.reason, t_s)
@@ -319,7 +343,7 @@ class LiveView:
         if self._frame is not None and getattr(tel, "has_fix", False):
             e, n = self._frame.to_enu(tel.lat_deg, tel.lon_deg)
             if not self._trail or math.hypot(e - self._trail[-1][0], n - self._trail[-1][1]) >= TRAIL_STEP_M:
-                self._trail.append((e, n))
+                self._trail.append((round(e, 2), round(n, 2)))
         self._latest = (r, tel, frame)
 
     def state(self) -> Dict[str, Any]:
@@ -330,12 +354,12 @@ class LiveView:
                                "overruns": int(getattr(loop, "overruns", 0)) if loop is not None else 0}
         lat_hist, step_hist, rate_hist = list(self._lat_ms), list(self._step_ms), list(self._rate_hz)
         doc["timing"] = {
-            "latency_ms": dict(_pcts(lat_hist), spark=[_num(v, 2) for v in lat_hist]),
-            "step_ms": dict(_pcts(step_hist), spark=[_num(v, 2) for v in step_hist]),
-            "rate_hz": dict(_pcts(rate_hist), spark=[_num(v, 1) for v in rate_hist],
+            "latency_ms": dict(_pcts(lat_hist), spark=lat_hist),
+            "step_ms": dict(_pcts(step_hist), spark=step_hist),
+            "rate_hz": dict(_pcts(rate_hist), spark=rate_hist,
                             target=_num(getattr(self.config, "loop_rate_hz", None), 1)),
         }
-        doc["trail"] = [[round(e, 2), round(n, 2)] for e, n in self._trail]
+        doc["trail"] = list(self._trail)
         doc["last_reason"] = {"reason": self._last_reason[0], "t_s": _num(self._last_reason[1], 1)}
         if latest is None:
             doc["step"] = None
@@ -394,7 +418,13 @@ class LiveView:
         frame = latest[2]
         with self._encode_lock:  # clients share one encode per frame
             if self._frame_cache[0] != frame.frame_id:
-                ok, buf = cv2.imencode(".jpg", frame.image, [int(cv2.IMWRITE_JPEG_QUALITY), JPEG_QUALITY])
+                t = time.thread_time()
+                img = frame.image
+                if img.shape[1] > FRAME_MAX_W:
+                    h = int(round(img.shape[0] * FRAME_MAX_W / img.shape[1]))
+                    img = cv2.resize(img, (FRAME_MAX_W, h), interpolation=cv2.INTER_AREA)
+                ok, buf = cv2.imencode(".jpg", img, [int(cv2.IMWRITE_JPEG_QUALITY), JPEG_QUALITY])
+                self.encode_s += time.thread_time() - t
                 if not ok:
                     return None
                 self._frame_cache = (frame.frame_id, buf.tobytes())
@@ -406,6 +436,13 @@ class LiveView:
 
         class Handler(StaticHandler):
             def route(self, path: str, query: Dict[str, str]) -> Optional[Tuple[bytes, str]]:
+                t, enc = time.thread_time(), view.encode_s
+                try:
+                    return self._route(path)
+                finally:
+                    view._chunk(time.thread_time() - t - (view.encode_s - enc))
+
+            def _route(self, path: str) -> Optional[Tuple[bytes, str]]:
                 if path in ("/", "/index.html"):
                     return static_file("live.html"), "text/html; charset=utf-8"
                 if path == "/state.json":
@@ -415,8 +452,8 @@ class LiveView:
                 if path == "/frame.jpg":
                     jpg = view._frame_jpeg()
                     return (jpg, "image/jpeg") if jpg is not None else None
-                if path == "/map.png" and view._map_png is not None:
-                    return view._map_png, "image/png"
+                if path == "/map.jpg" and view._map_jpg is not None:
+                    return view._map_jpg, "image/jpeg"
                 if path.startswith("/static/") and "/" not in path[len("/static/"):]:
                     name = path[len("/static/"):]
                     if (STATIC / name).is_file():

@@ -1,0 +1,138 @@
+"""The live view's server side (inference/web.py): what it serves from a real DriveLoop's steps, that it is
+read-only, that it encodes frames only when asked, and that all four branches reach it. Runs on the
+vehicle's Python 3.8 (no browser here: tests/web drives the page in Chromium)."""
+import json
+import math
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from inference.config import load_vehicle_config
+from inference.drive import DriveLoop, DryRunLink, FixedCommand
+from inference.errors import UserError
+from inference.policy import Policy
+from inference.types import CommandCode, Frame
+from inference.web import LiveView, parse_address
+
+DATA = Path(__file__).resolve().parent.parent / "data"
+
+
+class _Camera:
+    def __init__(self):
+        self.n = 0
+        self.t = 0
+
+    def latest(self):
+        return Frame(np.full((240, 320, 3), self.n % 255, np.uint8), self.t, self.n)
+
+    def stalled(self):
+        return False
+
+
+def _get(url):
+    with urllib.request.urlopen(url, timeout=5) as r:
+        return r.status, r.headers.get("Content-Type"), r.read()
+
+
+def test_parse_address():
+    assert parse_address("8080") == ("127.0.0.1", 8080)  # localhost unless told otherwise
+    assert parse_address("0.0.0.0:0") == ("0.0.0.0", 0)
+    assert parse_address("[::1]:9000") == ("::1", 9000)
+    for bad in ("http", "1:2:x", "70000", "-1"):
+        with pytest.raises(UserError, match="--web"):
+            parse_address(bad)
+
+
+def test_policy_exposes_all_four_branches_and_the_selected_one_matches():
+    cfg = load_vehicle_config("sim", [])
+    pol = Policy(DATA / "tiny_cil.onnx", cfg.policy)
+    assert pol.has_branches
+    x = np.random.default_rng(0).random(pol.meta.image_shape, dtype=np.float32)
+    preds = {c: pol.predict(x, 1.0, c) for c in CommandCode}
+    for code, p in preds.items():
+        assert p.branches.shape == (4, 3)
+        assert np.allclose(p.branches[code.branch], [p.steer, p.gas, p.brake], atol=1e-6)
+        # the branches do not depend on which command selects one
+        assert np.allclose(p.branches, preds[CommandCode.FOLLOW].branches, atol=1e-6)
+
+
+def test_policy_without_a_branches_output_still_drives(monkeypatch):
+    cfg = load_vehicle_config("sim", [])
+    pol = Policy(DATA / "tiny_cil.onnx", cfg.policy)
+    pol.has_branches = False
+    pol._out_names = ["controls", "speed_pred"]  # as a model whose graph lacks the output
+    p = pol.predict(np.zeros(pol.meta.image_shape, np.float32), 0.0, CommandCode.LEFT)
+    assert p.branches is None and math.isfinite(p.steer)
+
+
+def test_live_view_serves_the_loops_state_read_only_and_encodes_only_when_watched():
+    cfg = load_vehicle_config("sim", [])
+    pol = Policy(DATA / "tiny_cil.onnx", cfg.policy)
+    cam = _Camera()
+    clock = [10 ** 9]
+    link = DryRunLink(cfg, clock=lambda: clock[0], speed_mps=1.5)
+    loop = DriveLoop(cam, pol, FixedCommand("LEFT"), link, clock=lambda: clock[0], config=cfg,
+                     status=lambda line: None)
+    view = LiveView(cfg, None, host="127.0.0.1", port=0)
+    view.attach(loop)
+    view.start()
+    try:
+        for i in range(30):
+            clock[0] += 50_000_000
+            cam.n, cam.t = i, clock[0] - 5_000_000
+            loop.step()
+        view.aggregate()
+        assert view.frames_encoded == 0 and view.states_built == 0  # nobody watching: no work
+        status, ctype, body = _get(view.url + "state.json")
+        s = json.loads(body)
+        assert ctype == "application/json" and s["steps"] == 30
+        assert s["command"]["name"] == "LEFT" and s["step"]["frame_id"] == 29
+        assert [b["name"] for b in s["branches"]] == ["FOLLOW", "LEFT", "RIGHT", "STRAIGHT"]
+        active = [b for b in s["branches"] if b["active"]]
+        assert [b["name"] for b in active] == ["LEFT"] and active[0]["steer"] == s["raw"]["steer"]
+        assert s["controls"]["sent"]["steer"] == pytest.approx(link.sent[-1].steer, abs=1e-4)
+        assert s["speed"]["measured_mps"] == 1.5 and s["speed"]["predicted_mps"] is not None
+        assert s["engagement"]["armed"] is True and s["engagement"]["mode"] == link.telemetry().mode
+        assert len(s["timing"]["rate_hz"]["spark"]) == 29 and s["timing"]["rate_hz"]["p50"] == pytest.approx(20.0)
+        status, ctype, jpg = _get(view.url + "frame.jpg")
+        assert ctype == "image/jpeg" and jpg[:2] == b"\xff\xd8"
+        _get(view.url + "frame.jpg")
+        assert view.frames_encoded == 1  # the same frame twice: one encode
+        status, ctype, page = _get(view.url)
+        assert b"branchpilot" in page and ctype.startswith("text/html")
+        for method in ("POST", "PUT", "DELETE"):
+            req = urllib.request.Request(view.url + "state.json", data=b"{}", method=method)
+            with pytest.raises(urllib.error.HTTPError) as err:
+                urllib.request.urlopen(req, timeout=5)
+            assert err.value.code == 405
+    finally:
+        view.close()
+    assert loop.publish is None  # detached: the loop goes on without it
+
+
+def test_a_failing_publish_never_stops_the_loop():
+    cfg = load_vehicle_config("sim", [])
+    cam = _Camera()
+    loop = DriveLoop(cam, None, FixedCommand("FOLLOW"), DryRunLink(cfg), config=cfg, status=lambda line: None)
+
+    def boom(*a):
+        raise RuntimeError("view broke")
+
+    loop.publish = boom
+    loop.step()
+    loop.step()
+    assert loop.steps == 2 and loop.publish is None
+
+
+def test_busy_port_is_one_line():
+    cfg = load_vehicle_config("sim", [])
+    a = LiveView(cfg, None, port=0)
+    try:
+        port = int(a.url.rsplit(":", 1)[1].strip("/"))
+        with pytest.raises(UserError, match="cannot listen"):
+            LiveView(cfg, None, port=port)
+    finally:
+        a.close()
