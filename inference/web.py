@@ -73,7 +73,7 @@ def _num(x: Any, nd: int = 4) -> Optional[float]:
 
 
 def _pcts(values: List[float]) -> Dict[str, Optional[float]]:
-    vals = sorted(filter(None.__ne__, values))
+    vals = sorted([v for v in values if v is not None])
     if not vals:
         return {"p50": None, "p99": None}
 
