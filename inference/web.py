@@ -252,6 +252,11 @@ class LiveView:
         if self._loop is not None and getattr(self._loop, "publish", None) == self.publish:
             self._loop.publish = None
 
+    def _chunk_since(self, t: float) -> float:
+        now = time.thread_time()
+        self._chunk(now - t)
+        return time.thread_time()
+
     def _chunk(self, dt_s: float) -> None:
         self.busy_s += dt_s
         self.chunks_s.append(dt_s)
@@ -292,12 +297,10 @@ class LiveView:
 
     def _aggregate_forever(self) -> None:
         while not self._stop.wait(AGG_PERIOD_S):
-            t = time.thread_time()
             try:
                 self.aggregate()
             except Exception:  # noqa: BLE001 - the view degrades, the drive goes on
                 log.exception("live view aggregation failed")
-            self._chunk(time.thread_time() - t)
 
     def aggregate(self) -> None:
         """Drain the loop's deque into the histories; build the state while a page watches."""
@@ -305,6 +308,7 @@ class LiveView:
             self._aggregate()
 
     def _aggregate(self) -> None:
+        t = time.thread_time()
         got = False
         while True:
             try:
@@ -313,8 +317,9 @@ class LiveView:
                 break
             got = True
             self._take(*item)
+        self._chunk(time.thread_time() - t)
         if self.watching and (got or self.states_built == 0):
-            state = json.dumps(self.state(), separators=(",", ":")).encode()
+            state = self._state_json()
             with self._lock:
                 self._state = state
             self.states_built += 1
@@ -346,20 +351,40 @@ class LiveView:
                 self._trail.append((round(e, 2), round(n, 2)))
         self._latest = (r, tel, frame)
 
-    def state(self) -> Dict[str, Any]:
-        """The page's document: everything shown, SI units, None for unknown."""
-        latest = self._latest
-        loop = self._loop
-        doc: Dict[str, Any] = {"title": self._title, "steps": self._steps_seen,
-                               "overruns": int(getattr(loop, "overruns", 0)) if loop is not None else 0}
+    def _state_json(self) -> bytes:
+        """``state()`` serialised in three pieces with the interpreter lock offered back between them
+        (``time.sleep(0)``): no piece holds it long enough to delay the drive loop's thread noticeably."""
+        dumps = json.JSONEncoder(separators=(",", ":")).encode
+        t = time.thread_time()
+        timing = dumps(self._timing())
+        t = self._chunk_since(t)
+        time.sleep(0)
+        trail = dumps(list(self._trail))
+        t = self._chunk_since(t)
+        time.sleep(0)
+        main = dumps(self.state(parts=False))
+        self._chunk_since(t)
+        return ('%s,"timing":%s,"trail":%s}' % (main[:-1], timing, trail)).encode()
+
+    def _timing(self) -> Dict[str, Any]:
         lat_hist, step_hist, rate_hist = list(self._lat_ms), list(self._step_ms), list(self._rate_hz)
-        doc["timing"] = {
+        return {
             "latency_ms": dict(_pcts(lat_hist), spark=lat_hist),
             "step_ms": dict(_pcts(step_hist), spark=step_hist),
             "rate_hz": dict(_pcts(rate_hist), spark=rate_hist,
                             target=_num(getattr(self.config, "loop_rate_hz", None), 1)),
         }
-        doc["trail"] = list(self._trail)
+
+    def state(self, parts: bool = True) -> Dict[str, Any]:
+        """The page's document: everything shown, SI units, None for unknown (``parts=False``: without
+        ``timing`` and ``trail``, which ``_state_json`` serialises apart)."""
+        latest = self._latest
+        loop = self._loop
+        doc: Dict[str, Any] = {"title": self._title, "steps": self._steps_seen,
+                               "overruns": int(getattr(loop, "overruns", 0)) if loop is not None else 0}
+        if parts:
+            doc["timing"] = self._timing()
+            doc["trail"] = list(self._trail)
         doc["last_reason"] = {"reason": self._last_reason[0], "t_s": _num(self._last_reason[1], 1)}
         if latest is None:
             doc["step"] = None
