@@ -345,6 +345,10 @@ class LiveView:
             self._engaged_since = t_s
         elif not r.sent.engaged:
             self._engaged_since = None
+        if self._frame is None and getattr(tel, "has_fix", False):
+            from inference.geodesy import LocalFrame
+
+            self._frame = LocalFrame(tel.lat_deg, tel.lon_deg)  # no route (--command): the map starts here
         if self._frame is not None and getattr(tel, "has_fix", False):
             e, n = self._frame.to_enu(tel.lat_deg, tel.lon_deg)
             if not self._trail or math.hypot(e - self._trail[-1][0], n - self._trail[-1][1]) >= TRAIL_STEP_M:
