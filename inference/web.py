@@ -193,6 +193,10 @@ class LiveView:
         self._prev_t_ns = 0
         self._t0_ns = 0
         self._trail: Deque[Tuple[float, float]] = deque(maxlen=TRAIL_POINTS)
+        # The same histories as JSON text, one string per sample, made once as each sample arrives: the
+        # state document joins them (tens of microseconds) instead of encoding 1,500 numbers each time.
+        self._txt: Dict[str, Deque[str]] = {k: deque(maxlen=TRAIL_POINTS if k == "trail" else HISTORY)
+                                            for k in ("lat", "step", "rate", "trail")}
         self._last_reason = ("", None)  # (reason, t_s)
         self._reason_now = ""
         self._engaged_since: Optional[float] = None
@@ -332,11 +336,14 @@ class LiveView:
         # Rounded once here, so the state document is a C-speed list copy and json.dumps of plain floats.
         if self._prev_t_ns and t > self._prev_t_ns:
             self._rate_hz.append(round(1e9 / (t - self._prev_t_ns), 1))
+            self._txt["rate"].append(repr(self._rate_hz[-1]))
         self._prev_t_ns = t
         lat = r.timings_s.get("latency")
         self._lat_ms.append(round(1e3 * lat, 2) if lat is not None and math.isfinite(lat) else None)
+        self._txt["lat"].append("null" if self._lat_ms[-1] is None else repr(self._lat_ms[-1]))
         st = r.timings_s.get("step")
         self._step_ms.append(round(1e3 * st, 3) if st is not None and math.isfinite(st) else None)
+        self._txt["step"].append("null" if self._step_ms[-1] is None else repr(self._step_ms[-1]))
         t_s = (t - self._t0_ns) / 1e9
         if r.reason and r.reason != self._reason_now:
             self._last_reason = (r.reason, t_s)
@@ -353,6 +360,7 @@ class LiveView:
             e, n = self._frame.to_enu(tel.lat_deg, tel.lon_deg)
             if not self._trail or math.hypot(e - self._trail[-1][0], n - self._trail[-1][1]) >= TRAIL_STEP_M:
                 self._trail.append((round(e, 2), round(n, 2)))
+                self._txt["trail"].append("[%r,%r]" % self._trail[-1])
         self._latest = (r, tel, frame)
 
     def _state_json(self) -> bytes:
@@ -360,24 +368,25 @@ class LiveView:
         (``time.sleep(0)``): no piece holds it long enough to delay the drive loop's thread noticeably."""
         dumps = json.JSONEncoder(separators=(",", ":")).encode
         t = time.thread_time()
-        timing = dumps(self._timing())
-        t = self._chunk_since(t)
-        time.sleep(0)
-        trail = dumps(list(self._trail))
+        timing = dumps(self._timing(spark=False))
+        sparks = {k: "[" + ",".join(self._txt[k]) + "]" for k in ("lat", "step", "rate")}
+        for key, k in (("latency_ms", "lat"), ("step_ms", "step"), ("rate_hz", "rate")):
+            timing = timing.replace('"%s":{' % key, '"%s":{"spark":%s,' % (key, sparks[k]), 1)
+        trail = "[" + ",".join(self._txt["trail"]) + "]"
         t = self._chunk_since(t)
         time.sleep(0)
         main = dumps(self.state(parts=False))
         self._chunk_since(t)
         return ('%s,"timing":%s,"trail":%s}' % (main[:-1], timing, trail)).encode()
 
-    def _timing(self) -> Dict[str, Any]:
+    def _timing(self, spark: bool = True) -> Dict[str, Any]:
         lat_hist, step_hist, rate_hist = list(self._lat_ms), list(self._step_ms), list(self._rate_hz)
-        return {
-            "latency_ms": dict(_pcts(lat_hist), spark=lat_hist),
-            "step_ms": dict(_pcts(step_hist), spark=step_hist),
-            "rate_hz": dict(_pcts(rate_hist), spark=rate_hist,
-                            target=_num(getattr(self.config, "loop_rate_hz", None), 1)),
-        }
+        doc = {"latency_ms": _pcts(lat_hist), "step_ms": _pcts(step_hist),
+               "rate_hz": dict(_pcts(rate_hist), target=_num(getattr(self.config, "loop_rate_hz", None), 1))}
+        if spark:
+            for key, hist in (("latency_ms", lat_hist), ("step_ms", step_hist), ("rate_hz", rate_hist)):
+                doc[key]["spark"] = hist
+        return doc
 
     def state(self, parts: bool = True) -> Dict[str, Any]:
         """The page's document: everything shown, SI units, None for unknown (``parts=False``: without

@@ -97,6 +97,8 @@ def test_live_view_serves_the_loops_state_read_only_and_encodes_only_when_watche
         assert s["speed"]["measured_mps"] == 1.5 and s["speed"]["predicted_mps"] is not None
         assert s["engagement"]["armed"] is True and s["engagement"]["mode"] == link.telemetry().mode
         assert len(s["timing"]["rate_hz"]["spark"]) == 29 and s["timing"]["rate_hz"]["p50"] == pytest.approx(20.0)
+        # the pieced-together serialisation is the document itself
+        assert json.loads(view._state_json()) == json.loads(json.dumps(view.state()))
         status, ctype, jpg = _get(view.url + "frame.jpg")
         assert ctype == "image/jpeg" and jpg[:2] == b"\xff\xd8"
         _get(view.url + "frame.jpg")
