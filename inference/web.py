@@ -44,7 +44,8 @@ TRAIL_POINTS = 600
 # thread with the interpreter lock released (OpenCV releases it), on a frame only when asked for.
 FRAME_MAX_W = 480
 JPEG_QUALITY = 75
-INBOX = 512  # steps kept for the aggregator if it falls behind (17 s at 30 Hz)
+# Steps kept for the aggregator if it falls behind (2 s at 30 Hz; each holds its frame: <= ~60 MB at 640x480).
+INBOX = 64
 
 
 def parse_address(text: str, what: str = "--web") -> Tuple[str, int]:
