@@ -148,3 +148,13 @@ def test_label_server_refuses_a_save_without_its_header(label_server):
     with pytest.raises(urllib.error.HTTPError) as err:
         urllib.request.urlopen(req, timeout=5)
     assert err.value.code == 403 and (run / "labels.csv").read_text() == before
+
+
+def test_web_with_cli_edits_is_one_line(tmp_path):
+    run = write_run(tmp_path / "r", [None] * 3)
+    r = subprocess.run([sys.executable, "-m", "finetune", "label", str(run), "--web", "0", "--set", "LEFT", "0:1"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--web labels in the page" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "finetune", "label", str(run), "--web", "nope"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--web 'nope'" in r.stderr and "Traceback" not in r.stderr
