@@ -241,6 +241,12 @@ def write_report(out: Path, steps: List[Dict[str, Any]], route_latlon: List[Tupl
         log.warning("trajectory picture not drawn: %s", exc)
     draw_histogram(latency, out / "latency.png", "capture -> MAVLink sent latency (%d frames)" % len(latency))
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    try:
+        from inference.report import write_drive_report
+
+        write_drive_report(out, steps, route_latlon, summary)
+    except Exception as exc:  # noqa: BLE001 - the page is a view of the files above, never the result
+        log.warning("report page not written: %s", exc)
     return summary
 
 
@@ -279,7 +285,7 @@ def main(args: Any, cfg: VehicleConfig) -> int:
         cfg, link=dataclasses.replace(cfg.link, connection="udp:127.0.0.1:%d" % mav_port),
         camera=dataclasses.replace(cfg.camera, source="http://127.0.0.1:%d/stream.mjpg" % cam_port),
         loop=dataclasses.replace(cfg.loop, run_log=str(out / "drive.jsonl")))
-    link = camera = loop = None
+    link = camera = loop = view = None
     summary_in: Dict[str, Any] = {"town": town, "weather": weather, "route": route_name, "model": str(model),
                                   "goal_reached": False}
     t_start = time.monotonic()
@@ -300,12 +306,17 @@ def main(args: Any, cfg: VehicleConfig) -> int:
         camera.start()
         loop = DriveLoop(camera, policy, route, link, config=cfg,
                          status=lambda line: print("drive: " + line, file=sys.stderr, flush=True))
+        from inference.cli import start_live_view
+
+        view = start_live_view(getattr(args, "web", None) or "127.0.0.1:0", cfg, route, loop, map_dir=out)
         summary = loop.run(duration_s=duration_s)
         summary_in.update({"reason": summary.reason, "overruns": summary.overruns,
                            "duration_s": round(summary.duration_s, 2),
                            "loop_rate_hz": round(summary.steps / summary.duration_s, 2) if summary.duration_s else None,
                            "goal_reached": summary.reason == "goal reached"})
     finally:
+        if view is not None:
+            view.close()
         if loop is not None:
             loop.finish()
         if link is not None:
@@ -322,7 +333,7 @@ def main(args: Any, cfg: VehicleConfig) -> int:
     report = write_report(out, _read_steps(out / "drive.jsonl"), route_latlon, summary_in)
     print(json.dumps({k: report[k] for k in ("goal_reached", "reason", "distance_driven_m", "duration_s",
                                              "latency_ms") if k in report}, sort_keys=True))
-    print("drive --sim: report in %s (trajectory.png, latency.png, summary.json)" % out, file=sys.stderr)
+    print("drive --sim: report in %s (index.html, trajectory.png, latency.png, summary.json)" % out, file=sys.stderr)
     return 0 if report.get("goal_reached") else 1
 
 
