@@ -42,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--town", help="with --sim: town name")
     p.add_argument("--weather", help="with --sim: weather name")
     p.add_argument("--out", help="report folder (with --sim)")
+    p.add_argument("--ardupilot", nargs="?", const="", metavar="BIN",
+                   help="with --sim: the real ArduPilot Rover SITL firmware as the autopilot "
+                        "(default $ARDUROVER, then ../shared/ardupilot/ardurover)")
     p.add_argument("--run-log", metavar="FILE", help="JSONL log of every step (overrides loop.run_log)")
     add_config_args(p, default_vehicle=None)
     return p

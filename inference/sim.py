@@ -271,10 +271,13 @@ def main(args: Any, cfg: VehicleConfig) -> int:
     _run_sitl_tool(["map", "--town", town, "--out", str(out)], "map")
     mav_port, cam_port = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
     switch = "%d=%d" % (cfg.channels.autonomy_switch_channel, 1900)
+    # --ardupilot [BIN]: sitl runs the real firmware as the autopilot (it finds BIN, or says why not).
+    firmware = getattr(args, "ardupilot", None)
+    firmware_args = [] if firmware is None else (["--ardupilot", firmware] if firmware else ["--ardupilot"])
     sitl = SitlProcess(["run", "--town", town, "--weather", weather, "--route", route_name,
                         "--link", "udpout:127.0.0.1:%d" % mav_port, "--camera-port", str(cam_port),
                         "--rc", switch, "--duration", str(duration_s + 120), "--vehicle", args.vehicle or "sim"]
-                       + sum((["--set", o] for o in args.overrides), []), out / "sitl.log")
+                       + firmware_args + sum((["--set", o] for o in args.overrides), []), out / "sitl.log")
     cfg = dataclasses.replace(
         cfg, link=dataclasses.replace(cfg.link, connection="udp:127.0.0.1:%d" % mav_port),
         camera=dataclasses.replace(cfg.camera, source="http://127.0.0.1:%d/stream.mjpg" % cam_port),
@@ -294,7 +297,10 @@ def main(args: Any, cfg: VehicleConfig) -> int:
         print("drive --sim: uploaded %d mission items to the simulated autopilot" % len(items), file=sys.stderr)
         mode = cfg.link.allowed_modes[0] if cfg.link.allowed_modes else "MANUAL"
         link.set_mode(mode)
-        _arm_when_ready(link, timeout_s=30.0)
+        start = next((it for it in items if it.is_navigation), None)
+        if start is not None:  # like a driver: wait for the GPS position before arming and driving
+            _wait_position(link, start.lat_deg, start.lon_deg, timeout_s=90.0)
+        _arm_when_ready(link, timeout_s=90.0 if firmware is not None else 30.0)
         route = load_route_source("autopilot", link, cfg.route)
         camera = open_camera(cfg.camera.source, cfg.camera)
         camera.start()
@@ -324,6 +330,24 @@ def main(args: Any, cfg: VehicleConfig) -> int:
                                              "latency_ms") if k in report}, sort_keys=True))
     print("drive --sim: report in %s (trajectory.png, latency.png, summary.json)" % out, file=sys.stderr)
     return 0 if report.get("goal_reached") else 1
+
+
+def _wait_position(link: Any, lat_deg: float, lon_deg: float, timeout_s: float, within_m: float = 2.0) -> None:
+    """Wait until the autopilot's position is within ``within_m`` of the truck's start (the real firmware's
+    EKF takes ~20 s after boot to use the GPS; before that its position is off)."""
+    from inference.geodesy import distance_m
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        tel = link.telemetry()
+        d = (distance_m(tel.lat_deg, tel.lon_deg, lat_deg, lon_deg)
+             if tel.position_t_ns and tel.fix_type >= 3 and tel.lat_deg == tel.lat_deg else None)
+        if d is not None and d <= within_m:
+            return
+        if time.monotonic() >= deadline:
+            raise UserError("the autopilot's position is %s from the route's start after %.0f s: check its GPS "
+                            "and EKF (sitl.log)" % ("%.1f m" % d if d is not None else "unknown", timeout_s))
+        time.sleep(0.5)
 
 
 def _arm_when_ready(link: Any, timeout_s: float) -> None:

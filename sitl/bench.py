@@ -164,7 +164,7 @@ class LockstepEpisode:
 
     def __init__(self, town, weather, task: Task, policy, cfg: VehicleConfig, *, renderer=None,
                  vehicle_params: Optional[VehicleParams] = None, time_limit_s: Optional[float] = None,
-                 params_file: Optional[str] = None, seed: int = 0) -> None:
+                 params_file: Optional[str] = None, seed: int = 0, ardupilot: Optional[str] = None) -> None:
         from sitl.mjpeg import SimCamera
         from sitl.render import CameraParams, Renderer  # heavy (texture build): only when an episode is made
         from sitl.world import to_inference_route
@@ -176,13 +176,24 @@ class LockstepEpisode:
         x, y, yaw = self.route.pose_at(0.0)
         self.vehicle.reset(x, y, yaw)
         parm = params_file if params_file is not None else (str(default_parm_file()) if default_parm_file() else None)
-        self.ap = SimAutopilot(self.vehicle, town.home_lat_deg, town.home_lon_deg, params_file=parm,
-                               clock=self.clock, seed=seed)
+        self.firmware = None  # --ardupilot: the real firmware (sitl.ardupilot) in the autopilot's place
+        if ardupilot:
+            from sitl.ardupilot import FirmwareAutopilot
+
+            self.ap = self.firmware = FirmwareAutopilot(Path(ardupilot), self.vehicle, town,
+                                                        Path(parm) if parm else None, speedup=1000.0)
+        else:
+            self.ap = SimAutopilot(self.vehicle, town.home_lat_deg, town.home_lon_deg, params_file=parm,
+                                   clock=self.clock, seed=seed)
         ch = cfg.channels
         self.ap.rc.set(ch.autonomy_switch_channel, max(1900, ch.autonomy_switch_threshold_pwm + 100))
         self.ap.rc.set(ch.mode_channel, 1100)  # mode switch position 1
-        ap_end, companion_end = memory_pair(seed=seed)
-        self.ap.add_link(ap_end, "memory:companion")
+        if self.firmware is not None:
+            self.firmware.start()  # killed in run()'s finally, or by sitl.ardupilot's atexit
+            companion_end = self.firmware.companion_transport()
+        else:
+            ap_end, companion_end = memory_pair(seed=seed)
+            self.ap.add_link(ap_end, "memory:companion")
         self.renderer = _TimedRenderer(renderer or Renderer(town, weather, CameraParams.from_config(cfg.camera)))
         st = lambda: self.vehicle.state  # noqa: E731
         self.camera = SimCamera(self.renderer, lambda: (st().x_m, st().y_m, st().yaw_rad), self.clock,
@@ -239,11 +250,26 @@ class LockstepEpisode:
     def prepare(self) -> None:
         """Connect like ``drive`` does on the truck (heartbeat, SYSID_MYGCS, rates), then arm."""
         self.link.connect(timeout_s=10.0)
-        self.link.arm(True, timeout_s=3.0)
+        if self.firmware is not None:
+            from sitl.ardupilot import arm_when_ready, position_settled
+
+            # Like a driver: wait for the EKF to use GPS, then arm (its pre-arm checks apply).
+            arm_when_ready(self.link, self._advance_one, ready=lambda: position_settled(self.link, self.firmware))
+        else:
+            self.link.arm(True, timeout_s=3.0)
         if self.ap.mode not in self.cfg.link.allowed_modes:
             self.link.set_mode(self.cfg.link.allowed_modes[0], timeout_s=3.0)
 
     def run(self) -> EpisodeResult:
+        if self.firmware is None:
+            return self._run()
+        try:
+            return self._run()
+        finally:
+            self.link.close()
+            self.firmware.stop()
+
+    def _run(self) -> EpisodeResult:
         self.prepare()
         t_wall = time.perf_counter()  # the driving only: the real-time factor is about the closed loop
         t_cpu = time.process_time()  # this process's CPU time (all threads): fair on a shared, loaded machine
@@ -368,9 +394,11 @@ def run_bench(model_path: str, *, suite: str = "corl2017", towns: Sequence[str] 
               weathers: Sequence[str] = ("clear_noon",), episodes_per_task: int = 5, vehicle: str = "sim",
               tasks: Sequence[str] = (),
               overrides: Sequence[str] = (), time_limit_s: Optional[float] = None, seed: int = 0,
-              progress: Callable[[EpisodeResult], None] = lambda e: None) -> BenchReport:
+              progress: Callable[[EpisodeResult], None] = lambda e: None,
+              ardupilot: Optional[str] = None) -> BenchReport:
     """Run the suite (only ``tasks`` of it, if given); the policy session and each (town, weather)
-    renderer are built once. The episodes of a task are the same whichever other tasks run."""
+    renderer are built once. The episodes of a task are the same whichever other tasks run. ``ardupilot``:
+    the real firmware's SITL binary as the autopilot (one fresh process per episode, in lockstep)."""
     from inference.policy import Policy
     from sitl.render import CameraParams, Renderer
     from sitl.weather import get_weather
@@ -393,7 +421,7 @@ def run_bench(model_path: str, *, suite: str = "corl2017", towns: Sequence[str] 
                 if tasks and task.name not in tasks:
                     continue
                 ep = LockstepEpisode(town, weather, task, policy, cfg, renderer=renderer, time_limit_s=time_limit_s,
-                                     seed=seed + i)
+                                     seed=seed + i, ardupilot=ardupilot)
                 res = ep.run()
                 report.episodes.append(res)
                 progress(res)

@@ -55,7 +55,27 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes or a passphrase): unsigned input is rejected")
     p.add_argument("--gps-noise", type=float, help="GPS horizontal noise standard deviation in m (SIM_GPS_NOISE)")
     p.add_argument("--seed", type=int, default=0)
+    _add_ardupilot_arg(p)
     add_config_args(p, default_vehicle="sim")
+
+
+def _add_ardupilot_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ardupilot", nargs="?", const="", metavar="BIN",
+                   help="the real ArduPilot Rover firmware (SITL build) as the autopilot, our world as its JSON "
+                        "physics (sitl/ardupilot.py); BIN defaults to $ARDUROVER, then ../shared/ardupilot/ardurover")
+
+
+def resolve_ardupilot(value: Optional[str]) -> Optional[str]:
+    """The firmware binary for ``--ardupilot [BIN]`` (None when not asked for); one-line error when absent."""
+    if value is None:
+        return None
+    from sitl.ardupilot import find_binary
+
+    found = find_binary(value or None)
+    if found is None:
+        raise UserError("--ardupilot: no ardurover found: give its path, set ARDUROVER=BIN, or put the SITL build "
+                        "at ../shared/ardupilot/ardurover")
+    return str(found)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -84,6 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--time-limit", type=float, help="seconds per episode (default: route length / 0.5 m/s + 10 s)")
     b.add_argument("--out", required=True, help="folder for bench.json and bench.md")
     b.add_argument("--seed", type=int, default=0)
+    _add_ardupilot_arg(b)
     add_config_args(b, default_vehicle="sim")
 
     r = sub.add_parser("route", help="write a town route as a QGC WPL 110 mission")
@@ -161,6 +182,10 @@ def main_run(args: argparse.Namespace) -> int:
     from sitl.weather import get_weather
     from sitl.world import load_town
 
+    if getattr(args, "ardupilot", None) is not None:  # the real firmware as the autopilot
+        from sitl.ardupilot import main_run_firmware
+
+        return main_run_firmware(args)
     if not args.link:
         raise UserError("no --link given: add e.g. --link udpout:127.0.0.1:14550 (where drive listens)")
     if not (0.05 <= args.speed_factor <= 100.0):
@@ -266,7 +291,8 @@ def main_bench(args: argparse.Namespace) -> int:
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     report = run_bench(args.model, suite=args.suite, towns=towns, weathers=weathers, tasks=tasks,
                        episodes_per_task=args.episodes_per_task, vehicle=args.vehicle, overrides=args.overrides,
-                       time_limit_s=args.time_limit, seed=args.seed, progress=progress)
+                       time_limit_s=args.time_limit, seed=args.seed, progress=progress,
+                       ardupilot=resolve_ardupilot(args.ardupilot))
     j, m = report.write(Path(args.out).expanduser())
     print(report.to_markdown())
     print("wrote %s and %s" % (j, m))
