@@ -110,6 +110,10 @@ def instance_ports(n: int) -> Dict[str, int]:
 
 def _port_free(port: int, kind: int) -> bool:
     with socket.socket(socket.AF_INET, kind) as s:
+        if kind == socket.SOCK_STREAM:
+            # As the firmware binds (SO_REUSEADDR): a closed connection's TIME_WAIT does not block it, a
+            # listener or a live connection's port does.
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("0.0.0.0", port))  # the firmware binds its TCP ports on all addresses
         except OSError:
@@ -256,6 +260,17 @@ def merged_params(files: Sequence[Path]) -> Dict[str, float]:
 _LIVE: List["Firmware"] = []
 
 
+def _die_with_parent() -> None:
+    """In the child before exec: SIGKILL it when we die, however we die (SIGTERM and SIGKILL of the caller
+    skip atexit, and the firmware is in its own session so that a Ctrl-C does not reach it first)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux/glibc: atexit and stop() still apply
+        pass
+
+
 @atexit.register
 def _kill_all() -> None:  # a crash of the caller must not leave a firmware holding the ports
     for fw in list(_LIVE):
@@ -344,7 +359,7 @@ class Firmware:
             os.path.join(self._workdir, "ardurover.log"), "w", encoding="utf-8")
         log.info("starting %s", " ".join(cmd))
         self.proc = subprocess.Popen(cmd, cwd=self._workdir, stdin=subprocess.DEVNULL, stdout=self._log,
-                                     stderr=subprocess.STDOUT, start_new_session=True)
+                                     stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent)
         _LIVE.append(self)
         self._rc_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -519,6 +534,18 @@ class RcInput:
         return self._v[channel - 1]
 
 
+def radio_calibration(channels) -> Dict[str, float]:
+    """RCn_MIN/TRIM/MAX/REVERSED of the steering and throttle inputs as the vehicle config calibrates them
+    (``channels.steering`` / ``channels.throttle``): the companion's overrides are PWM in that calibration,
+    and a truck's radio calibration in the ground station gives the firmware the same numbers. ArduPilot's
+    SITL defaults say 1000..2000 instead: with them a full 1900 us override is only 80% steering."""
+    out: Dict[str, float] = {}
+    for c in (channels.steering, channels.throttle):
+        out.update({"RC%d_MIN" % c.channel: c.pwm_min, "RC%d_TRIM" % c.channel: c.pwm_trim,
+                    "RC%d_MAX" % c.channel: c.pwm_max, "RC%d_REVERSED" % c.channel: int(bool(c.reversed))})
+    return out
+
+
 def home_of(town, x_m: float, y_m: float, yaw_rad: float) -> Tuple[float, float, float, float]:
     """``--home lat,lon,alt,heading`` for a truck at (x, y, yaw) in the town frame."""
     lat, lon = town.frame.to_geodetic(x_m, y_m)[:2]
@@ -529,11 +556,15 @@ class FirmwareAutopilot(Firmware):
     """The firmware in the place of ``sitl.autopilot.SimAutopilot``: ``step(dt)`` advances it and the truck,
     ``rc`` is the radio, ``companion_transport()`` is SERIAL2 for ``firmware_bridge.link.VehicleLink``."""
 
-    def __init__(self, binary: Path, vehicle: BicycleModel, town, parm_file: Optional[Path], **kw) -> None:
+    def __init__(self, binary: Path, vehicle: BicycleModel, town, parm_file: Optional[Path], channels=None,
+                 **kw) -> None:
         st = vehicle.state
         defaults = sitl_defaults_for(Path(binary))
         files = [p for p in (defaults, parm_file) if p is not None]
-        super().__init__(binary, vehicle, town.frame, home_of(town, st.x_m, st.y_m, st.yaw_rad), files, **kw)
+        extra = dict(radio_calibration(channels) if channels is not None else {})
+        extra.update(kw.pop("extra_params", None) or {})
+        super().__init__(binary, vehicle, town.frame, home_of(town, st.x_m, st.y_m, st.yaw_rad), files,
+                         extra_params=extra, **kw)
         self.rc = RcInput(self.rc_values)
 
     mode = None  # known only from its heartbeats (the link's telemetry)
@@ -668,8 +699,8 @@ def main_run_firmware(args) -> int:
     vehicle = BicycleModel()
     x, y, yaw = route.pose_at(0.0)
     vehicle.reset(x, y, yaw)
-    fw = FirmwareAutopilot(binary, vehicle, town, Path(parm) if parm else None, speedup=args.speed_factor,
-                           extra_params=extra)
+    fw = FirmwareAutopilot(binary, vehicle, town, Path(parm) if parm else None, channels=cfg.channels,
+                           speedup=args.speed_factor, extra_params=extra)
     fw.rc.set(cfg.channels.mode_channel, 1100)
     for ch, pwm in rc:
         fw.rc.set(ch, pwm)

@@ -181,7 +181,8 @@ class LockstepEpisode:
             from sitl.ardupilot import FirmwareAutopilot
 
             self.ap = self.firmware = FirmwareAutopilot(Path(ardupilot), self.vehicle, town,
-                                                        Path(parm) if parm else None, speedup=1000.0)
+                                                        Path(parm) if parm else None, channels=cfg.channels,
+                                                        speedup=1000.0)
         else:
             self.ap = SimAutopilot(self.vehicle, town.home_lat_deg, town.home_lon_deg, params_file=parm,
                                    clock=self.clock, seed=seed)

@@ -1,0 +1,175 @@
+"""The real ArduPilot Rover firmware (SITL build) with our world as its physics: it starts, takes our radio,
+arms, drives our truck, and leaves no process or port behind. Needs the binary: ``ARDUROVER=BIN`` or
+``<repo>/../shared/ardupilot/ardurover``; skipped with the reason otherwise."""
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from firmware_bridge.errors import UserError
+from firmware_bridge.link import VehicleLink
+from firmware_bridge.types import Controls
+from inference.config import load_vehicle_config
+from sitl import ardupilot as ap
+from sitl.autopilot import SimClock
+from sitl.cli import resolve_route
+from sitl.params import default_parm_file
+from sitl.vehicle import BicycleModel
+from sitl.world import load_town
+
+ROOT = Path(__file__).resolve().parent.parent.parent
+
+try:
+    BIN = ap.find_binary()
+    WHY = "no ardurover: set ARDUROVER=BIN or put the SITL build at ../shared/ardupilot/ardurover"
+except UserError as exc:
+    BIN, WHY = None, str(exc)
+pytestmark = pytest.mark.skipif(BIN is None, reason=WHY)
+
+
+class Rig:
+    """Firmware + truck + the companion's link, all on one simulated clock (as ``sitl bench`` runs it)."""
+
+    def __init__(self) -> None:
+        self.cfg = load_vehicle_config("sim", [])
+        town = load_town("town1")
+        route = resolve_route(town, "default")
+        self.vehicle = BicycleModel()
+        self.vehicle.reset(*route.pose_at(0.0))
+        self.fw = ap.FirmwareAutopilot(BIN, self.vehicle, town, default_parm_file(), channels=self.cfg.channels,
+                                       speedup=1000.0)
+        self.clock = SimClock()
+        self.link = None
+
+    def step(self) -> None:
+        self.fw.advance(0.02)
+        self.clock.advance(0.02)
+
+    def run(self, seconds: float, controls=None) -> None:
+        for _ in range(int(round(seconds / 0.05))):
+            for _ in range(2):
+                self.step()
+            self.link.poll()
+            self.link.tick()
+            if controls is not None:
+                self.link.send_controls(Controls(steer=controls[0], throttle=controls[1], engaged=True,
+                                                        t_mono_ns=self.clock()))
+
+    def until(self, predicate, seconds: float) -> bool:
+        """Run until ``predicate()`` holds, at most ``seconds`` of simulated time."""
+        for _ in range(int(round(seconds / 0.05))):
+            if predicate():
+                return True
+            self.run(0.05)
+        return predicate()
+
+    def __enter__(self):
+        self.fw.start()
+        self.link = VehicleLink(self.cfg.link, self.cfg.channels, transport=self.fw.companion_transport(),
+                                clock=self.clock, on_wait=self.step)
+        return self
+
+    def __exit__(self, *exc):
+        if self.link is not None:
+            self.link.close()
+        self.fw.stop()
+
+
+def _live_firmware(instance: int):
+    """Pids of running (not zombie) ardurover JSON processes of ``-I instance``."""
+    me = ("-I\x00%d\x00" % instance).encode()
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open("/proc/%s/cmdline" % d, "rb") as f:
+                    cmd = f.read()
+                with open("/proc/%s/stat" % d) as f:
+                    state = f.read().rsplit(")", 1)[1].split()[0]
+            except OSError:
+                continue
+            if b"ardurover" in cmd and b"JSON" in cmd and me in cmd and state != "Z":
+                out.append(int(d))
+    return out
+
+
+def test_firmware_takes_our_radio_arms_and_drives_our_truck_then_leaves_nothing():
+    with Rig() as rig:
+        fw, link = rig.fw, rig.link
+        link.connect(timeout_s=10.0)
+        tel = link.telemetry()
+        assert tel.autopilot.startswith("ArduPilot") and "ROVER" in tel.vehicle_type
+        # The radio reaches its RC input: autonomy switch on ch7, mode switch on ch8 (our parm: low = MANUAL,
+        # middle = HOLD).
+        tel = link.telemetry
+        fw.rc.set(7, 1900)
+        fw.rc.set(8, 1500)
+        assert rig.until(lambda: tel().rc_channels_pwm[6:8] == (1900, 1500), 10.0), tel().rc_channels_pwm
+        assert rig.until(lambda: tel().mode == "HOLD", 2.0), tel().mode
+        fw.rc.set(8, 1100)
+        assert rig.until(lambda: tel().mode == "MANUAL", 2.0), tel().mode
+        assert fw.frame_rate == ap.PHYSICS_RATE_HZ  # our SIM_RATE_HZ reached it (after its boot)
+        ap.arm_when_ready(link, rig.step, ready=lambda: ap.position_settled(link, fw))
+        rig.run(0.5)
+        assert link.telemetry().armed and link.engagement() == (True, "engaged")
+        # Drives under our physics: throttle override -> SERVO3 -> our ESC model; its EKF follows our truck.
+        x0, y0, yaw0 = rig.vehicle.state.x_m, rig.vehicle.state.y_m, rig.vehicle.state.yaw_rad
+        rig.run(5.0, controls=(0.0, 0.4))
+        st = rig.vehicle.state
+        assert math.hypot(st.x_m - x0, st.y_m - y0) > 3.0 and st.speed_mps > 0.5
+        assert fw.pwm[fw.servo_map.throttle.channel - 1] > fw.servo_map.throttle.pwm_trim
+        assert abs(ap_wrap(st.yaw_rad - yaw0)) < math.radians(5)
+        assert ap.position_settled(link, fw, within_m=2.0)
+        assert link.telemetry().ground_speed_mps == pytest.approx(st.speed_mps, abs=0.3)
+        # Steering right (+) turns the truck clockwise (ENU yaw decreases).
+        yaw1 = st.yaw_rad
+        rig.run(1.0, controls=(0.8, 0.3))
+        assert ap_wrap(rig.vehicle.state.yaw_rad - yaw1) < -math.radians(20)
+        n, proc = fw.instance_used, fw.proc
+    assert proc.poll() is not None  # killed and reaped
+    assert ap.instance_free(n)  # no port left behind
+
+
+def ap_wrap(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+def _free_udp() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL])
+def test_sitl_run_ardupilot_ends_its_firmware_however_it_is_stopped(tmp_path, how):
+    log = open(tmp_path / "sitl.log", "w")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.Popen([sys.executable, "-m", "sitl", "run", "--ardupilot", str(BIN), "--camera-port", "0",
+                          "--link", "udpout:127.0.0.1:%d" % _free_udp(), "--speed-factor", "5", "--duration", "120",
+                          "-v"], stdout=subprocess.PIPE, stderr=log, text=True, cwd=str(ROOT), env=env,
+                         start_new_session=True)
+    try:
+        line = p.stdout.readline()
+        assert line.strip() == "READY", (tmp_path / "sitl.log").read_text()[-2000:]
+        text = (tmp_path / "sitl.log").read_text()
+        n = int(text.split(" -I ", 1)[1].split()[0])
+        assert not ap.instance_free(n)  # the firmware holds its ports
+        p.send_signal(how)
+        p.wait(timeout=15)
+        deadline = time.monotonic() + 5.0
+        while not ap.instance_free(n) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert ap.instance_free(n)
+        assert not _live_firmware(n)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        log.close()
