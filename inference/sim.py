@@ -299,7 +299,8 @@ def main(args: Any, cfg: VehicleConfig) -> int:
         link.set_mode(mode)
         start = next((it for it in items if it.is_navigation), None)
         if start is not None:  # like a driver: wait for the GPS position before arming and driving
-            _wait_position(link, start.lat_deg, start.lon_deg, timeout_s=90.0)
+            _wait_position(link, start.lat_deg, start.lon_deg, timeout_s=150.0 if firmware is not None else 90.0,
+                           need_ekf=firmware is not None)
         _arm_when_ready(link, timeout_s=90.0 if firmware is not None else 30.0)
         route = load_route_source("autopilot", link, cfg.route)
         camera = open_camera(cfg.camera.source, cfg.camera)
@@ -332,9 +333,15 @@ def main(args: Any, cfg: VehicleConfig) -> int:
     return 0 if report.get("goal_reached") else 1
 
 
-def _wait_position(link: Any, lat_deg: float, lon_deg: float, timeout_s: float, within_m: float = 2.0) -> None:
-    """Wait until the autopilot's position is within ``within_m`` of the truck's start (the real firmware's
-    EKF takes ~20 s after boot to use the GPS; before that its position is off)."""
+# EKF_STATUS_REPORT.flags: ESTIMATOR_POS_HORIZ_ABS, ESTIMATOR_CONST_POS_MODE.
+_EKF_POS_HORIZ_ABS, _EKF_CONST_POS_MODE = 16, 128
+
+
+def _wait_position(link: Any, lat_deg: float, lon_deg: float, timeout_s: float, within_m: float = 2.0,
+                   need_ekf: bool = False) -> None:
+    """Wait until the autopilot's position is within ``within_m`` of the truck's start and, with ``need_ekf``
+    (the real firmware), its EKF fuses the GPS: ArduPilot's EKF3 does ~40 s after boot, and until then
+    reports the GPS's own 5 Hz position and speed (DCM fallback), 0.3 s behind the truck."""
     from inference.geodesy import distance_m
 
     deadline = time.monotonic() + timeout_s
@@ -342,11 +349,15 @@ def _wait_position(link: Any, lat_deg: float, lon_deg: float, timeout_s: float, 
         tel = link.telemetry()
         d = (distance_m(tel.lat_deg, tel.lon_deg, lat_deg, lon_deg)
              if tel.position_t_ns and tel.fix_type >= 3 and tel.lat_deg == tel.lat_deg else None)
-        if d is not None and d <= within_m:
+        ekf = link.latest("EKF_STATUS_REPORT")
+        flags = int(ekf[0].flags) if ekf else 0
+        ekf_ok = not need_ekf or (bool(flags & _EKF_POS_HORIZ_ABS) and not flags & _EKF_CONST_POS_MODE)
+        if d is not None and d <= within_m and ekf_ok:
             return
         if time.monotonic() >= deadline:
-            raise UserError("the autopilot's position is %s from the route's start after %.0f s: check its GPS "
-                            "and EKF (sitl.log)" % ("%.1f m" % d if d is not None else "unknown", timeout_s))
+            raise UserError("the autopilot's position is %s from the route's start%s after %.0f s: check its GPS "
+                            "and EKF (sitl.log)" % ("%.1f m" % d if d is not None else "unknown",
+                                                    "" if ekf_ok else " and its EKF does not use the GPS", timeout_s))
         time.sleep(0.5)
 
 

@@ -579,13 +579,27 @@ class FirmwareAutopilot(Firmware):
 # Right after its boot the firmware answers a mission upload with MAV_MISSION_NO_SPACE (measured: refused at
 # 0 s, accepted at 5 s of simulated time): ``sitl run --ardupilot`` runs it this long before READY.
 BOOT_SETTLE_S = 5.0
-# Simulated seconds the firmware gets to pass its pre-arm checks (GPS lock, EKF aligned and using GPS):
-# about 10-25 s in SITL.
-ARM_READY_TIMEOUT_S = 90.0
+# Simulated seconds the firmware gets to use the GPS in its EKF and pass its pre-arm checks: measured 42 s
+# after boot (GPS lock ~10 s, then EKF3's GPS checks), the IMUs agree after ~12 s.
+ARM_READY_TIMEOUT_S = 120.0
+
+
+# EKF_STATUS_REPORT.flags (ESTIMATOR_STATUS_FLAGS): an absolute horizontal position, not constant-position mode.
+EKF_POS_HORIZ_ABS, EKF_CONST_POS_MODE = 16, 128
+
+
+def ekf_uses_gps(link) -> bool:
+    """The firmware's EKF has an absolute horizontal position (it fuses the GPS). Until then ArduPilot's AHRS
+    reports the DCM fallback: the GPS's own position and velocity, at its 5 Hz and 100 ms late."""
+    got = link.latest("EKF_STATUS_REPORT")
+    flags = int(got[0].flags) if got else 0
+    return bool(flags & EKF_POS_HORIZ_ABS) and not flags & EKF_CONST_POS_MODE
 
 
 def position_settled(link, firmware: "Firmware", within_m: float = 1.5) -> bool:
-    """The firmware's EKF uses GPS: its reported position is within ``within_m`` of the truck's."""
+    """The firmware's EKF uses GPS and its reported position is within ``within_m`` of the truck's."""
+    if not ekf_uses_gps(link):
+        return False
     tel = link.telemetry()
     if not (tel.position_t_ns and math.isfinite(tel.lat_deg) and tel.fix_type >= 3):
         return False
