@@ -116,8 +116,8 @@ def test_firmware_takes_our_radio_arms_and_drives_our_truck_then_leaves_nothing(
         assert rig.until(lambda: tel().mode == "MANUAL", 2.0), tel().mode
         assert fw.frame_rate == ap.PHYSICS_RATE_HZ  # our SIM_RATE_HZ reached it (after its boot)
         ap.arm_when_ready(link, rig.step, ready=lambda: ap.position_settled(link, fw))
-        rig.run(0.5)
-        assert link.telemetry().armed and link.engagement() == (True, "engaged")
+        assert rig.until(lambda: tel().armed, 3.0)  # its next heartbeat says so
+        assert link.engagement() == (True, "engaged")
         # Drives under our physics: throttle override -> SERVO3 -> our ESC model; its EKF follows our truck.
         x0, y0, yaw0 = rig.vehicle.state.x_m, rig.vehicle.state.y_m, rig.vehicle.state.yaw_rad
         rig.run(5.0, controls=(0.0, 0.4))
@@ -173,3 +173,24 @@ def test_sitl_run_ardupilot_ends_its_firmware_however_it_is_stopped(tmp_path, ho
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
         log.close()
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_drive_sim_with_the_real_firmware_reaches_the_goal_of_a_short_route(tmp_path, venv_bin):
+    """``drive --sim --ardupilot`` in real time: ~45 s until the firmware's EKF uses the GPS, then the
+    shortest straight task of town1 (slow: ~3 minutes; the lockstep test above drives engaged in the
+    default run)."""
+    from sitl.bench import make_tasks
+
+    town = load_town("town1")
+    task = min((t for t in make_tasks(town, "corl2017", 5, 0) if t.name == "straight"), key=lambda t: t.length_m)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([str(venv_bin / "drive"), "--sim", "--ardupilot", str(BIN), "--route",
+                        "%s,%s" % (task.start, task.goal), "--duration", "240", "--out", str(tmp_path / "run")],
+                       capture_output=True, text=True, env=env, cwd=str(ROOT), timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    import json
+
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["goal_reached"] and summary["engaged_steps"] > 0
