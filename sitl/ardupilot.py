@@ -423,11 +423,8 @@ class Firmware:
         if self._log is not None:
             self._log.close()
             self._log = None
-        if self._workdir is not None:
-            if self.log_path is None:
-                shutil.rmtree(self._workdir, ignore_errors=True)
-            else:
-                shutil.rmtree(self._workdir, ignore_errors=True)
+        if self._workdir is not None:  # its eeprom.bin and logs: every start is a fresh firmware
+            shutil.rmtree(self._workdir, ignore_errors=True)
             self._workdir = None
         if self in _LIVE:
             _LIVE.remove(self)

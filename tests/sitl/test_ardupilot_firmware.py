@@ -194,3 +194,18 @@ def test_drive_sim_with_the_real_firmware_reaches_the_goal_of_a_short_route(tmp_
 
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["goal_reached"] and summary["engaged_steps"] > 0
+
+
+def test_bench_episode_drives_engaged_in_lockstep_with_the_firmware():
+    """``sitl bench --ardupilot``: one straight episode, cut to 12 s of driving; the bundled model drives
+    engaged and the truck makes progress along the route on the one simulated clock."""
+    from sitl.bench import run_bench
+
+    model = ROOT / "models" / "zoo" / "cil_sim.onnx"
+    if not model.is_file():
+        pytest.skip("no bundled model (models/zoo/cil_sim.onnx)")
+    rep = run_bench(str(model), towns=["town1"], weathers=["clear_noon"], tasks=["straight"], episodes_per_task=1,
+                    time_limit_s=12.0, ardupilot=str(BIN))
+    (e,) = rep.episodes
+    assert e.outcome in ("timeout", "success") and e.engaged_steps > 0.8 * e.steps
+    assert e.progress_m > 2.0 and e.sim_s == pytest.approx(12.0, abs=0.1)
