@@ -607,14 +607,12 @@ def position_settled(link, firmware: "Firmware", within_m: float = 1.5) -> bool:
     return math.hypot(dn, de) <= within_m
 
 
-def arm_when_ready(link, advance_one, timeout_s: float = ARM_READY_TIMEOUT_S, retry_s: float = 1.0,
+def arm_when_ready(link, advance_one, clock, timeout_s: float = ARM_READY_TIMEOUT_S, retry_s: float = 1.0,
                    ready=None) -> None:
     """Arm through ``link`` (normal arming: the pre-arm checks apply), retrying each ``retry_s`` of simulated
-    time; ``advance_one()`` moves the lockstep one autopilot step; ``ready()`` (e.g. :func:`position_settled`)
-    must hold first, as a driver waits for the GPS before arming. UserError with the last refusal."""
-    from firmware_bridge.errors import UserError as _UE
-
-    clock = link._clock
+    time; ``advance_one()`` moves the lockstep one autopilot step and ``clock()`` is the link's simulated
+    clock (ns); ``ready()`` (e.g. :func:`position_settled`) must hold first, as a driver waits for the
+    GPS before arming. UserError with the last refusal."""
     start = clock()
     while ready is not None and not ready():
         if (clock() - start) / 1e9 > timeout_s:
@@ -627,7 +625,7 @@ def arm_when_ready(link, advance_one, timeout_s: float = ARM_READY_TIMEOUT_S, re
         try:
             link.arm(True, timeout_s=2.0)
             return
-        except _UE as exc:
+        except UserError as exc:
             if (clock() - start) / 1e9 > timeout_s:
                 raise UserError("the ArduPilot firmware did not arm within %.0f s simulated: %s" % (timeout_s, exc)) \
                     from None

@@ -255,7 +255,8 @@ class LockstepEpisode:
             from sitl.ardupilot import arm_when_ready, position_settled
 
             # Like a driver: wait for the EKF to use GPS, then arm (its pre-arm checks apply).
-            arm_when_ready(self.link, self._advance_one, ready=lambda: position_settled(self.link, self.firmware))
+            arm_when_ready(self.link, self._advance_one, self.clock,
+                           ready=lambda: position_settled(self.link, self.firmware))
         else:
             self.link.arm(True, timeout_s=3.0)
         if self.ap.mode not in self.cfg.link.allowed_modes:

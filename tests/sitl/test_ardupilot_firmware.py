@@ -115,7 +115,7 @@ def test_firmware_takes_our_radio_arms_and_drives_our_truck_then_leaves_nothing(
         fw.rc.set(8, 1100)
         assert rig.until(lambda: tel().mode == "MANUAL", 2.0), tel().mode
         assert fw.frame_rate == ap.PHYSICS_RATE_HZ  # our SIM_RATE_HZ reached it (after its boot)
-        ap.arm_when_ready(link, rig.step, ready=lambda: ap.position_settled(link, fw))
+        ap.arm_when_ready(link, rig.step, rig.clock, ready=lambda: ap.position_settled(link, fw))
         assert rig.until(lambda: tel().armed, 3.0)  # its next heartbeat says so
         assert link.engagement() == (True, "engaged")
         # Drives under our physics: throttle override -> SERVO3 -> our ESC model; its EKF follows our truck.
