@@ -175,12 +175,10 @@ def test_sitl_run_ardupilot_ends_its_firmware_however_it_is_stopped(tmp_path, ho
         log.close()
 
 
-@pytest.mark.slow
 @pytest.mark.e2e
 def test_drive_sim_with_the_real_firmware_reaches_the_goal_of_a_short_route(tmp_path, venv_bin):
     """``drive --sim --ardupilot`` in real time: ~45 s until the firmware's EKF uses the GPS, then the
-    shortest straight task of town1 (slow: ~3 minutes; the lockstep test above drives engaged in the
-    default run)."""
+    shortest straight task of town1 (31.9 m); 123 s on the shared 2-core machine."""
     from sitl.bench import make_tasks
 
     town = load_town("town1")
