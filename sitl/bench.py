@@ -324,6 +324,7 @@ class BenchReport:
     model: str
     suite: str
     episodes: List[EpisodeResult] = field(default_factory=list)
+    autopilot: str = "sitl.autopilot"  # or "ardupilot:BIN", the real firmware (sitl bench --ardupilot)
     created: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%S%z"))
 
     def table(self) -> List[Dict[str, object]]:
@@ -364,7 +365,7 @@ class BenchReport:
                 for k in keys}
 
     def to_json(self) -> Dict[str, object]:
-        return {"model": self.model, "suite": self.suite, "created": self.created,
+        return {"model": self.model, "suite": self.suite, "autopilot": self.autopilot, "created": self.created,
                 "realtime_factor": round(self.realtime_factor(), 2),
                 "cpu_realtime_factor": round(self.cpu_realtime_factor(), 2), "stage_ms_per_step": self.stage_ms(),
                 "table": self.table(),
@@ -372,8 +373,9 @@ class BenchReport:
 
     def to_markdown(self) -> str:
         lines = ["# Closed-loop benchmark: %s" % self.suite, "",
-                 "model `%s`, %s, %d episodes, real-time factor %.1fx (simulated s per wall s; %.1fx per CPU s)"
-                 % (self.model, self.created, len(self.episodes), self.realtime_factor(),
+                 "model `%s`, autopilot `%s`, %s, %d episodes, real-time factor %.1fx (simulated s per wall s; "
+                 "%.1fx per CPU s)"
+                 % (self.model, self.autopilot, self.created, len(self.episodes), self.realtime_factor(),
                     self.cpu_realtime_factor()), "",
                  "wall ms per drive step: " + ", ".join("%s %.2f" % kv for kv in self.stage_ms().items()), "",
                  "| task | town | weather | episodes | success | rate | off-road | collision | timeout | stopped |",
@@ -412,7 +414,8 @@ def run_bench(model_path: str, *, suite: str = "corl2017", towns: Sequence[str] 
     cfg = load_vehicle_config(vehicle, ["policy.providers=[\"CPUExecutionProvider\"]"] + list(overrides))
     policy = Policy(model_path, cfg.policy)
     policy.warmup()
-    report = BenchReport(model=str(model_path), suite=suite)
+    report = BenchReport(model=str(model_path), suite=suite,
+                         autopilot="ardupilot:%s" % ardupilot if ardupilot else "sitl.autopilot")
     for town_name in towns:
         town = load_town(town_name)
         chosen = make_tasks(town, suite, episodes_per_task, seed)

@@ -6,6 +6,8 @@
   sitl bench --model model.onnx --suite corl2017 --towns town1,town2 --weathers train --episodes-per-task 5 --out DIR
   sitl route --town town1 --route default --out route.waypoints
   sitl map --town town1 --out DIR
+  sitl --ardupilot [BIN] ... / sitl bench --ardupilot [BIN] ...   the real ArduPilot firmware as the autopilot
+      (BIN defaults to $ARDUROVER, then ../shared/ardupilot/ardurover; docs/ardupilot.md)
 
 ``sitl`` (= ``sitl run``) steps the simulated autopilot and truck at 50 Hz (ArduPilot Rover's loop rate;
 the vehicle model sub-steps at 100 Hz) against the wall clock times ``--speed-factor``, serves MAVLink on
