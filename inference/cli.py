@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="serve the read-only live view (camera, command, controls, branches, map, timing) on "
                         "localhost:PORT or HOST:PORT (0 = a free port); off by default, on with --sim "
                         "(--web off to disable)")
+    p.add_argument("--ardupilot", nargs="?", const="", metavar="BIN",
+                   help="with --sim: the real ArduPilot Rover SITL firmware as the autopilot "
+                        "(default $ARDUROVER, then ../shared/ardupilot/ardurover)")
     p.add_argument("--run-log", metavar="FILE", help="JSONL log of every step (overrides loop.run_log)")
     add_config_args(p, default_vehicle=None)
     return p
