@@ -24,6 +24,7 @@ from firmware_bridge.config import ChannelConfig, LinkConfig, ServoChannel
 from firmware_bridge.errors import UserError
 from firmware_bridge.mission import MissionDownload, MissionUpload, navigation_items
 from firmware_bridge.pwm import value_to_pwm
+from firmware_bridge.rc import SwitchFilter
 from firmware_bridge.signing import enable_signing, load_key
 from firmware_bridge.tlog import TlogWriter
 from firmware_bridge.transport import Transport, open_transport
@@ -162,6 +163,7 @@ class VehicleLink:
         self._gate_reason = ""
         self._stats = {k: 0 for k in LinkStats.__dataclass_fields__}
         self._warned_bad_ns = 0
+        self._switch = SwitchFilter(channels.autonomy_switch_channel, channels.autonomy_switch_threshold_pwm)
 
     # ------------------------------------------------------------------ plumbing
 
@@ -362,8 +364,10 @@ class VehicleLink:
 
     def _on_rc_channels(self, msg, now: int) -> None:
         count = msg.chancount if 0 < msg.chancount <= 18 else 18
-        self._tel["rc_channels_pwm"] = tuple(int(getattr(msg, f"chan{i}_raw")) for i in range(1, count + 1))
+        chans = tuple(int(getattr(msg, f"chan{i}_raw")) for i in range(1, count + 1))
+        self._tel["rc_channels_pwm"] = chans
         self._tel["rc_t_ns"] = now
+        self._switch.update(chans, now)
 
     def _on_sys_status(self, msg, now: int) -> None:
         volts = math.nan if msg.voltage_battery == mh.UINT16_MAX else msg.voltage_battery / 1000.0
@@ -694,8 +698,8 @@ class VehicleLink:
             alive = self._alive(now)
             armed = self._tel.get("armed", False)
             mode = self._tel.get("mode", "")
-            rc = self._tel.get("rc_channels_pwm", ())
             rc_t = self._tel.get("rc_t_ns", 0)
+            switch_on, switch_why = self._switch.state()
         if not alive:
             return False, "link lost"
         if not armed:
@@ -703,15 +707,11 @@ class VehicleLink:
         allowed_modes = tuple(m.upper() for m in self.cfg.allowed_modes)
         if mode.upper() not in allowed_modes:
             return False, f"mode {mode} not in {'/'.join(allowed_modes)}"
-        ch = self.channels.autonomy_switch_channel
         # RC input older than the heartbeat timeout is as good as none (receiver or stream lost).
-        rc_fresh = rc_t and (now - rc_t) <= self.cfg.heartbeat_timeout_s * 1e9
-        pwm = rc[ch - 1] if rc_fresh and 1 <= ch <= len(rc) and rc[ch - 1] not in (0, mh.UINT16_MAX) else None
-        if pwm is None:
-            return False, f"no RC input on autonomy switch ch{ch}"
-        if pwm <= self.channels.autonomy_switch_threshold_pwm:
-            return False, f"autonomy switch off (ch{ch} {pwm} us)"
-        return True, "engaged"
+        if not (rc_t and (now - rc_t) <= self.cfg.heartbeat_timeout_s * 1e9):
+            return False, f"no RC input on autonomy switch ch{self.channels.autonomy_switch_channel}"
+        # Range, off-at-once and on-only-when-held: firmware_bridge/rc.py.
+        return switch_on, switch_why
 
     def send_controls(self, controls: Controls) -> Controls:
         """Send ``controls`` if engagement allows it, a release otherwise; returns what was sent."""

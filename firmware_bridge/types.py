@@ -8,6 +8,8 @@ import math
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
+from firmware_bridge.rc import plausible_pwm
+
 NAN = float("nan")
 
 
@@ -57,10 +59,11 @@ class Telemetry:
         return self.fix_type >= 3 and math.isfinite(self.lat_deg) and math.isfinite(self.lon_deg)
 
     def rc_pwm(self, channel: int) -> Optional[int]:
-        """PWM of RC input ``channel`` (1-based), or None when not received or not present."""
+        """PWM of RC input ``channel`` (1-based), or None when not received, not present or a value no
+        receiver reports (firmware_bridge/rc.py)."""
         if 1 <= channel <= len(self.rc_channels_pwm):
             pwm = self.rc_channels_pwm[channel - 1]
-            return pwm if pwm not in (0, 65535) else None
+            return pwm if plausible_pwm(pwm) else None
         return None
 
 

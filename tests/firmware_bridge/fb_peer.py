@@ -259,5 +259,5 @@ class Rig:
 
     def connect(self):
         self.link.connect(timeout_s=3.0)
-        self.pump(0.3)  # first telemetry in
+        self.pump(0.5)  # first telemetry in, and the autonomy switch held long enough (firmware_bridge/rc.py)
         return self
