@@ -4,7 +4,7 @@ Each field's ``metadata`` may carry ``min``/``max``/``choices`` that the loader 
 Defaults are those of the Traxxas Maxx on an ArduPilot Rover Pixhawk (see deploy/vehicles/maxx.toml).
 """
 from dataclasses import dataclass, field
-from typing import Any, Dict, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 
 def spec(default: Any, *, min: Any = None, max: Any = None, choices: Any = None, help: str = "") -> Any:
@@ -70,3 +70,46 @@ class LimitsConfig:
     # A frame older than this many loop periods is stale (ARCHITECTURE: > 3 loop periods).
     stale_frame_periods: float = spec(3.0, min=1.0, max=100.0)
     telemetry_timeout_s: float = spec(0.5, min=0.05, max=10.0)
+
+
+# A half range (trim to an end point) narrower than this is not a calibration: hobby servos and ESCs span
+# ~400 us each side of trim, a deadband is ~5-10 us, and a typo (1500 for 1050) lands here.
+MIN_HALF_SPAN_US = 100
+
+
+def channel_problem(channels: ChannelConfig) -> Optional[Tuple[str, str]]:
+    """(key, what is wrong and the fix) for the first calibration the bridge must not drive with, or None.
+
+    The range checks of each field cannot see these: they are relations between fields.
+    """
+    for name in ("steering", "throttle"):
+        ch = getattr(channels, name)
+        key = "channels." + name
+        if ch.pwm_min >= ch.pwm_max:
+            return (key + ".pwm_min", "pwm_min %d is not below pwm_max %d: swapped end points would turn "
+                    "forward into reverse; copy RC%d_MIN/RC%d_MAX from the autopilot"
+                    % (ch.pwm_min, ch.pwm_max, ch.channel, ch.channel))
+        if not ch.pwm_min < ch.pwm_trim < ch.pwm_max:
+            return (key + ".pwm_trim", "pwm_trim %d is outside pwm_min..pwm_max (%d..%d): copy RC%d_TRIM from "
+                    "the autopilot" % (ch.pwm_trim, ch.pwm_min, ch.pwm_max, ch.channel))
+        if min(ch.pwm_trim - ch.pwm_min, ch.pwm_max - ch.pwm_trim) < MIN_HALF_SPAN_US:
+            return (key + ".pwm_trim", "pwm_trim %d is within %d us of an end point (%d..%d): not a calibration; "
+                    "copy RC%d_MIN/TRIM/MAX from the autopilot"
+                    % (ch.pwm_trim, MIN_HALF_SPAN_US, ch.pwm_min, ch.pwm_max, ch.channel))
+    st, th = channels.steering.channel, channels.throttle.channel
+    if st == th:
+        return ("channels.throttle.channel", "steering and throttle are both on channel %d: give each its own "
+                "RC input (RCMAP_ROLL / RCMAP_THROTTLE)" % st)
+    sw = channels.autonomy_switch_channel
+    if sw in (st, th):
+        return ("channels.autonomy_switch_channel", "channel %d is also the %s channel the companion overrides: "
+                "the switch must be a radio channel nobody overrides (e.g. 7)" % (sw, "steering" if sw == st else "throttle"))
+    mode = channels.mode_channel
+    if mode in (st, th):
+        return ("channels.mode_channel", "channel %d is also the %s channel the companion overrides: its "
+                "override would change the flight mode; set MODE_CH's channel (e.g. 8)"
+                % (mode, "steering" if mode == st else "throttle"))
+    if mode == sw:
+        return ("channels.autonomy_switch_channel", "channel %d is also the mode channel: one switch cannot both "
+                "pick the mode and allow autonomy; put the autonomy switch on its own channel" % sw)
+    return None

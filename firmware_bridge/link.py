@@ -20,7 +20,7 @@ from typing import Callable, Deque, Dict, List, Optional, Tuple
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from firmware_bridge import mavlink_helpers as mh
-from firmware_bridge.config import ChannelConfig, LinkConfig, ServoChannel
+from firmware_bridge.config import ChannelConfig, LinkConfig, ServoChannel, channel_problem
 from firmware_bridge.errors import UserError
 from firmware_bridge.mission import MissionDownload, MissionUpload, navigation_items
 from firmware_bridge.pwm import value_to_pwm
@@ -127,6 +127,9 @@ class VehicleLink:
         clock: Callable[[], int] = time.monotonic_ns,
         on_wait: Optional[Callable[[], None]] = None,
     ) -> None:
+        problem = channel_problem(channels)
+        if problem is not None:  # the loader refuses these already; a link built by hand must too
+            raise UserError(f"{problem[0]}: {problem[1]}")
         self.cfg = link_cfg
         self.channels = channels
         self._clock = clock

@@ -15,14 +15,20 @@ def _clamp_unit(value: float) -> float:
 
 
 def value_to_pwm(value: float, ch: ServoChannel) -> int:
-    """``value`` in [-1, 1] (clamped; NaN -> 0) to PWM: 0 -> trim, +1 -> max, -1 -> min (swapped when reversed)."""
+    """``value`` in [-1, 1] (clamped; NaN -> 0) to PWM: 0 -> trim, +1 -> max, -1 -> min (swapped when reversed).
+
+    Whatever the calibration, the sign survives: a value >= 0 never lands on the -1 side of trim (below
+    trim, above it when reversed), so the reverse lockout upstream holds at the PWM the autopilot gets.
+    A half range that is inverted (an end point on the wrong side of trim) maps to trim. The config
+    loader refuses such calibrations (``config.channel_problem``); this is the last line behind it.
+    """
     v = _clamp_unit(value)
     if ch.reversed:
         v = -v
     if v >= 0.0:
-        pwm = ch.pwm_trim + v * (ch.pwm_max - ch.pwm_trim)
+        pwm = ch.pwm_trim + v * max(0, ch.pwm_max - ch.pwm_trim)
     else:
-        pwm = ch.pwm_trim + v * (ch.pwm_trim - ch.pwm_min)
+        pwm = ch.pwm_trim + v * max(0, ch.pwm_trim - ch.pwm_min)
     return int(round(pwm))
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, Mapping, Optional, Tuple
 
-from firmware_bridge.config import ChannelConfig, LimitsConfig, LinkConfig, spec
+from firmware_bridge.config import ChannelConfig, LimitsConfig, LinkConfig, channel_problem, spec
 from firmware_bridge.errors import UserError
 
 if sys.version_info >= (3, 11):
@@ -299,4 +299,8 @@ def load_vehicle_config(path: Optional[str] = None, overrides: Iterable[str] = (
     if overrides:
         data = apply_overrides(data, overrides)
         where = where + " with --set"
-    return build(VehicleConfig, data, where)
+    cfg = build(VehicleConfig, data, where)
+    problem = channel_problem(cfg.channels)
+    if problem is not None:
+        raise UserError("%s: %s: %s" % (where, problem[0], problem[1]))
+    return cfg

@@ -89,3 +89,24 @@ def test_binary_file(tmp_path):
 def test_bad_overrides(item, needle):
     with pytest.raises(UserError, match=needle):
         load_vehicle_config("sim", [item])
+
+
+@pytest.mark.parametrize("text,needle", [
+    ("[channels.throttle]\npwm_min = 1900\npwm_max = 1100\n", "bad.toml: channels.throttle.pwm_min: pwm_min 1900 "
+     "is not below pwm_max 1100"),
+    ("[channels.steering]\npwm_trim = 2000\n", "bad.toml: channels.steering.pwm_trim: pwm_trim 2000 is outside"),
+    ("[channels.steering]\nchannel = 3\n", "bad.toml: channels.throttle.channel: steering and throttle are both "
+     "on channel 3"),
+    ("[channels]\nautonomy_switch_channel = 3\n", "bad.toml: channels.autonomy_switch_channel: channel 3 is also "
+     "the throttle channel"),
+    ("[channels]\nmode_channel = 1\n", "bad.toml: channels.mode_channel: channel 1 is also the steering channel"),
+])
+def test_calibration_cross_checks_name_file_and_key(tmp_path, text, needle):
+    with pytest.raises(UserError) as exc:
+        load_vehicle_config(_write(tmp_path, text))
+    assert needle in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_calibration_cross_check_sees_set_overrides():
+    with pytest.raises(UserError, match=r"maxx.toml with --set: channels.throttle.pwm_trim"):
+        load_vehicle_config("maxx", ["channels.throttle.pwm_trim=1000"])
