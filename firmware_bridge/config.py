@@ -30,7 +30,7 @@ class LinkConfig:
     source_system: int = spec(255, min=1, max=255)
     # 191 = MAV_COMP_ID_ONBOARD_COMPUTER
     source_component: int = spec(191, min=1, max=255)
-    heartbeat_timeout_s: float = spec(1.5, min=0.1, max=30.0, help="link is dead after this long without an autopilot heartbeat")
+    heartbeat_timeout_s: float = spec(1.5, min=0.1, max=30.0, help="link is dead after this long without any message from the autopilot")
     connect_timeout_s: float = spec(10.0, min=0.5, max=300.0)
     telemetry_rate_hz: float = spec(10.0, min=0.5, max=50.0)
     control_message: str = spec("rc_override", choices=("rc_override", "manual_control"))

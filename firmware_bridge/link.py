@@ -49,6 +49,11 @@ REASON_GRACE_S = 0.3
 # Poll period of the receive thread when nothing arrives: bounds tick() latency (command retries,
 # heartbeat jitter) to 20 ms.
 THREAD_READ_TIMEOUT_S = 0.02
+# Heartbeats carry armed and mode. Liveness is judged by any message from the autopilot (10 Hz telemetry,
+# so link.heartbeat_timeout_s holds many of them), but the armed/mode state is only as good as the last
+# heartbeat: this long without one (5 of its 1 Hz periods; = ArduPilot's default FS_GCS_TIMEOUT) ends
+# engagement even while telemetry flows. One or two lost heartbeats (30 % loss) never do.
+HEARTBEAT_STATE_MAX_AGE_S = 5.0
 # Recent STATUSTEXTs kept for error messages.
 STATUSTEXT_KEEP = 32
 # Below this ground speed the velocity vector's direction is GPS noise (u-blox M8 speed accuracy ~0.05 m/s rms,
@@ -302,6 +307,7 @@ class VehicleLink:
                 key = f"{typ} from {src[0]}/{src[1]}"
                 self._heard[key] = self._heard.get(key, 0) + 1
                 return True
+            self._heard_from_target(now)
             self._latest[typ] = (msg, now)
             handler = getattr(self, "_on_" + typ.lower(), None)
             if handler is not None:
@@ -321,12 +327,17 @@ class VehicleLink:
                 src[0], src[1], mh.enum_name("MAV_TYPE", msg.type), mh.enum_name("MAV_AUTOPILOT", msg.autopilot))
             self._heard[key] = self._heard.get(key, 0) + 1
             return
-        prev = self._tel.get("heartbeat_t_ns", 0)
-        gap_s = (now - prev) / 1e9 if prev else 0.0
+        self._heard_from_target(now)
         self._latest["HEARTBEAT"] = (msg, now)
         self._tel["heartbeat_t_ns"] = now
         self._tel["armed"] = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
         self._tel["mode"] = mh.mode_name(self._autopilot, msg.custom_mode)
+
+    def _heard_from_target(self, now: int) -> None:
+        """Any message from the autopilot: liveness, and a reconnect when the link was dead before it."""
+        prev = self._tel.get("rx_t_ns", 0)
+        self._tel["rx_t_ns"] = now
+        gap_s = (now - prev) / 1e9 if prev else 0.0
         if self._connected and prev and gap_s > self.cfg.heartbeat_timeout_s:
             self._on_reconnect(gap_s, now)
 
@@ -334,7 +345,7 @@ class VehicleLink:
         """Heartbeats resumed after a gap (autopilot reboot, cable, radio): its stream rates are
         back to defaults and its mission may have changed, so ask again for both."""
         self._stats["reconnects"] += 1
-        log.warning("autopilot heartbeats resumed after %.1f s: re-requesting rates%s", gap_s,
+        log.warning("autopilot heard again after %.1f s of silence: re-requesting rates%s", gap_s,
                     " and re-checking the mission" if self._mission is not None else "")
         self._start_rate_requests(now)
         if self._mission is not None and self._resync_download is None:
@@ -421,7 +432,8 @@ class VehicleLink:
             self._finish_resync()
             alive = self._alive(now)
             if self._was_alive and not alive:
-                log.warning("link lost: no autopilot heartbeat for %.1f s", self.cfg.heartbeat_timeout_s)
+                log.warning("link lost: nothing from the autopilot for %.1f s (or no heartbeat for %.1f s)",
+                            self.cfg.heartbeat_timeout_s, max(HEARTBEAT_STATE_MAX_AGE_S, self.cfg.heartbeat_timeout_s))
             self._was_alive = alive
 
     def _send_command(self, op: _CommandOp, now: int) -> None:
@@ -655,8 +667,12 @@ class VehicleLink:
     # ------------------------------------------------------------------ telemetry
 
     def _alive(self, now: int) -> bool:
+        """A message from the autopilot within heartbeat_timeout_s and its armed/mode state (the heartbeat)
+        younger than HEARTBEAT_STATE_MAX_AGE_S (or the timeout, if longer)."""
+        rx = self._tel.get("rx_t_ns", 0)
         hb = self._tel.get("heartbeat_t_ns", 0)
-        return bool(hb) and (now - hb) <= self.cfg.heartbeat_timeout_s * 1e9
+        hb_max_ns = max(HEARTBEAT_STATE_MAX_AGE_S, self.cfg.heartbeat_timeout_s) * 1e9
+        return bool(hb) and (now - rx) <= self.cfg.heartbeat_timeout_s * 1e9 and (now - hb) <= hb_max_ns
 
     def telemetry(self) -> Telemetry:
         now = self._clock()

@@ -95,7 +95,7 @@ def test_release_of_channels_above_8_uses_uint16_max_minus_1():
         (lambda ap: ap.rc.__setitem__(6, 1100), "autonomy switch off (ch7 1100 us)"),
         (lambda ap: ap.rc.__setitem__(6, 1700), "autonomy switch off (ch7 1700 us)"),  # threshold is exclusive
         (lambda ap: ap.rc.__setitem__(6, 0), "no RC input on autonomy switch ch7"),
-        (lambda ap: setattr(ap, "heartbeat_enabled", False), "link lost"),
+        (lambda ap: (setattr(ap, "heartbeat_enabled", False), setattr(ap, "telemetry_enabled", False)), "link lost"),
     ],
 )
 def test_engagement_gates_release_and_announce(setup, reason):

@@ -134,8 +134,10 @@ def test_px4_rover_skips_sysid_check_and_decodes_px4_modes():
 
 
 def test_link_alive_follows_heartbeat_timeout(rig):
-    rig.ap.heartbeat_enabled = False
-    last = rig.link.telemetry().heartbeat_t_ns
+    # heartbeat_timeout_s bounds the silence: the last message of any kind from the autopilot counts
+    rig.ap.heartbeat_enabled = rig.ap.telemetry_enabled = False
+    t = rig.link.telemetry()
+    last = max(t.heartbeat_t_ns, t.velocity_t_ns, t.rc_t_ns, t.gps_t_ns, t.battery_t_ns)
     rig.clock.now_ns = last + 1_450_000_000  # heartbeat_timeout_s = 1.5
     assert rig.link.telemetry().link_alive
     rig.clock.now_ns = last + 1_550_000_000

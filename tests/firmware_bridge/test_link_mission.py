@@ -96,9 +96,9 @@ def test_reconnect_after_heartbeat_gap_rerequests_rates_and_rechecks_mission(rig
 def test_reconnect_with_same_mission_keeps_version(rig):
     rig.ap.set_mission(ROUTE)
     rig.link.download_mission(timeout_s=10)
-    rig.ap.heartbeat_enabled = False
+    rig.ap.heartbeat_enabled = rig.ap.telemetry_enabled = False  # silence, as in a reboot
     rig.pump(2.5)
-    rig.ap.heartbeat_enabled = True
+    rig.ap.heartbeat_enabled = rig.ap.telemetry_enabled = True
     rig.pump(2.0)
     assert rig.link.stats().reconnects == 1 and rig.link.mission_version == 0
 
