@@ -328,6 +328,9 @@ class VehicleLink:
             self._heard[key] = self._heard.get(key, 0) + 1
             return
         self._heard_from_target(now)
+        confirm = getattr(self._transport, "confirm_source", None)
+        if confirm is not None:
+            confirm()  # UDP listen: from now on only this sender is the autopilot
         self._latest["HEARTBEAT"] = (msg, now)
         self._tel["heartbeat_t_ns"] = now
         self._tel["armed"] = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)

@@ -3,8 +3,9 @@
 A transport moves bytes and nothing else; ``pymavlink``'s ``MAVLink`` codec object writes packed
 frames into it and the link feeds what it reads to ``parse_buffer``. ``read`` waits at most
 ``timeout_s`` and returns ``b""`` when nothing came, so a caller's loop is always bounded.
-Connection strings follow pymavlink: ``/dev/ttyTHS2[:baud]``, ``udp:HOST:PORT`` (listen, reply to
-the last sender), ``udpin:``, ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``.
+Connection strings follow pymavlink: ``/dev/ttyTHS2[:baud]``, ``udp:HOST:PORT`` (listen; locks onto
+the autopilot once the link confirms it, see ``UdpTransport``), ``udpin:``, ``udpout:HOST:PORT``,
+``tcp:HOST:PORT``, ``tcpin:HOST:PORT``. UDP is for the simulator; the truck uses the serial port.
 """
 import collections
 import logging
@@ -24,6 +25,10 @@ log = logging.getLogger(__name__)
 _UDP_MAX = 65535
 # Serial/TCP read chunk: a few frames; larger reads only add latency on a 921600-baud UART.
 _READ_CHUNK = 4096
+# A listening UDP transport locked onto the autopilot's address ignores other senders until the autopilot
+# has been silent this long: 2 x the default heartbeat timeout, so a restarted SITL on a new port is
+# picked up again, but a junk sender can never take over a live link.
+_UDP_RELOCK_AFTER_S = 3.0
 # Reconnect attempts of a dropped tcp: client are spaced by this much (a rebooting autopilot or
 # SITL takes seconds to come back; hammering connect() only fills the log).
 _TCP_RETRY_S = 1.0
@@ -43,6 +48,10 @@ class Transport:
     def close(self) -> None:
         pass
 
+    def confirm_source(self) -> None:
+        """The link says: the bytes of the last ``read`` came from the autopilot. A transport with several
+        possible senders (UDP listen) keeps to that one from now on; others ignore it."""
+
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name}>"
 
@@ -57,8 +66,14 @@ def _split_host_port(conn: str, rest: str) -> Tuple[str, int]:
 
 
 class UdpTransport(Transport):
-    """``udp:``/``udpin:`` listen on HOST:PORT and reply to whoever sent last; ``udpout:`` sends to
-    HOST:PORT from an ephemeral port and reads the replies."""
+    """``udp:``/``udpin:`` listen on HOST:PORT; ``udpout:`` sends to HOST:PORT from an ephemeral port and
+    reads the replies.
+
+    Listening, it replies to whoever sent last only until the link calls ``confirm_source()`` (a heartbeat
+    of the autopilot it connected to arrived): from then on it sends only to that address and drops
+    datagrams from any other (``foreign_dropped``), unless the autopilot's address has been silent for
+    ``_UDP_RELOCK_AFTER_S`` (it restarted elsewhere); then others are read again until one is confirmed.
+    """
 
     def __init__(self, host: str, port: int, listen: bool, name: str = "") -> None:
         self.name = name or f"udp:{host}:{port}"
@@ -66,6 +81,10 @@ class UdpTransport(Transport):
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._peer: Optional[Tuple[str, int]] = None
         self._listen = listen
+        self._last_addr: Optional[Tuple[str, int]] = None
+        self._locked: Optional[Tuple[str, int]] = None
+        self._locked_rx_s = 0.0
+        self.foreign_dropped = 0
         try:
             if listen:
                 self._sock.bind((host, port))
@@ -106,8 +125,25 @@ class UdpTransport(Transport):
             log.debug("%s: recv failed: %s", self.name, exc)
             return b""
         if self._listen:
-            self._peer = addr
+            if self._locked is None:
+                self._peer = addr
+            elif addr == self._locked:
+                self._locked_rx_s = time.monotonic()
+            elif time.monotonic() - self._locked_rx_s <= _UDP_RELOCK_AFTER_S:
+                self.foreign_dropped += 1
+                return b""
+            self._last_addr = addr
         return data
+
+    def confirm_source(self) -> None:
+        addr = self._last_addr
+        if not self._listen or addr is None:
+            return
+        if addr != self._locked:
+            log.info("%s: locked onto the autopilot at %s:%d%s", self.name, addr[0], addr[1],
+                     "" if self._locked is None else " (was %s:%d)" % self._locked)
+        self._locked = self._peer = addr
+        self._locked_rx_s = time.monotonic()
 
     def close(self) -> None:
         self._sock.close()

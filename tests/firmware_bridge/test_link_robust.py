@@ -250,3 +250,86 @@ def test_poll_is_a_noop_while_the_thread_reads():
     finally:
         r.link.close()
         r.ap.stop()
+
+
+# ---------------------------------------------------------------- issue 17 item 5: UDP senders
+
+def test_udp_listen_locks_onto_the_autopilot_and_ignores_other_senders():
+    import socket
+
+    link_t = open_transport("udp:127.0.0.1:0")
+    port = link_t.local_address[1]
+    ap_t = open_transport(f"udpout:127.0.0.1:{port}")
+    ap = FakeAutopilot(ap_t, telemetry_period_s=0.05)
+    ap.armed = True
+    ap.start(max_s=10)
+    link = VehicleLink(LinkConfig(connection="unused"), ChannelConfig(), transport=link_t)
+    junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    junk.bind(("127.0.0.1", 0))
+    junk.setblocking(False)
+    stolen = 0
+    try:
+        link.start()
+        link.connect(timeout_s=5)
+        n0 = len(ap.messages("RC_CHANNELS_OVERRIDE"))
+        end = time.monotonic() + 2.0
+        next_junk = 0.0
+        while time.monotonic() < end:  # the drive loop at 20 Hz, a junk sender at 20 datagrams/s
+            if time.monotonic() >= next_junk:
+                junk.sendto(b"\x00junk" * 4, ("127.0.0.1", port))
+                next_junk = time.monotonic() + 0.05
+            link.send_controls(Controls(steer=0.1, throttle=0.1, engaged=True))
+            try:
+                while True:
+                    junk.recvfrom(65535)
+                    stolen += 1
+            except BlockingIOError:
+                pass
+            time.sleep(0.05)
+        time.sleep(0.1)
+        got = len(ap.messages("RC_CHANNELS_OVERRIDE")) - n0
+    finally:
+        link.close()
+        ap.stop()
+        ap_t.close()
+        junk.close()
+    assert stolen == 0
+    assert got >= 36  # ~40 sent in 2 s; all of them reached the autopilot
+    assert link_t.foreign_dropped >= 30
+
+
+def test_udp_listen_relocks_after_the_autopilot_restarts_on_a_new_port(monkeypatch):
+    from firmware_bridge import transport as tr
+
+    monkeypatch.setattr(tr, "_UDP_RELOCK_AFTER_S", 0.3)
+    link_t = open_transport("udp:127.0.0.1:0")
+    port = link_t.local_address[1]
+    first = open_transport(f"udpout:127.0.0.1:{port}")
+    ap = FakeAutopilot(first, telemetry_period_s=0.05)
+    ap.armed = True
+    ap.start(max_s=10)
+    link = VehicleLink(LinkConfig(connection="unused"), ChannelConfig(), transport=link_t)
+    try:
+        link.start()
+        link.connect(timeout_s=5)
+        ap.stop()
+        first.close()
+        second = open_transport(f"udpout:127.0.0.1:{port}")  # a new ephemeral port
+        ap2 = FakeAutopilot(second, telemetry_period_s=0.05)
+        ap2.armed = True
+        ap2.start(max_s=10)
+        deadline = time.monotonic() + 4
+        while link_t.peer[1] != second.local_address[1] and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert link_t.peer[1] == second.local_address[1]
+        link.send_controls(Controls(steer=0.0, throttle=0.0, engaged=False))
+        time.sleep(0.1)
+        assert ap2.messages("RC_CHANNELS_OVERRIDE")
+    finally:
+        link.close()
+        ap.stop()
+        try:
+            ap2.stop()
+            second.close()
+        except NameError:
+            pass
