@@ -9,7 +9,10 @@
 Each source runs one capture thread that only fills a "newest frame" slot with the frame, its
 capture time on this machine's monotonic clock and an id: frames the consumer was too slow to take
 are dropped, never queued. ``stalled()`` says no new frame arrived for ``camera.stall_timeout_s``.
-A live source (device, pipeline, stream) that fails is closed and reopened until ``close()``.
+A live source (device, pipeline, stream) that fails, with whatever exception (a stream answering garbage
+raises ``http.client`` errors, a driver may raise anything), is closed and reopened with a backoff until
+``close()``. A finite source (file, folder) that ends without one readable frame sets ``error``; the
+drive loop turns that, and a live source dead for ``camera.dead_timeout_s``, into a one-line error.
 
 ``prepare`` (set by the drive loop to the model's preprocess) runs in the capture thread on every
 new frame, after its capture time is stamped, and its result rides along as ``Frame.prepared``: the
@@ -74,6 +77,7 @@ class CameraSource:
         self.reopens = 0
         self.failures = 0
         self.prepare: Optional[Callable[[np.ndarray], np.ndarray]] = None
+        self.error = ""  # set when the source can never deliver a frame (see the module docstring)
 
     # ------------------------------------------------------------------ subclass hooks
     def _open(self) -> None:
@@ -92,7 +96,7 @@ class CameraSource:
             return
         try:
             self._open()
-        except (OSError, RuntimeError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - any failure to open is the user's camera/URL to fix
             self._safe_release()
             raise UserError(f"camera {self.uri}: cannot open it ({_one_line(exc)}): check the device/URL "
                             "or give --camera") from None
@@ -180,10 +184,10 @@ class CameraSource:
         while not self._closed.is_set():
             try:
                 got = self._read()
-            except (OSError, RuntimeError, ValueError) as exc:
+            except Exception as exc:  # noqa: BLE001 - any capture failure means reopen, never a dead thread
                 if self._closed.is_set():
                     break
-                log.warning("camera %s: read failed (%s)", self.uri, _one_line(exc))
+                log.warning("camera %s: read failed (%s: %s)", self.uri, type(exc).__name__, _one_line(exc))
                 got = None
             if got is not None:
                 self._publish(*got)
@@ -193,6 +197,8 @@ class CameraSource:
                 break
             if self.finite:
                 log.info("camera %s: end of source after %d frames", self.uri, self.frames)
+                if self.frames == 0:
+                    self.error = self._no_frames_error()
                 self.ended = True
                 break
             self.failures += 1
@@ -207,11 +213,15 @@ class CameraSource:
                     self.reopens += 1
                     log.warning("camera %s: reopened", self.uri)
                     break
-                except (OSError, RuntimeError, ValueError) as exc:
+                except Exception as exc:  # noqa: BLE001 - keep trying until close()
                     self._safe_release()
                     log.debug("camera %s: reopen failed (%s)", self.uri, _one_line(exc))
         with self._cond:
             self._cond.notify_all()
+
+
+    def _no_frames_error(self) -> str:
+        return f"camera {self.uri}: the source ended without one readable frame: give a valid video or image folder"
 
 
 def _one_line(exc: BaseException) -> str:
@@ -291,6 +301,11 @@ class FolderSource(CameraSource):
         self._files: List[Path] = []
         self._index = 0
         self._pacer = _Pacer(cfg.fps, self._closed)
+        self.unreadable = 0
+
+    def _no_frames_error(self) -> str:
+        return (f"camera {self.uri}: none of the {len(self._files)} images in the folder is readable "
+                f"({self.unreadable} corrupt): give a folder of valid images")
 
     def _open(self) -> None:
         self._files = sorted(p for p in self._folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
@@ -305,6 +320,7 @@ class FolderSource(CameraSource):
             image = cv2.imread(str(p), cv2.IMREAD_COLOR)
             if image is None:
                 log.warning("camera %s: %s is not a readable image: skipped", self.uri, p.name)
+                self.unreadable += 1
                 continue
             self._pacer.wait()
             return image, 0

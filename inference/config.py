@@ -32,6 +32,9 @@ class CameraConfig:
     crop_top: int = spec(0, min=0, max=4096)
     crop_bottom: int = spec(0, min=0, max=4096)
     stall_timeout_s: float = spec(1.0, min=0.05, max=60.0, help="no new frame for this long = stalled")
+    # Stalled already means neutral; a camera still dead after this long (reopen backoff tried several
+    # times: a USB camera re-enumerates in ~0.5 s) ends drive with an error so systemd restarts it.
+    dead_timeout_s: float = spec(5.0, min=0.5, max=3600.0, help="no frame for this long ends drive with an error")
     # Mounting, as a pinhole camera: the simulator renders from it and crop_top/crop_bottom follow from it.
     # Defaults: CARLA's CoRL 2017 camera (1.4 m high, 15 deg down, 100 deg FOV) scaled to the 1/5 truck.
     hfov_deg: float = spec(100.0, min=10.0, max=179.0, help="horizontal field of view")

@@ -262,6 +262,7 @@ class DriveLoop:
         reason = ""
         stale_limit_s = cfg.limits.stale_frame_periods * self.period_s
         if stalled:
+            self._check_camera_alive(frame, now)
             reason = "camera stalled"
         elif frame_age > stale_limit_s:
             reason = f"stale frame ({frame_age:.3f} s)"
@@ -347,6 +348,20 @@ class DriveLoop:
             self._last_frame_id = frame.frame_id
         self.steps += 1
         return result
+
+    def _check_camera_alive(self, frame: Optional[Frame], now: int) -> None:
+        """A stalled camera is neutral; one that can never deliver (``camera.error``) or is dead for
+        ``camera.dead_timeout_s`` is a UserError (step() sends neutral and releases first; exit non-zero)."""
+        error = getattr(self.camera, "error", "")
+        if error:
+            raise UserError(error)
+        last_ns = frame.t_mono_ns if frame is not None else self._t0_ns
+        dead_s = (now - last_ns) / 1e9
+        limit_s = self.config.camera.dead_timeout_s
+        if dead_s > limit_s:
+            raise UserError(f"camera {getattr(self.camera, 'uri', '')}: no frame for {dead_s:.1f} s "
+                            f"(camera.dead_timeout_s = {limit_s:g}): check the camera's cable or stream; "
+                            "drive exits so that systemd restarts it")
 
     # ------------------------------------------------------------------ logging, recording, status
     def _log(self, r: StepResult, tel: Telemetry, frame: Optional[Frame]) -> None:
@@ -499,6 +514,9 @@ class DriveLoop:
                         sleep(delay)
                     next_ns += period_ns
                 if getattr(self.camera, "ended", False):
+                    if getattr(self.camera, "error", ""):  # ended without one readable frame
+                        self.fail_safe()
+                        raise UserError(self.camera.error)
                     self.stop("camera source ended")  # a file or folder played to its end
                     break
                 t0 = self.clock()
