@@ -23,6 +23,7 @@ from firmware_bridge import mavlink_helpers as mh
 from firmware_bridge.config import ChannelConfig, LinkConfig, ServoChannel, channel_problem
 from firmware_bridge.errors import UserError
 from firmware_bridge.mission import MissionDownload, MissionUpload, navigation_items
+from firmware_bridge.plausible import position_ok, speed_ok
 from firmware_bridge.pwm import value_to_pwm
 from firmware_bridge.rc import SwitchFilter
 from firmware_bridge.signing import enable_signing, load_key
@@ -91,6 +92,7 @@ class LinkStats:
     handler_errors: int = 0
     reconnects: int = 0
     mission_changes: int = 0
+    implausible_values: int = 0  # decoded values no sensor reports (lat 214 deg, 463 m/s): dropped
 
 
 class _CommandOp:
@@ -171,6 +173,7 @@ class VehicleLink:
         self._gate_reason = ""
         self._stats = {k: 0 for k in LinkStats.__dataclass_fields__}
         self._warned_bad_ns = 0
+        self._peer_signs = False  # the autopilot's heartbeats carry a MAVLink 2 signature
         self._switch = SwitchFilter(channels.autonomy_switch_channel, channels.autonomy_switch_threshold_pwm)
 
     # ------------------------------------------------------------------ plumbing
@@ -328,6 +331,8 @@ class VehicleLink:
             self._heard[key] = self._heard.get(key, 0) + 1
             return
         self._heard_from_target(now)
+        flags = getattr(getattr(msg, "_header", None), "incompat_flags", 0)
+        self._peer_signs = bool(flags & mavlink2.MAVLINK_IFLAG_SIGNED)
         confirm = getattr(self._transport, "confirm_source", None)
         if confirm is not None:
             confirm()  # UDP listen: from now on only this sender is the autopilot
@@ -357,18 +362,37 @@ class VehicleLink:
             self._mission_ops.append(dl)
             dl.start(now)
 
+    def _implausible(self, what: str, now: int) -> None:
+        self._stats["implausible_values"] += 1
+        if now - self._warned_bad_ns > 5_000_000_000:
+            self._warned_bad_ns = now
+            log.warning("dropping an implausible %s from the autopilot (corrupted or forged frame?)", what)
+
     def _on_gps_raw_int(self, msg, now: int) -> None:
+        vel_mps = math.nan if msg.vel == mh.UINT16_MAX else msg.vel / 100.0
+        if msg.fix_type >= 2 and not position_ok(mh.deg_e7(msg.lat), mh.deg_e7(msg.lon)):
+            self._implausible("GPS fix position", now)
+            return
+        if math.isfinite(vel_mps) and not speed_ok(vel_mps):
+            self._implausible("GPS speed", now)
+            return
         self._tel.update(fix_type=int(msg.fix_type), satellites=int(msg.satellites_visible), gps_t_ns=now)
         cog = mh.cdeg_or_nan(msg.cog)
         if math.isfinite(cog):
             self._tel["gps_course_deg"] = cog
 
     def _on_global_position_int(self, msg, now: int) -> None:
+        lat, lon = mh.deg_e7(msg.lat), mh.deg_e7(msg.lon)
+        if position_ok(lat, lon):
+            self._tel.update(lat_deg=lat, lon_deg=lon, alt_m=msg.alt / 1000.0, position_t_ns=now)
+        else:
+            self._implausible("position", now)
         vn, ve = msg.vx / 100.0, msg.vy / 100.0  # cm/s NED -> m/s
         speed = math.hypot(vn, ve)
-        self._tel.update(lat_deg=mh.deg_e7(msg.lat), lon_deg=mh.deg_e7(msg.lon), alt_m=msg.alt / 1000.0,
-                         position_t_ns=now, ground_speed_mps=speed, velocity_t_ns=now,
-                         heading_deg=mh.cdeg_or_nan(msg.hdg))
+        if not speed_ok(speed):
+            self._implausible("ground speed", now)
+            return
+        self._tel.update(ground_speed_mps=speed, velocity_t_ns=now, heading_deg=mh.cdeg_or_nan(msg.hdg))
         if speed >= COURSE_MIN_SPEED_MPS:
             self._tel["course_deg"] = math.degrees(math.atan2(ve, vn)) % 360.0
         else:
@@ -376,6 +400,9 @@ class VehicleLink:
 
     def _on_vfr_hud(self, msg, now: int) -> None:
         if "position_t_ns" not in self._tel:  # GLOBAL_POSITION_INT is the primary source when present
+            if not speed_ok(float(msg.groundspeed)):
+                self._implausible("VFR_HUD ground speed", now)
+                return
             self._tel.update(ground_speed_mps=float(msg.groundspeed), heading_deg=float(msg.heading),
                              velocity_t_ns=now)
 
@@ -399,6 +426,9 @@ class VehicleLink:
 
     def _on_param_value(self, msg, now: int) -> None:
         pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
+        if not math.isfinite(msg.param_value):
+            self._implausible("parameter value", now)
+            return
         self._params[pid.rstrip("\x00")] = (float(msg.param_value), now)
 
     def _on_command_ack(self, msg, now: int) -> None:
@@ -611,6 +641,12 @@ class VehicleLink:
     def _check_gcs_sysid(self, name: str) -> None:
         # SYSID_MYGCS until ArduPilot 4.6, MAV_GCS_SYSID from 4.7: ask for both, take whichever answers.
         pname, raw = self._read_params(("SYSID_MYGCS", "MAV_GCS_SYSID"), PARAM_TIMEOUT_S * PARAM_ATTEMPTS)
+        if raw is None and self._peer_signs and not self.cfg.signing_key_file:
+            raise UserError(
+                f"autopilot on {name} signs its MAVLink (MAVLink 2 signing is on) and ignores the companion's "
+                "unsigned messages: set link.signing_key_file to the autopilot's signing key (or turn signing off "
+                "on the autopilot)"
+            )
         if raw is None:
             raise UserError(
                 f"autopilot on {name} did not answer a read of SYSID_MYGCS/MAV_GCS_SYSID: without it RC override "
