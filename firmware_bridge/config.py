@@ -69,7 +69,9 @@ class LimitsConfig:
     reverse_allowed: bool = spec(False, help="negative throttle becomes brake only when False")
     # A frame older than this many loop periods is stale (ARCHITECTURE: > 3 loop periods).
     stale_frame_periods: float = spec(3.0, min=1.0, max=100.0)
-    telemetry_timeout_s: float = spec(0.5, min=0.05, max=10.0)
+    # Ground speed arrives at 10 Hz from two streams (GLOBAL_POSITION_INT, VFR_HUD): 0.4 s is 4 periods of
+    # both lost (30 % loss: ~1e-4 per period); a silent autopilot is neutral 0.4 s + one loop step later.
+    telemetry_timeout_s: float = spec(0.4, min=0.05, max=10.0)
 
 
 # A half range (trim to an end point) narrower than this is not a calibration: hobby servos and ESCs span

@@ -182,6 +182,9 @@ class VehicleLink:
         if self._mav is None:
             if self._transport is None:
                 self._transport = open_transport(self.cfg.connection, self.cfg.baud)
+            if hasattr(self._transport, "relock_after_s"):
+                # UDP listen: another sender may take over only once this link calls the autopilot dead.
+                self._transport.relock_after_s = self.cfg.heartbeat_timeout_s
             if self.cfg.tlog and self._tlog is None:
                 self._tlog = TlogWriter(self.cfg.tlog)
             mav = mh.new_codec(_CodecSink(self), self.cfg.source_system, self.cfg.source_component)
@@ -382,6 +385,8 @@ class VehicleLink:
             self._tel["gps_course_deg"] = cog
 
     def _on_global_position_int(self, msg, now: int) -> None:
+        if msg.lat == 0 and msg.lon == 0 and msg.vx == 0 and msg.vy == 0:
+            return  # ArduPilot's "no position estimate yet" (before the first fix): VFR_HUD has the speed
         lat, lon = mh.deg_e7(msg.lat), mh.deg_e7(msg.lon)
         if position_ok(lat, lon):
             self._tel.update(lat_deg=lat, lon_deg=lon, alt_m=msg.alt / 1000.0, position_t_ns=now)
@@ -399,12 +404,16 @@ class VehicleLink:
             self._tel["course_deg"] = self._tel.get("gps_course_deg", math.nan)
 
     def _on_vfr_hud(self, msg, now: int) -> None:
+        speed = float(msg.groundspeed)
+        if not speed_ok(speed):
+            self._implausible("VFR_HUD ground speed", now)
+            return
         if "position_t_ns" not in self._tel:  # GLOBAL_POSITION_INT is the primary source when present
-            if not speed_ok(float(msg.groundspeed)):
-                self._implausible("VFR_HUD ground speed", now)
-                return
-            self._tel.update(ground_speed_mps=float(msg.groundspeed), heading_deg=float(msg.heading),
-                             velocity_t_ns=now)
+            self._tel.update(ground_speed_mps=speed, heading_deg=float(msg.heading), velocity_t_ns=now)
+        else:
+            # The same EKF ground speed as GLOBAL_POSITION_INT's vx/vy, from a second 10 Hz stream: the
+            # speed (and the drive loop's stale-telemetry check) stays fresh when one of the two is lost.
+            self._tel.update(ground_speed_mps=speed, velocity_t_ns=now)
 
     def _on_rc_channels(self, msg, now: int) -> None:
         count = msg.chancount if 0 < msg.chancount <= 18 else 18

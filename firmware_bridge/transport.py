@@ -26,8 +26,8 @@ _UDP_MAX = 65535
 # Serial/TCP read chunk: a few frames; larger reads only add latency on a 921600-baud UART.
 _READ_CHUNK = 4096
 # A listening UDP transport locked onto the autopilot's address ignores other senders until the autopilot
-# has been silent this long: 2 x the default heartbeat timeout, so a restarted SITL on a new port is
-# picked up again, but a junk sender can never take over a live link.
+# has been silent this long (default; VehicleLink sets its heartbeat timeout): a restarted SITL on a new
+# port is picked up again, but a junk sender can never take over a live link.
 _UDP_RELOCK_AFTER_S = 3.0
 # Reconnect attempts of a dropped tcp: client are spaced by this much (a rebooting autopilot or
 # SITL takes seconds to come back; hammering connect() only fills the log).
@@ -72,7 +72,8 @@ class UdpTransport(Transport):
     Listening, it replies to whoever sent last only until the link calls ``confirm_source()`` (a heartbeat
     of the autopilot it connected to arrived): from then on it sends only to that address and drops
     datagrams from any other (``foreign_dropped``), unless the autopilot's address has been silent for
-    ``_UDP_RELOCK_AFTER_S`` (it restarted elsewhere); then others are read again until one is confirmed.
+    ``relock_after_s`` (it restarted elsewhere; the link sets it to its heartbeat timeout, so nobody takes
+    over a live link); then others are read again until one is confirmed.
     """
 
     def __init__(self, host: str, port: int, listen: bool, name: str = "") -> None:
@@ -84,6 +85,7 @@ class UdpTransport(Transport):
         self._last_addr: Optional[Tuple[str, int]] = None
         self._locked: Optional[Tuple[str, int]] = None
         self._locked_rx_s = 0.0
+        self.relock_after_s = _UDP_RELOCK_AFTER_S  # VehicleLink sets its heartbeat_timeout_s
         self.foreign_dropped = 0
         try:
             if listen:
@@ -129,7 +131,7 @@ class UdpTransport(Transport):
                 self._peer = addr
             elif addr == self._locked:
                 self._locked_rx_s = time.monotonic()
-            elif time.monotonic() - self._locked_rx_s <= _UDP_RELOCK_AFTER_S:
+            elif time.monotonic() - self._locked_rx_s <= self.relock_after_s:
                 self.foreign_dropped += 1
                 return b""
             self._last_addr = addr

@@ -298,20 +298,18 @@ def test_udp_listen_locks_onto_the_autopilot_and_ignores_other_senders():
     assert link_t.foreign_dropped >= 30
 
 
-def test_udp_listen_relocks_after_the_autopilot_restarts_on_a_new_port(monkeypatch):
-    from firmware_bridge import transport as tr
-
-    monkeypatch.setattr(tr, "_UDP_RELOCK_AFTER_S", 0.3)
+def test_udp_listen_relocks_after_the_autopilot_restarts_on_a_new_port():
     link_t = open_transport("udp:127.0.0.1:0")
     port = link_t.local_address[1]
     first = open_transport(f"udpout:127.0.0.1:{port}")
     ap = FakeAutopilot(first, telemetry_period_s=0.05)
     ap.armed = True
     ap.start(max_s=10)
-    link = VehicleLink(LinkConfig(connection="unused"), ChannelConfig(), transport=link_t)
+    link = VehicleLink(LinkConfig(connection="unused", heartbeat_timeout_s=0.3), ChannelConfig(), transport=link_t)
     try:
         link.start()
         link.connect(timeout_s=5)
+        assert link_t.relock_after_s == 0.3
         ap.stop()
         first.close()
         second = open_transport(f"udpout:127.0.0.1:{port}")  # a new ephemeral port
