@@ -9,7 +9,7 @@ that does not persist, must never grant it. Three rules, each a safe direction:
   the switch counts as off for it.
 * Off is immediate: one plausible frame reading at or below the threshold turns the switch off.
 * On must persist: the switch counts as on only after it read on in every frame for ``confirm_s`` and
-  ``confirm_frames`` frames. A real switch is flipped and held; a glitch, a stray bit or a forged frame
+  ``confirm_frames`` frames (again after a gap in the RC stream longer than ``max_gap_s``). A real switch is flipped and held; a glitch, a stray bit or a forged frame
   interleaved with the receiver's own stream (which keeps reading off) never is. A real flip with the
   sticks untouched changes that one channel only, so "only one channel moved" alone cannot tell
   a forgery from a flip: persistence can. (Against a sender that controls the whole stream only
@@ -27,6 +27,9 @@ RC_NO_INPUT = (0, 65535)
 # frame restarts it.
 SWITCH_CONFIRM_S = 0.3
 SWITCH_CONFIRM_FRAMES = 3
+# RC frames further apart than this are a new stream (link or receiver was lost): confirm the switch again.
+# 10 lost frames in a row of the 10 Hz stream; at 30 % loss that is ~6e-6 per frame.
+SWITCH_MAX_GAP_S = 1.0
 
 
 def plausible_pwm(pwm: int) -> bool:
@@ -50,11 +53,13 @@ class SwitchFilter:
     """
 
     def __init__(self, channel: int, threshold_pwm: int, confirm_s: float = SWITCH_CONFIRM_S,
-                 confirm_frames: int = SWITCH_CONFIRM_FRAMES) -> None:
+                 confirm_frames: int = SWITCH_CONFIRM_FRAMES, max_gap_s: float = SWITCH_MAX_GAP_S) -> None:
         self.channel = channel
         self.threshold_pwm = threshold_pwm
         self.confirm_ns = int(confirm_s * 1e9)
         self.confirm_frames = confirm_frames
+        self.max_gap_ns = int(max_gap_s * 1e9)
+        self._last_ns = 0
         self._on = False
         self._on_since_ns = 0
         self._on_frames = 0
@@ -62,6 +67,9 @@ class SwitchFilter:
         self.rejected_frames = 0
 
     def update(self, channels: Sequence[int], t_ns: int) -> None:
+        if self._last_ns and t_ns - self._last_ns > self.max_gap_ns:
+            self._on, self._on_frames = False, 0
+        self._last_ns = t_ns
         bad = implausible_channel(channels)
         ch = self.channel
         pwm = channels[ch - 1] if 1 <= ch <= len(channels) else None

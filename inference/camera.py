@@ -42,10 +42,11 @@ log = logging.getLogger(__name__)
 Clock = Callable[[], int]
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".mjpg", ".mjpeg", ".webm", ".m4v", ".mpg", ".mpeg")
-# Reopen backoff: quick first retry (a USB camera re-enumerates in ~0.5 s), then at most every 2 s so a
-# missing device does not spin a core that the policy needs.
+# Reopen backoff: quick first retry (a USB camera re-enumerates in ~0.5 s), then every 0.5 s: one open
+# attempt twice a second costs nothing a policy would notice, and a camera that comes back drives again
+# within 0.5 s (a 2 s cap left the truck standing up to 2 s after the camera was back).
 REOPEN_FIRST_S = 0.25
-REOPEN_MAX_S = 2.0
+REOPEN_MAX_S = 0.5
 # Multipart part header the MJPEG stream may carry with the frame's source time: wall-clock seconds
 # (the mjpg-streamer convention, "X-Timestamp: 1700000000.123456").
 TIMESTAMP_HEADER = "x-timestamp"

@@ -6,6 +6,7 @@ from pymavlink.dialects.v20 import ardupilotmega as m
 
 from firmware_bridge import mavlink_helpers as mh
 from firmware_bridge.rc import (RC_PLAUSIBLE_MAX_US, RC_PLAUSIBLE_MIN_US, SWITCH_CONFIRM_FRAMES, SWITCH_CONFIRM_S,
+                                SWITCH_MAX_GAP_S,
                                 SwitchFilter, implausible_channel, plausible_pwm)
 from firmware_bridge.types import Controls, Telemetry
 
@@ -51,10 +52,21 @@ def test_switch_on_only_after_it_held():
 def test_confirmation_needs_frames_not_only_time():
     f = SwitchFilter(7, 1700)
     f.update(frame(1900), 0)
-    f.update(frame(1900), 5_000 * MS)  # two frames 5 s apart: time is there, the frames are not
+    f.update(frame(1900), 900 * MS)  # two frames 0.9 s apart: time is there, the frames are not
     assert not f.state()[0]
-    f.update(frame(1900), 5_100 * MS)
+    f.update(frame(1900), 1000 * MS)
     assert f.state()[0]
+
+
+def test_a_gap_in_the_rc_stream_needs_a_new_confirmation():
+    f = SwitchFilter(7, 1700)
+    assert held(f, [frame(1900)] * 5)[0]
+    f.update(frame(1900), 400 * MS + int(SWITCH_MAX_GAP_S * 1e9) + 1)
+    assert f.state()[0] is False and "confirming" in f.state()[1]
+    g = SwitchFilter(7, 1700)
+    assert held(g, [frame(1900)] * 5)[0]
+    g.update(frame(1900), 400 * MS + int(SWITCH_MAX_GAP_S * 1e9))  # at the limit: still the same stream
+    assert g.state()[0]
 
 
 @pytest.mark.parametrize("ch7", [RC_PLAUSIBLE_MAX_US + 1, 4000, 60000, RC_PLAUSIBLE_MIN_US - 1])
