@@ -1,0 +1,237 @@
+"""The fault matrix (issue 17, "Keep them closed"): the real drive loop against a fault-injecting autopilot
+endpoint and camera server, in real time. Each row asserts the reaction and its time bound, measured at
+the endpoint (when the autopilot received the release / the first engaged override): release within
+REACT_S (0.5 s) of the fault, engaged again within RECOVER_S (1 s) of the fault clearing.
+
+With BRANCHPILOT_FAULTS_REPORT=FILE each row appends its measured times as a JSON line (the README table
+"Faults and how drive reacts" is made from that file).
+"""
+import json
+import os
+import random
+import time
+
+import pytest
+from fault_endpoint import HOLD, MANUAL, FlakyMjpeg
+from fault_rig import MODEL, REACT_S, RECOVER_S, DriveRig
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+from firmware_bridge.link import HEARTBEAT_STATE_MAX_AGE_S
+
+pytestmark = pytest.mark.skipif(not MODEL.exists(), reason="tests/data/probe_cil.onnx missing")
+
+
+def record(row, **times):
+    path = os.environ.get("BRANCHPILOT_FAULTS_REPORT")
+    if path:
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(dict(row=row, **{k: (round(v, 3) if isinstance(v, float) else v)
+                                                 for k, v in times.items()})) + "\n")
+
+
+def released(o):
+    return o.released
+
+
+def engaged(o):
+    return o.engaged
+
+
+@pytest.fixture
+def rig():
+    r = DriveRig()
+    try:
+        r.wait_engaged()
+        r.settle(0.3)
+        yield r
+    finally:
+        r.close()
+
+
+def fault_and_clear(rig, start, clear, hold_s, row):
+    """Inject, check release within REACT_S and nothing engaged while the fault lasts, clear, check
+    re-engagement within RECOVER_S. Returns (release_s, reengage_s)."""
+    t_fault = time.monotonic()
+    start()
+    rig.settle(hold_s)
+    rel = rig.ep.first(t_fault, released)
+    assert rel is not None and rel <= REACT_S, (row, rel, rig.link.engagement())
+    assert not [o for o in rig.ep.since(t_fault + rel) if o.engaged], row
+    t_clear = time.monotonic()
+    clear()
+    rig.settle(RECOVER_S + 0.5)
+    back = rig.ep.first(t_clear, engaged)
+    assert back is not None and back <= RECOVER_S, (row, back, rig.link.engagement())
+    record(row, release_s=rel, reengage_s=back)
+    return rel, back
+
+
+# ---------------------------------------------------------------- the link
+
+def test_autopilot_silent(rig):
+    def start():
+        rig.ep.silent = True
+
+    def clear():
+        rig.ep.silent = False
+
+    fault_and_clear(rig, start, clear, 2.5, "autopilot silent (heartbeat and telemetry lost)")
+
+
+def test_heartbeats_alone_lost(rig):
+    """Telemetry keeps flowing: the link is alive, but armed/mode are only as good as the last heartbeat."""
+    t_fault = time.monotonic()
+    rig.ep.hb_enabled = False
+    rig.settle(HEARTBEAT_STATE_MAX_AGE_S + 1.2)
+    rel = rig.ep.first(t_fault, released)
+    assert rel is not None and HEARTBEAT_STATE_MAX_AGE_S - 1.0 <= rel <= HEARTBEAT_STATE_MAX_AGE_S + REACT_S
+    t_clear = time.monotonic()
+    rig.ep.hb_enabled = True
+    rig.settle(RECOVER_S + 0.5)
+    back = rig.ep.first(t_clear, engaged)
+    assert back is not None and back <= RECOVER_S
+    record("heartbeats alone lost, telemetry flowing", release_s=rel, reengage_s=back)
+
+
+@pytest.mark.parametrize("armed", [True, False], ids=["armed", "disarmed"])
+def test_autopilot_restart(rig, armed):
+    t_fault = time.monotonic()
+    t_back = rig.ep.restart(2.0, armed=armed)  # a new UDP port, as a restarted SITL
+    rig.settle(2.0)
+    rel = rig.ep.first(t_fault, released)
+    assert rel is not None and rel <= REACT_S
+    back = rig.ep.first(t_back, engaged)
+    if armed:
+        assert back is not None and back <= RECOVER_S, rig.link.engagement()
+        assert not [o for o in rig.ep.since(t_fault + rel) if o.t < t_back and o.engaged]
+    else:
+        assert back is None, "engaged a disarmed autopilot"
+    assert rig.link.stats().reconnects == 1
+    record("autopilot restart, comes back %s (new UDP port)" % ("armed" if armed else "disarmed"),
+           release_s=rel, reengage_s=back if armed else "never (disarmed)")
+
+
+def test_thirty_percent_loss_each_way(rig):
+    rig.ep.rng.seed(17)
+    rig.ep.drop_out = rig.ep.drop_in = 0.3
+    t0 = time.monotonic()
+    rig.settle(10.0)
+    got = rig.ep.since(t0)
+    rel = [o for o in got if not o.engaged]
+    gaps = [b.t - a.t for a, b in zip(got, got[1:])]
+    assert rel == [], "needless releases under 30%% loss: %d" % len(rel)
+    assert max(gaps) < 0.5  # under ArduPilot's RC_OVERRIDE_TIME: the autopilot never times the override out
+    rate = len(got) / 10.0
+    assert 11.0 <= rate <= 15.5  # 70 % of 20 Hz arrives
+    record("30 % packet loss each way, 10 s", releases=0, override_rate_hz=rate, max_override_gap_s=max(gaps))
+
+
+def test_random_bytes_and_truncated_frames(rig):
+    rng = random.Random(5)
+    frame = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 129, 0, 4,
+                                          3).pack(rig.ep.codec)
+    t0 = time.monotonic()
+    end = t0 + 4.0
+    while time.monotonic() < end:  # 100 junk datagrams/s from the autopilot's own address
+        kind = rng.random()
+        if kind < 0.4:
+            rig.ep.raw(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300))))
+        elif kind < 0.8:
+            rig.ep.raw(frame[: rng.randint(1, len(frame) - 1)])
+        else:
+            rig.ep.raw(b"\xfd" + bytes([rng.randint(0, 255)]) + bytes(rng.getrandbits(8) for _ in range(8)))
+        time.sleep(0.01)
+    got = rig.ep.since(t0)
+    stats = rig.link.stats()
+    assert got and all(o.engaged for o in got), "released under garbage: %s" % rig.link.engagement()
+    assert stats.bad_frames > 50 and stats.handler_errors == 0
+    record("random bytes and truncated frames, 100/s for 4 s", releases=0, bad_frames=stats.bad_frames)
+
+
+def test_forged_valid_frames_with_absurd_values():
+    r = DriveRig()
+    try:
+        r.ep.rc[6] = 1000  # the human's switch is off
+        r.settle(1.0)
+        t0 = time.monotonic()
+        end = t0 + 3.0
+        chans = list(r.ep.rc) + [65535, 65535]
+        while time.monotonic() < end:
+            for ch7 in (60000, 1900, 2201, 65534):
+                c = list(chans)
+                c[6] = ch7
+                r.ep.forge(mav.MAVLink_rc_channels_message(0, 16, *c, 200))
+            r.ep.forge(mav.MAVLink_global_position_int_message(0, 2147000000, 80000000, 0, 0, 32767, 32767, 0, 0))
+            r.ep.forge(mav.MAVLink_vfr_hud_message(463.0, 463.0, 0, 0, 0.0, 0.0))
+            time.sleep(0.02)
+        assert not [o for o in r.ep.since(t0) if o.engaged], "a forged RC frame engaged the truck"
+        tel = r.link.telemetry()
+        assert -90 <= tel.lat_deg <= 90 and tel.ground_speed_mps < 60
+        assert r.link.stats().implausible_values > 100
+        record("forged valid frames: ch7 60000/1900/2201, lat 214.7, 463 m/s; switch really off",
+               engaged="never", implausible_dropped=r.link.stats().implausible_values)
+    finally:
+        r.close()
+
+
+# ---------------------------------------------------------------- the human's controls
+
+def _state_change(rig, row, set_bad, set_good, is_bad_hb):
+    """Mode / arm changes reach the companion in the next heartbeat (1 Hz): the bound runs from that one."""
+    t_change = time.monotonic()
+    set_bad()
+    rig.settle(1.6)
+    t_hb = rig.ep.first_heartbeat(t_change, is_bad_hb)
+    assert t_hb is not None
+    rel = rig.ep.first(t_hb, released)
+    assert rel is not None and rel <= REACT_S
+    assert not [o for o in rig.ep.since(t_hb + rel) if o.engaged]
+    t_clear = time.monotonic()
+    set_good()
+    rig.settle(1.6)
+    t_hb2 = rig.ep.first_heartbeat(t_clear, lambda a, m: not is_bad_hb(a, m))
+    back = rig.ep.first(t_hb2, engaged)
+    assert back is not None and back <= RECOVER_S
+    record(row, release_s=rel, release_from_change_s=(t_hb - t_change) + rel, reengage_s=back,
+           reengage_from_change_s=(t_hb2 - t_clear) + back)
+
+
+def test_mode_change_to_hold_and_back(rig):
+    _state_change(rig, "mode MANUAL -> HOLD -> MANUAL",
+                  lambda: setattr(rig.ep, "mode", HOLD), lambda: setattr(rig.ep, "mode", MANUAL),
+                  lambda armed, mode: mode == HOLD)
+
+
+def test_disarm_and_rearm(rig):
+    _state_change(rig, "disarm -> arm", lambda: setattr(rig.ep, "armed", False),
+                  lambda: setattr(rig.ep, "armed", True), lambda armed, mode: not armed)
+
+
+def test_autonomy_switch_off_and_on(rig):
+    fault_and_clear(rig, lambda: rig.ep.rc.__setitem__(6, 1000), lambda: rig.ep.rc.__setitem__(6, 1900), 1.0,
+                    "autonomy switch off -> on (RC_CHANNELS at 10 Hz)")
+
+
+# ---------------------------------------------------------------- the camera
+
+@pytest.mark.parametrize("mode", ["stall", "close", "garbage"])
+def test_camera_faults(mode):
+    srv = FlakyMjpeg()
+    r = DriveRig(camera_url=srv.url)
+    try:
+        r.wait_engaged()
+        r.settle(0.3)
+
+        def start():
+            srv.mode = mode
+
+        def clear():
+            srv.mode = "ok"
+
+        fault_and_clear(r, start, clear, 2.0, {"stall": "camera stalls (stream open, no frames)",
+                                               "close": "camera stream closes and refuses connections",
+                                               "garbage": "camera stream answers garbage (BadStatusLine)"}[mode])
+        assert r.camera._thread.is_alive()
+    finally:
+        r.close()
+        srv.close()
