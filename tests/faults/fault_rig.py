@@ -1,7 +1,8 @@
 """The fault matrix's rig: the real drive loop (DriveLoop, VehicleLink with its receive thread on a real
 UDP socket, a real camera source with its capture thread, the ONNX probe policy) against
 ``FaultEndpoint``, in real time. ``DriveRig`` runs the loop in a thread until ``close()``."""
-import sys
+import json
+import os
 import threading
 import time
 from pathlib import Path
@@ -94,5 +95,10 @@ class DriveRig:
         self.ep.close()
 
 
-def python_exe() -> str:
-    return sys.executable
+def record(row: str, **times) -> None:
+    """With BRANCHPILOT_FAULTS_REPORT=FILE, append one row's measured times to FILE as a JSON line."""
+    path = os.environ.get("BRANCHPILOT_FAULTS_REPORT")
+    if path:
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(dict(row=row, **{k: (round(v, 3) if isinstance(v, float) else v)
+                                                 for k, v in times.items()})) + "\n")

@@ -6,27 +6,17 @@ REACT_S (0.5 s) of the fault, engaged again within RECOVER_S (1 s) of the fault 
 With BRANCHPILOT_FAULTS_REPORT=FILE each row appends its measured times as a JSON line (the README table
 "Faults and how drive reacts" is made from that file).
 """
-import json
-import os
 import random
 import time
 
 import pytest
 from fault_endpoint import HOLD, MANUAL, FlakyMjpeg
-from fault_rig import MODEL, REACT_S, RECOVER_S, DriveRig
+from fault_rig import MODEL, REACT_S, RECOVER_S, DriveRig, record
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from firmware_bridge.link import HEARTBEAT_STATE_MAX_AGE_S
 
 pytestmark = pytest.mark.skipif(not MODEL.exists(), reason="tests/data/probe_cil.onnx missing")
-
-
-def record(row, **times):
-    path = os.environ.get("BRANCHPILOT_FAULTS_REPORT")
-    if path:
-        with open(path, "a", encoding="utf-8") as f:
-            f.write(json.dumps(dict(row=row, **{k: (round(v, 3) if isinstance(v, float) else v)
-                                                 for k, v in times.items()})) + "\n")
 
 
 def released(o):
