@@ -67,6 +67,8 @@ _TELEMETRY_MESSAGES = (
     (mavlink2.MAVLINK_MSG_ID_VFR_HUD, mavlink2.MAV_DATA_STREAM_EXTRA2),
     (mavlink2.MAVLINK_MSG_ID_RC_CHANNELS, mavlink2.MAV_DATA_STREAM_RC_CHANNELS),
     (mavlink2.MAVLINK_MSG_ID_SYS_STATUS, mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS),
+    # Its item count tells a mission changed by a ground station while we drive (1 Hz, as SYS_STATUS).
+    (mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT, mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS),
 )
 
 # Heartbeats from these are not autopilots, whatever their autopilot field says.
@@ -155,6 +157,8 @@ class VehicleLink:
         self._mission_ops: List[object] = []
         self._mission: Optional[List[MissionItem]] = None
         self._mission_version = 0
+        self._mission_all: Optional[List[MissionItem]] = None  # every item as downloaded, home (seq 0) included
+        self._mission_count_seen: Optional[Tuple[int, int]] = None  # MISSION_CURRENT (total, mission_id)
         self._resync_download: Optional[MissionDownload] = None
         self._next_heartbeat_ns = 0
         self._was_alive = False
@@ -332,11 +336,24 @@ class VehicleLink:
         log.warning("autopilot heartbeats resumed after %.1f s: re-requesting rates%s", gap_s,
                     " and re-checking the mission" if self._mission is not None else "")
         self._start_rate_requests(now)
+        self._start_mission_recheck(now)
+
+    def _start_mission_recheck(self, now: int) -> None:
         if self._mission is not None and self._resync_download is None:
             dl = MissionDownload(self._send, self._target[0], self._target[1])
             self._resync_download = dl
             self._mission_ops.append(dl)
             dl.start(now)
+
+    def _on_mission_current(self, msg, now: int) -> None:
+        """A ground station replaced the mission while we are connected: its item count (or its
+        mission_id, where the autopilot fills it) changes; re-read it as after a reconnect."""
+        key = (int(getattr(msg, "total", 0)), int(getattr(msg, "mission_id", 0) or 0))
+        seen = self._mission_count_seen
+        self._mission_count_seen = key
+        if seen is not None and key != seen:
+            log.warning("MISSION_CURRENT says the mission changed (%d -> %d items): re-checking it", seen[0], key[0])
+            self._start_mission_recheck(now)
 
     def _on_gps_raw_int(self, msg, now: int) -> None:
         self._tel.update(fix_type=int(msg.fix_type), satellites=int(msg.satellites_visible), gps_t_ns=now)
@@ -411,7 +428,7 @@ class VehicleLink:
             self._advance_rates(now)
             for op in list(self._mission_ops):
                 op.tick(now)
-            self._finish_resync()
+            self._finish_resync(now)
             alive = self._alive(now)
             if self._was_alive and not alive:
                 log.warning("link lost: no autopilot heartbeat for %.1f s", self.cfg.heartbeat_timeout_s)
@@ -435,7 +452,8 @@ class VehicleLink:
     def _start_rate_requests(self, now: int) -> None:
         rate = self.cfg.telemetry_rate_hz
         items = tuple(
-            (mid, SYS_STATUS_RATE_HZ if mid == mavlink2.MAVLINK_MSG_ID_SYS_STATUS else rate, stream)
+            (mid, SYS_STATUS_RATE_HZ if mid in (mavlink2.MAVLINK_MSG_ID_SYS_STATUS,
+                                                 mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT) else rate, stream)
             for mid, stream in _TELEMETRY_MESSAGES
         )
         self._rates = _RateRequests(items)
@@ -473,23 +491,30 @@ class VehicleLink:
             self._cmd_ops[rr.op.command] = rr.op
             self._send_command(rr.op, now)
 
-    def _finish_resync(self) -> None:
+    def _finish_resync(self, now: int) -> None:
         dl = self._resync_download
         if dl is None or not dl.done:
             return
         self._mission_ops.remove(dl)
         self._resync_download = None
         if dl.error:
-            log.warning("mission re-check after reconnect failed: %s", dl.error)
+            # Still unknown: ask again (mission_recheck_pending stays true, nobody drives the old one).
+            log.warning("mission re-check failed: %s; trying again", dl.error)
+            self._start_mission_recheck(now)
             return
         items = navigation_items(dl.items, skip_home=self._skip_home())
-        if items != self._mission:
+        before = self._mission_all
+        self._mission_all = sorted(dl.items, key=lambda it: it.seq)
+        skip = 1 if self._skip_home() else 0
+        # Every item but ArduPilot's home (re-set on each arming): the command marks count too.
+        if before is None or [it for it in before if it.seq >= skip] != [it for it in self._mission_all if it.seq >= skip]:
             self._mission = items
             self._mission_version += 1
             self._stats["mission_changes"] += 1
-            log.warning("the mission on the autopilot changed while the link was down (%d waypoints now)", len(items))
+            log.warning("the mission on the autopilot changed (%d waypoints now)", len(items))
         else:
-            log.info("mission unchanged after reconnect")
+            self._mission = items
+            log.info("mission unchanged after the re-check")
 
     # ------------------------------------------------------------------ waiting
 
@@ -824,8 +849,20 @@ class VehicleLink:
 
     @property
     def mission_version(self) -> int:
-        """Increments whenever a re-check after reconnect found a different mission."""
+        """Increments whenever a re-check (after a reconnect, or a change MISSION_CURRENT showed) found a
+        different mission."""
         return self._mission_version
+
+    @property
+    def mission_recheck_pending(self) -> bool:
+        """True while the mission is being re-read after a reconnect or a change: don't trust the old one."""
+        with self._lock:
+            return self._resync_download is not None
+
+    def mission_items(self) -> Optional[List[MissionItem]]:
+        """Every item of the last mission read (download or re-check), home (seq 0) included; None before any."""
+        with self._lock:
+            return None if self._mission_all is None else list(self._mission_all)
 
     @property
     def mission(self) -> Optional[List[MissionItem]]:
@@ -833,17 +870,20 @@ class VehicleLink:
         with self._lock:
             return None if self._mission is None else list(self._mission)
 
-    def download_mission(self, timeout_s: float = 30.0, navigation_only: bool = True) -> List[MissionItem]:
-        """The autopilot's mission in sequence order, ArduPilot's home (seq 0) skipped: navigation
-        waypoints only, or every item (DO_ commands too) when ``navigation_only`` is False."""
+    def download_mission(self, timeout_s: float = 30.0, navigation_only: bool = True,
+                         include_home: bool = False) -> List[MissionItem]:
+        """The autopilot's mission in sequence order, ArduPilot's home (seq 0) skipped unless
+        ``include_home``: navigation waypoints only, or every item (DO_ commands too) when
+        ``navigation_only`` is False."""
         ts, tc = self._require_target()
         dl = MissionDownload(self._send, ts, tc)
         self._run_mission_op(dl, timeout_s, "download")
-        items = navigation_items(dl.items, skip_home=self._skip_home())
+        items = navigation_items(dl.items, skip_home=self._skip_home() and not include_home)
         with self._lock:
-            self._mission = items
+            self._mission = navigation_items(dl.items, skip_home=self._skip_home())
+            self._mission_all = sorted(dl.items, key=lambda it: it.seq)
         if not navigation_only:
-            skip = 1 if self._skip_home() else 0
+            skip = 1 if self._skip_home() and not include_home else 0
             return [it for it in dl.items if it.seq >= skip]
         log.info("mission downloaded: %d items, %d navigation waypoints, %d retries",
                  dl.count or 0, len(items), dl.retries_used)
@@ -862,8 +902,8 @@ class VehicleLink:
         up = MissionUpload(self._send, ts, tc, items)
         self._run_mission_op(up, timeout_s, "upload")
         with self._lock:
-            self._mission = navigation_items(
-                [dataclasses.replace(it, seq=i) for i, it in enumerate(items)], skip_home=self._skip_home())
+            self._mission_all = [dataclasses.replace(it, seq=i) for i, it in enumerate(items)]
+            self._mission = navigation_items(self._mission_all, skip_home=self._skip_home())
 
     def _run_mission_op(self, op, timeout_s: float, what: str) -> None:
         with self._lock:

@@ -42,7 +42,7 @@ from firmware_bridge.errors import UserError
 from firmware_bridge.types import NAN, Telemetry, age_s
 from inference.config import RouteConfig
 from inference.geodesy import LocalFrame, wrap_180_deg, wrap_deg
-from inference.routefile import Route, read_route, route_from_mission
+from inference.routefile import DUPLICATE_M, Route, Waypoint, read_route, route_from_autopilot
 from inference.types import Command, CommandCode
 
 log = logging.getLogger(__name__)
@@ -540,31 +540,166 @@ def gcs_values(cmd: Command) -> List[Tuple[str, float]]:
 
 # --------------------------------------------------------------------------- sources and offline replay
 
+# --------------------------------------------------------------------------- missions as ArduPilot runs them
+
+def anchor_route(route: Route, lat_deg: float, lon_deg: float, where: str, merge_m: float) -> Route:
+    """``route`` with its start put first: a mission's first leg, from ``(lat_deg, lon_deg)`` (home or
+    where the truck stood when it first engaged) to the first waypoint. A start within ``merge_m`` of
+    the first waypoint adds no leg (the truck is there already), unless the route would be one point."""
+    w0 = route.waypoints[0]
+    frame = LocalFrame(lat_deg, lon_deg, 0.0)
+    e, n = frame.to_enu(w0.lat_deg, w0.lon_deg)
+    d = math.hypot(e, n)
+    if d <= max(merge_m, DUPLICATE_M) and len(route.waypoints) >= 2:
+        return dataclasses.replace(route, starts_at_home=False)
+    if d <= DUPLICATE_M:  # a one-waypoint mission and the truck on it: a stub leg, reached at once
+        frame0 = LocalFrame(w0.lat_deg, w0.lon_deg, 0.0)
+        lat_deg, lon_deg = frame0.to_geodetic(0.0, -2.0 * DUPLICATE_M)
+    start = Waypoint(lat_deg, lon_deg, w0.alt_m, None, where)
+    return dataclasses.replace(route, waypoints=(start,) + tuple(route.waypoints), starts_at_home=False)
+
+
+class MissionFollower(CommandSource):
+    """A mission (a route with a home) followed as ArduPilot drives one, and kept equal to the autopilot's.
+
+    * Start: the first leg runs from home (mission item 0) to WP1. Where the truck stands farther than
+      ``off_route_stop_m`` from home when it first engages (``engaged()`` true with a fresh fix; without
+      ``engaged``, at the first fresh fix), the first leg runs from that position instead. Until then the
+      commands come from the route as planned from home.
+    * ``mission``: the autopilot's mission as the link keeps it (``mission_version``,
+      ``mission_recheck_pending``, ``mission_items()``). While the link re-reads it (after a reconnect or
+      a change seen in MISSION_CURRENT) the command is a stop; a new version is replanned the same way
+      (start at home or at the truck); a new mission that cannot be driven is a stop that stays.
+      The old route is never driven again.
+    """
+
+    def __init__(self, route: Route, cfg: RouteConfig, engaged=None, mission=None) -> None:
+        if route.home is None:
+            raise UserError(f"{route.source or 'route'}: a mission needs a home position (item 0)")
+        self.cfg = cfg
+        self._engaged = engaged
+        self._mission = mission
+        self._version = mission.mission_version if mission is not None else 0
+        self._failed = ""
+        self._plan_from(route)
+
+    def _plan_from(self, route: Route) -> None:
+        self._source_route = route
+        self._anchored = not route.starts_at_home
+        lat, lon, _ = route.home
+        self._follower = RouteFollower(anchor_route(route, lat, lon, "home (mission item 0)",
+                                                    self.cfg.acceptance_radius_m) if route.starts_at_home else route,
+                                       self.cfg)
+
+    @property
+    def plan(self) -> RoutePlan:
+        return self._follower.plan
+
+    @property
+    def route(self) -> Route:
+        return self._follower.route
+
+    @property
+    def status(self) -> RouteStatus:
+        return self._follower.status
+
+    @property
+    def anchored(self) -> bool:
+        """Whether the route's start is settled (the truck engaged once with a fix)."""
+        return self._anchored
+
+    def command(self, telemetry: Telemetry, now_ns: int) -> Command:
+        held = self._check_mission(now_ns)
+        if held is not None:
+            return held
+        if not self._anchored and self._fresh(telemetry, now_ns) and (self._engaged is None or self._engaged()):
+            self._anchor(telemetry)
+        return self._follower.command(telemetry, now_ns)
+
+    def _fresh(self, tel: Telemetry, now_ns: int) -> bool:
+        return (tel.has_fix and age_s(tel.position_t_ns, now_ns) <= self.cfg.gps_stale_s
+                and math.isfinite(tel.lat_deg) and math.isfinite(tel.lon_deg))
+
+    def _anchor(self, tel: Telemetry) -> None:
+        self._anchored = True
+        route = self._source_route
+        lat, lon, _ = route.home
+        e, n = LocalFrame(lat, lon, 0.0).to_enu(tel.lat_deg, tel.lon_deg)
+        d = math.hypot(e, n)
+        if d <= self.cfg.off_route_stop_m:
+            log.info("route starts at home (%.1f m away): first leg home -> %s", d, route.waypoints[0].where)
+            return
+        log.info("route starts where the truck stands, %.1f m from home (more than off_route_stop_m %.0f m): "
+                 "first leg -> %s", d, self.cfg.off_route_stop_m, route.waypoints[0].where)
+        self._follower = RouteFollower(anchor_route(route, tel.lat_deg, tel.lon_deg, "start position",
+                                                    self.cfg.acceptance_radius_m), self.cfg)
+
+    def _stop(self, now_ns: int, reason: str) -> Command:
+        return Command(code=CommandCode.FOLLOW, t_mono_ns=now_ns, stop=True, valid=False, reason=reason)
+
+    def _check_mission(self, now_ns: int) -> Optional[Command]:
+        m = self._mission
+        if m is None:
+            return None
+        if self._failed:
+            return self._stop(now_ns, self._failed)
+        if getattr(m, "mission_recheck_pending", False):
+            return self._stop(now_ns, "re-reading the autopilot's mission")
+        version = m.mission_version
+        if version == self._version:
+            return None
+        self._version = version
+        items = m.mission_items()
+        try:
+            if not items:
+                raise UserError("the autopilot's mission was cleared")
+            route = route_from_autopilot(items, "autopilot mission")
+            self._plan_from(route)
+        except UserError as exc:
+            self._failed = f"mission changed and cannot be driven: {exc}"
+            log.error("%s: stopping", self._failed)
+            return self._stop(now_ns, self._failed)
+        log.warning("the autopilot's mission changed (version %d): replanned, %d waypoints", version,
+                    len(route.waypoints))
+        return None
+
+
 def load_route_source(spec: str, link, cfg: RouteConfig):
     """``autopilot`` (the mission on the Pixhawk, through ``link``), ``fixed:NAME`` (one command
-    throughout) or a route file path -> a command source."""
+    throughout) or a route file path -> a command source. A mission (the autopilot's, a ``.waypoints``
+    or ``.plan`` with a home) is a ``MissionFollower``: it starts at home or where the truck first
+    engages, and the autopilot's is replanned when it changes."""
     text = spec.strip()
+    engaged = None
+    if link is not None and hasattr(link, "engagement"):
+        def engaged() -> bool:
+            return bool(link.engagement()[0])
     if text.lower() == "autopilot":
         if link is None:
             raise UserError("--route autopilot needs the vehicle link: connect to the autopilot, "
                             "or give a route file (.waypoints, .plan, .geojson, .csv)")
         try:
-            items = link.download_mission(navigation_only=False)
-        except TypeError:  # a link without the keyword: the command marks are lost, geometry still works
-            log.warning("this link drops non-navigation mission items: explicit route commands are ignored")
+            items = link.download_mission(navigation_only=False, include_home=True)
+        except TypeError:  # a link without the keywords: home and the command marks are lost, geometry still works
+            log.warning("this link gives no home and drops non-navigation items (explicit route commands are "
+                        "ignored): the route starts at WP1")
             items = link.download_mission()
-        if not items:
+        if not [it for it in items if it.seq != 0]:
             raise UserError("the autopilot has no mission: upload a route in QGroundControl or Mission Planner, "
                             "or give a route file")
-        route = route_from_mission(items, "autopilot mission")
-        log.info("route from the autopilot: %d waypoints", len(route.waypoints))
-        return RouteFollower(route, cfg)
+        route = route_from_autopilot(items, "autopilot mission")
+        log.info("route from the autopilot: %d waypoints%s", len(route.waypoints),
+                 " from home" if route.starts_at_home else "")
+        if route.home is None:
+            return RouteFollower(route, cfg)
+        watch = link if hasattr(link, "mission_items") else None
+        return MissionFollower(route, cfg, engaged=engaged, mission=watch)
     if text.lower().startswith("fixed:"):
         return FixedCommand(text.split(":", 1)[1])
     route = read_route(text)
-    follower = RouteFollower(route, cfg)
-    log.info("route %s: %d waypoints, %.0f m, %d manoeuvres", text, len(route.waypoints),
-             follower.plan.length_m, len(follower.plan.manoeuvres))
+    follower = MissionFollower(route, cfg, engaged=engaged) if route.starts_at_home else RouteFollower(route, cfg)
+    log.info("route %s: %d waypoints, %.0f m, %d manoeuvres%s", text, len(route.waypoints),
+             follower.plan.length_m, len(follower.plan.manoeuvres), " (from home)" if route.starts_at_home else "")
     return follower
 
 
@@ -647,7 +782,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     return run_cli("python -m inference.route", body, argv)
 
 
-__all__: Sequence[str] = ("CommandSource", "FixedCommand", "Manoeuvre", "RoutePlan", "RouteStatus", "RouteFollower",
+__all__: Sequence[str] = ("CommandSource", "FixedCommand", "Manoeuvre", "MissionFollower", "RoutePlan", "RouteStatus",
+                          "RouteFollower", "anchor_route",
                           "describe", "gcs_values", "load_route_source", "plan_summary", "main", "replay", "telemetry_from_sample", "Sample")
 
 

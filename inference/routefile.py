@@ -26,7 +26,8 @@ ASCII "BP") and P1 (param2) = the command code 2..5. Why this item: Mission Plan
 and in AUTO it does nothing unless a Lua script listens for that ID. A waypoint's own params do not
 work: ArduPilot Rover keeps only param1 (the delay, which would also stop the truck in AUTO).
 Other DO_/CONDITION_ items are ignored; ``DO_JUMP`` is refused (unroll the loop); ``RETURN_TO_LAUNCH``
-adds home as the last waypoint.
+adds home as the last waypoint. A mission with a home starts at home, as ArduPilot drives it
+(``Route.starts_at_home``; the rules are in docs/routes.md).
 """
 import csv
 import io
@@ -77,6 +78,10 @@ class Route:
     waypoints: Tuple[Waypoint, ...]
     home: Optional[Tuple[float, float, float]] = None  # (lat_deg, lon_deg, alt_m) when the source has one
     source: str = ""
+    # A mission (autopilot, .waypoints, .plan) as ArduPilot drives it: the first leg runs from home (or from
+    # where the truck stands when it first engages, see inference.route.MissionFollower) to the first
+    # waypoint. False: the first waypoint is the start (GeoJSON, CSV, a mission without a home).
+    starts_at_home: bool = False
 
     @property
     def origin(self) -> Tuple[float, float, float]:
@@ -131,7 +136,8 @@ def _command(value: Any, where: str, fail: _Fail) -> Optional[CommandCode]:
         raise fail(where, str(exc)) from None
 
 
-def _finish(points: List[Waypoint], home: Optional[Tuple[float, float, float]], source: str) -> Route:
+def _finish(points: List[Waypoint], home: Optional[Tuple[float, float, float]], source: str,
+            min_waypoints: int = MIN_WAYPOINTS) -> Route:
     """Merge duplicates, check there is something to drive, refuse unset (0, 0) positions."""
     fail = _Fail(source)
     out: List[Waypoint] = []
@@ -153,8 +159,8 @@ def _finish(points: List[Waypoint], home: Optional[Tuple[float, float, float]], 
                 log.debug("%s: %s duplicates %s; merged", source, w.where, prev.where)
                 continue
         out.append(w)
-    if len(out) < MIN_WAYPOINTS:
-        raise fail("", f"a route needs at least {MIN_WAYPOINTS} distinct waypoints, found {len(out)}")
+    if len(out) < min_waypoints:
+        raise fail("", f"a route needs at least {min_waypoints} distinct waypoints, found {len(out)}")
     return Route(tuple(out), home, source)
 
 
@@ -165,6 +171,8 @@ def route_from_mission(items: Sequence[MissionItem], source: str = "autopilot mi
                        where_of=None) -> Route:
     """Mission items (home not included) -> Route, reading DO_SEND_SCRIPT_MESSAGE command marks.
 
+    With a ``home`` the route starts there (``Route.starts_at_home``): the waypoints are the mission's,
+    and the leg to the first one is added when the truck's start is known (``inference.route``).
     ``where_of(index) -> str`` names item ``index`` in messages (a file line); default "mission item SEQ".
     """
     fail = _Fail(source)
@@ -197,7 +205,24 @@ def route_from_mission(items: Sequence[MissionItem], source: str = "autopilot mi
             raise fail(where, "DO_JUMP is not supported by the route follower: unroll the loop into waypoints")
         else:
             log.debug("%s: %s: MAV_CMD %d has no position; ignored", source, where, cmd)
+    if home is not None:
+        if not points:
+            raise fail("", "the mission has no waypoint after home: add the waypoints to drive")
+        route = _finish(points, home, source, min_waypoints=1)
+        return Route(route.waypoints, home, source, starts_at_home=True)
     return _finish(points, home, source)
+
+
+def route_from_autopilot(items: Sequence[MissionItem], source: str = "autopilot mission") -> Route:
+    """The autopilot's mission as downloaded, ArduPilot's home (seq 0) included -> Route from home."""
+    items = sorted(items, key=lambda it: it.seq)
+    home = None
+    if items and items[0].seq == 0:
+        h = items[0]
+        if math.isfinite(h.lat_deg) and math.isfinite(h.lon_deg) and not (h.lat_deg == 0.0 and h.lon_deg == 0.0):
+            home = (h.lat_deg, h.lon_deg, h.alt_m if math.isfinite(h.alt_m) else 0.0)
+        items = items[1:]
+    return route_from_mission(items, source, home)
 
 
 def read_qgc_wpl(path: Path) -> Route:

@@ -58,6 +58,7 @@ class FakeAutopilot:
         self.heartbeat_period_ns = int(heartbeat_period_s * 1e9)
         self.telemetry_period_ns = int(telemetry_period_s * 1e9)
         self.heartbeat_enabled = True
+        self.mission_enabled = True  # False: mission requests go unanswered
         self.telemetry_enabled = True
         self.armed = False
         self.custom_mode = 0  # MANUAL
@@ -194,6 +195,8 @@ class FakeAutopilot:
                         self.overrides.pop(i + 1, None)
                     elif v not in (0, mh.UINT16_MAX):
                         self.overrides[i + 1] = v
+        elif typ.startswith("MISSION_REQUEST") and not self.mission_enabled:
+            pass
         elif typ == "MISSION_REQUEST_LIST":
             self.send(m.MAVLink_mission_count_message(src, 190, len(self.mission), 0))
         elif typ in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):

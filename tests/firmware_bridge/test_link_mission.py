@@ -164,3 +164,61 @@ def test_download_all_items_keeps_do_commands_but_not_home(rig):
     items = rig.link.download_mission(timeout_s=10, navigation_only=False)
     assert [it.command for it in items] == [p[0] for p in ROUTE]
     assert [it.seq for it in items] == list(range(1, len(ROUTE) + 1))
+
+
+# ---------------------------------------------------------------- a mission that changes while driving (issues #16, #17)
+
+def test_recheck_is_pending_from_the_first_heartbeat_back_until_the_new_mission_is_in(rig):
+    """Nobody may drive the old mission between the reconnect and the end of the re-check."""
+    rig.ap.set_mission(ROUTE)
+    rig.link.download_mission(timeout_s=10)
+    assert not rig.link.mission_recheck_pending
+    rig.ap.heartbeat_enabled = rig.ap.telemetry_enabled = False
+    rig.pump(3.0)
+    rig.ap.set_mission(ROUTE[:3], home=(-35.1, 149.1))
+    rig.ap.heartbeat_enabled = rig.ap.telemetry_enabled = True
+    pending = []
+    for _ in range(300):
+        rig.pump(0.01)
+        pending.append((rig.link.telemetry().link_alive, rig.link.mission_recheck_pending, rig.link.mission_version))
+    alive_at = next(i for i, p in enumerate(pending) if p[0])
+    assert pending[alive_at][1] and pending[alive_at][2] == 0  # alive again: old mission already distrusted
+    assert not pending[-1][1] and pending[-1][2] == 1
+    items = rig.link.mission_items()
+    assert items[0].seq == 0 and items[0].lat_deg == pytest.approx(-35.1, abs=1e-7) and len(items) == 4
+
+
+def test_a_failed_recheck_is_tried_again_and_stays_pending(rig):
+    rig.ap.set_mission(ROUTE)
+    rig.link.download_mission(timeout_s=10)
+    rig.ap.heartbeat_enabled = rig.ap.telemetry_enabled = False
+    rig.pump(3.0)
+    rig.ap.mission_enabled = False  # heartbeats back, but mission requests go unanswered
+    rig.ap.heartbeat_enabled = rig.ap.telemetry_enabled = True
+    rig.pump(20.0, dt_s=0.02)
+    assert rig.link.mission_recheck_pending and rig.link.mission_version == 0
+    rig.ap.mission_enabled = True
+    rig.pump(5.0, dt_s=0.02)
+    assert not rig.link.mission_recheck_pending
+
+
+def test_mission_current_with_another_item_count_triggers_a_recheck(rig):
+    """A ground station uploads another mission while the link stays up: MISSION_CURRENT.total changes."""
+    rig.ap.set_mission(ROUTE)
+    rig.link.download_mission(timeout_s=10)
+    rig.ap.send(m.MAVLink_mission_current_message(0, len(ROUTE)))
+    rig.pump(0.2)
+    assert not rig.link.mission_recheck_pending and rig.link.mission_version == 0
+    rig.ap.set_mission(ROUTE[:3])
+    rig.ap.send(m.MAVLink_mission_current_message(0, 3))
+    rig.pump(0.02)
+    assert rig.link.mission_recheck_pending
+    rig.pump(2.0)
+    assert not rig.link.mission_recheck_pending and rig.link.mission_version == 1
+
+
+def test_download_with_home(rig):
+    rig.ap.set_mission(ROUTE, home=(-35.2, 149.2))
+    items = rig.link.download_mission(timeout_s=10, navigation_only=False, include_home=True)
+    assert items[0].seq == 0 and items[0].lat_deg == pytest.approx(-35.2, abs=1e-7)
+    assert len(items) == len(ROUTE) + 1 and rig.link.mission_items() == items

@@ -601,7 +601,7 @@ def _mission():
 def test_load_route_source_autopilot_reads_command_marks():
     link = FakeLink(_mission())
     src = load_route_source("autopilot", link, CFG)
-    assert link.calls == [{"navigation_only": False}]
+    assert link.calls == [{"navigation_only": False, "include_home": True}]
     assert [m.code for m in src.plan.manoeuvres] == [S]
 
 
