@@ -76,14 +76,19 @@ def _route_source(args: argparse.Namespace, cfg: VehicleConfig, link: Any, polic
         from inference.drive import FixedCommand
 
         return FixedCommand(args.command)
-    if args.route:
-        if importlib.util.find_spec("inference.route") is None:
-            raise UserError("--route needs inference/route.py (the route issue): use --command FOLLOW for now")
+    spec = args.route or (cfg.route.source if policy is not None else "")
+    if spec:
         from inference.route import load_route_source
 
-        return load_route_source(args.route, None if args.dry_run else link, cfg.route)
+        if not args.route:
+            log.info("route from the vehicle config (route.source): %s", spec)
+        if spec.strip().lower() == "autopilot" and args.dry_run:
+            raise UserError("route.source = autopilot needs the vehicle link, not --dry-run: give --route FILE "
+                            "or --command FOLLOW")
+        return load_route_source(spec, None if args.dry_run else link, cfg.route)
     if policy is not None:
-        raise UserError("the policy needs a high-level command: give --route autopilot|FILE or --command FOLLOW")
+        raise UserError("the policy needs a high-level command: give --route autopilot|FILE or --command FOLLOW "
+                        "(or set route.source in the vehicle config)")
     return None  # record-only: no command labels unless a route is given
 
 

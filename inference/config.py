@@ -100,6 +100,8 @@ class RouteConfig:
     command_hysteresis_m: float = spec(3.0, min=0.0, max=50.0, help="a turn command drops only this far back (1.5 x GPS noise)")
     position_filter_gain: float = spec(0.4, min=0.01, max=1.0, help="per fix; 1 = raw GPS, lower = smoother")
     jump_reset_m: float = spec(10.0, min=1.0, max=1000.0, help="a fix this far from the prediction resets the filter")
+    source: str = spec("", help="where drive's route comes from without --route/--command: autopilot (the mission "
+                                "on the Pixhawk), a route file, or fixed:FOLLOW; empty = give --route")
 
 
 @dataclass(frozen=True)

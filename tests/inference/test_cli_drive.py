@@ -94,6 +94,19 @@ def test_policy_without_command_is_a_user_error(capsys, tmp_path, model):
     assert "high-level command" in capsys.readouterr().err
 
 
+def test_route_source_from_the_vehicle_config(capsys, tmp_path, model):
+    """No --route: route.source decides (maxx.toml: the autopilot's mission, which --dry-run cannot read)."""
+    frames = _frames(tmp_path, 3)
+    assert main(["--vehicle", "maxx", "--model", model, "--camera", str(frames), "--dry-run"] + CPU) == 2
+    err = capsys.readouterr().err.strip()
+    assert "route.source = autopilot needs the vehicle link" in err and "\n" not in err
+    log_path = tmp_path / "steps.jsonl"
+    assert main(["--vehicle", "sim", "--model", model, "--camera", str(frames), "--dry-run", "--run-log",
+                 str(log_path), "--set", "route.source=fixed:LEFT"] + CPU) == 0
+    rows = [json.loads(line) for line in log_path.read_text().splitlines()]
+    assert rows and all(r["command"] == 3 for r in rows)  # LEFT, from route.source
+
+
 def test_video_replay_ends_with_the_file_and_records_with_the_model(tmp_path, root, model):
     clip = tmp_path / "clip.avi"
     vw = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (160, 120))
