@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conformance.firmware import HOME, Firmware, find_ardurover, skip_reason
+from real_firmware import HOME, Firmware, find_ardurover, skip_reason
 
 cv2 = pytest.importorskip("cv2")
 np = pytest.importorskip("numpy")

@@ -12,7 +12,7 @@ from firmware_bridge.mission_file import write_qgc_wpl
 from firmware_bridge.types import MissionItem
 from inference.route import MissionFollower, RouteFollower, load_route_source, replay
 from inference.routefile import Route, read_route, route_from_autopilot, route_to_mission
-from tests.inference.test_route import CFG, PLACES, codes, drive, first_stop, make_route
+from test_route import CFG, PLACES, codes, drive, first_stop, make_route
 
 F, L, R, S = 2, 3, 4, 5
 HOME = PLACES["zurich"]
