@@ -10,7 +10,7 @@
 ``sitl`` (= ``sitl run``) steps the simulated autopilot and truck at 50 Hz (ArduPilot Rover's loop rate;
 the vehicle model sub-steps at 100 Hz) against the wall clock times ``--speed-factor``, serves MAVLink on
 every ``--link`` and the rendered camera as MJPEG on ``--camera-port`` (0 = no camera), and prints
-``READY`` on stdout once both are up. ``--route NAME`` places the truck at the start of a route: a
+``READY`` on stdout once both are up, then the endpoints (``sitl: MAVLink ...``, ``sitl: camera URL``, ``sitl: viewer URL``). ``--route NAME`` places the truck at the start of a route: a
 route of the town, ``START,GOAL`` place names, or ``default``.
 """
 import argparse
@@ -152,6 +152,25 @@ def _start_camera(args, town, weather, cfg, vehicle, clock):
     return renderer, server
 
 
+_DRIVE_SIDE = {"udpout:": "udp:", "udpin:": "udpout:", "udp:": "udpout:", "tcpin:": "tcp:"}
+
+
+def endpoint_lines(links, server) -> list:
+    """What ``sitl`` serves, printed after READY: each MAVLink link (and the ``drive --mavlink`` that
+    talks to it), the camera stream and its viewer page."""
+    out = []
+    for conn in links:
+        peer = next((conn.replace(k, v, 1) for k, v in _DRIVE_SIDE.items() if conn.startswith(k)), None)
+        out.append("sitl: MAVLink %s%s" % (conn, " (drive --mavlink %s)" % peer if peer else ""))
+    if server is not None:
+        base = "http://%s:%d" % (server.host, server.port)
+        out.append("sitl: camera %s/stream.mjpg (drive --camera %s/stream.mjpg)" % (base, base))
+        out.append("sitl: viewer %s/" % base)
+    else:
+        out.append("sitl: camera off (--camera-port 0)")
+    return out
+
+
 def main_run(args: argparse.Namespace) -> int:
     from firmware_bridge.transport import open_transport
     from inference.config import load_vehicle_config
@@ -223,6 +242,8 @@ def main_run(args: argparse.Namespace) -> int:
             if not ready:
                 print("READY", flush=True)
                 ready = True
+                for line in endpoint_lines(args.link, camera[1] if camera is not None else None):
+                    print(line, flush=True)
             if sim_s >= next_status_sim:
                 next_status_sim += STATUS_PERIOD_S
                 st = vehicle.state

@@ -130,3 +130,33 @@ def test_bench_cli_writes_the_tables(tmp_path, root, capsys):
     assert data["realtime_factor"] > 0 and len(data["episodes"]) == 4
     assert "| straight | town1 | clear_noon | 1 |" in (out / "bench.md").read_text()
     assert "wrote" in capsys.readouterr().out
+
+
+def test_run_prints_the_endpoints_it_serves_when_ready(venv_bin):
+    """After READY: each MAVLink link with the drive --mavlink that reaches it, the camera URL, the viewer page
+    (both answer)."""
+    import socket
+    import urllib.request
+
+    def free(kind):
+        s = socket.socket(socket.AF_INET, kind)
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        s.close()
+        return port
+
+    udp, cam = free(socket.SOCK_DGRAM), free(socket.SOCK_STREAM)
+    proc = subprocess.Popen([str(venv_bin / "sitl"), "--link", "udpout:127.0.0.1:%d" % udp, "--camera-port", str(cam),
+                             "--duration", "20"], stdout=subprocess.PIPE, text=True)
+    try:
+        lines = [proc.stdout.readline().strip() for _ in range(4)]
+        assert lines[0] == "READY"
+        assert lines[1] == "sitl: MAVLink udpout:127.0.0.1:%d (drive --mavlink udp:127.0.0.1:%d)" % (udp, udp)
+        stream = "http://127.0.0.1:%d/stream.mjpg" % cam
+        assert lines[2].startswith("sitl: camera %s" % stream)
+        assert lines[3] == "sitl: viewer http://127.0.0.1:%d/" % cam
+        with urllib.request.urlopen(lines[3].split()[-1], timeout=5) as page:
+            assert page.status == 200
+    finally:
+        proc.kill()
+        proc.wait(5)
