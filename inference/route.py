@@ -626,6 +626,13 @@ class MissionFollower(CommandSource):
         lat, lon, _ = route.home
         e, n = LocalFrame(lat, lon, 0.0).to_enu(tel.lat_deg, tel.lon_deg)
         d = math.hypot(e, n)
+        w1 = route.waypoints[0]
+        e1, n1 = LocalFrame(w1.lat_deg, w1.lon_deg, 0.0).to_enu(tel.lat_deg, tel.lon_deg)
+        if math.hypot(e1, n1) <= self.cfg.acceptance_radius_m and len(route.waypoints) >= 2:
+            # Standing on WP1 (ArduPilot reaches it at once): no first leg, whatever home is.
+            log.info("route starts at %s, where the truck stands", w1.where)
+            self._follower = RouteFollower(dataclasses.replace(route, starts_at_home=False), self.cfg)
+            return
         if d <= self.cfg.off_route_stop_m:
             log.info("route starts at home (%.1f m away): first leg home -> %s", d, route.waypoints[0].where)
             return

@@ -120,6 +120,16 @@ def test_a_truck_standing_on_wp1_adds_no_leg():
     assert src.plan.n_legs == 2 and codes(cmds) == [F, L, F] and cmds[first_stop(cmds)].goal_reached
 
 
+def test_a_truck_engaging_on_wp1_near_home_gets_no_turn_from_the_home_leg():
+    """Home 8 m east of WP1 (within off_route_stop_m), the truck engages on WP1 and drives north: the leg
+    home -> WP1 (heading west) would make a RIGHT at WP1; standing on WP1, that leg is not driven."""
+    frame = _frame()
+    route = route_from_autopilot(_mission_items(frame, [(0.0, 0.0), (0.0, 50.0)], home=(8.0, 0.0)))
+    src = MissionFollower(route, CFG, engaged=lambda: True)
+    cmds = replay(src, drive(frame, [(0.0, 0.0), (0.0, 50.0)])[0])
+    assert src.plan.n_legs == 1 and codes(cmds) == [F] and cmds[first_stop(cmds)].goal_reached
+
+
 def test_return_to_launch_drives_back_home():
     frame = _frame()
     route = route_from_autopilot(_mission_items(frame, [(0.0, 40.0), (30.0, 40.0)], rtl=True))
