@@ -508,7 +508,7 @@ class SimAutopilot:
 
     def _set_interval(self, link: _Link, mid: int, interval_us: float, now: int) -> int:
         if mid not in self._senders():
-            return mavlink.MAV_RESULT_FAILED
+            return mavlink.MAV_RESULT_DENIED  # as ArduPilot 4.7 answers a message it cannot stream (conformance)
         if interval_us < 0:
             link.intervals_s.pop(mid, None)
         elif interval_us == 0:

@@ -87,45 +87,59 @@ class Radio:
         self._sock.close()
 
 
-class Firmware:
-    """One ardurover process; ``gcs`` is a pymavlink connection on SERIAL0 (sysid 254)."""
+class Companion:
+    """The companion computer as the autopilot sees it (sysid 255 = SYSID_MYGCS / MAV_GCS_SYSID): a pymavlink
+    connection whose one thread sends a 1 Hz HEARTBEAT (``heartbeats``) and, when ``override`` is a tuple of
+    8 PWM values, RC_CHANNELS_OVERRIDE at 20 Hz, and drains what comes in."""
 
-    def __init__(self, binary: Path, extra_defaults: Sequence[Path] = (), home=HOME, speedup: float = 1.0,
-                 parm: Path = PARM) -> None:
+    def __init__(self, url: str, target_system: int = 1) -> None:
         os.environ.setdefault("MAVLINK20", "1")
         from pymavlink import mavutil
 
-        self.instance = free_instance()
-        self.dir = Path(tempfile.mkdtemp(prefix="ardurover-"))
-        defaults = [binary.parent / "rover-sitl-defaults.parm", parm] + list(extra_defaults)
-        defaults = [str(d) for d in defaults if Path(d).is_file()]
-        self.log_path = self.dir / "ardurover.log"
-        self._log = open(self.log_path, "wb")
-        cmd = [str(binary), "--model", "rover", "--speedup", str(speedup), "--defaults", ",".join(defaults),
-               "-I", str(self.instance), "--home", ",".join(str(x) for x in home)]
-        self.proc = subprocess.Popen(cmd, cwd=str(self.dir), stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
-        base = 10 * self.instance
-        self.serial0 = 5760 + base
-        self.serial2 = 5763 + base
-        self.radio = Radio(5501 + base, [1500, 1500, 1500, 1500, 1500, 1500, 1100, 1100])
-        self.gcs = None
-        deadline = time.monotonic() + 20.0
-        while True:
+        self.conn = mavutil.mavlink_connection(url, source_system=255, source_component=191, autoreconnect=False,
+                                               dialect="ardupilotmega")
+        self.target = target_system
+        self.heartbeats = True
+        self.override: Optional[Tuple[int, ...]] = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="companion", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        from pymavlink import mavutil
+
+        next_hb = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
             try:
-                self.gcs = mavutil.mavlink_connection(f"tcp:127.0.0.1:{self.serial0}", source_system=254,
-                                                      source_component=190, autoreconnect=False,
-                                                      dialect="ardupilotmega")
-                break
+                if self.heartbeats and now >= next_hb:
+                    next_hb = now + 1.0
+                    self.conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                 mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                 mavutil.mavlink.MAV_STATE_ACTIVE)
+                ov = self.override
+                if ov is not None:
+                    self.conn.mav.rc_channels_override_send(self.target, 1, *ov)
+                while self.conn.recv_match(blocking=False) is not None:
+                    pass
             except OSError:
-                if time.monotonic() > deadline or self.proc.poll() is not None:
-                    self.close()
-                    raise RuntimeError(f"ardurover did not open TCP {self.serial0}: see {self.log_path}")
-                time.sleep(0.2)
-        if self.gcs.wait_heartbeat(timeout=30) is None:
-            self.close()
-            raise RuntimeError(f"no heartbeat from ardurover: see {self.log_path}")
-        self.statustexts: List[str] = []
+                return
+            self._stop.wait(0.05)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+
+class Gcs:
+    """Ground-station helpers on ``self.gcs`` (a pymavlink connection, sysid 254)."""
+
+    gcs = None
+    statustexts: List[str] = []
 
     # ---- ground-station helpers (pymavlink on SERIAL0)
 
@@ -225,7 +239,61 @@ class Firmware:
         g.mav.mission_ack_send(g.target_system, g.target_component, 0, 0)
         return out
 
+
+
+class Firmware(Gcs):
+    """One ardurover process; ``gcs`` is a pymavlink connection on SERIAL0 (sysid 254), ``companion`` (when
+    ``open_companion()`` was called) one on SERIAL1 as sysid 255."""
+
+    name = "ardurover"
+
+    def __init__(self, binary: Path, extra_defaults: Sequence[Path] = (), home=HOME, speedup: float = 1.0,
+                 parm: Path = PARM) -> None:
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink import mavutil
+
+        self.instance = free_instance()
+        self.dir = Path(tempfile.mkdtemp(prefix="ardurover-"))
+        defaults = [binary.parent / "rover-sitl-defaults.parm", parm] + list(extra_defaults)
+        defaults = [str(d) for d in defaults if Path(d).is_file()]
+        self.log_path = self.dir / "ardurover.log"
+        self._log = open(self.log_path, "wb")
+        cmd = [str(binary), "--model", "rover", "--speedup", str(speedup), "--defaults", ",".join(defaults),
+               "-I", str(self.instance), "--home", ",".join(str(x) for x in home)]
+        self.proc = subprocess.Popen(cmd, cwd=str(self.dir), stdout=self._log, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+        base = 10 * self.instance
+        self.serial0 = 5760 + base
+        self.serial2 = 5763 + base
+        self.radio = Radio(5501 + base, [1500, 1500, 1500, 1500, 1500, 1500, 1100, 1100])
+        self.gcs = None
+        deadline = time.monotonic() + 20.0
+        while True:
+            try:
+                self.gcs = mavutil.mavlink_connection(f"tcp:127.0.0.1:{self.serial0}", source_system=254,
+                                                      source_component=190, autoreconnect=False,
+                                                      dialect="ardupilotmega")
+                break
+            except OSError:
+                if time.monotonic() > deadline or self.proc.poll() is not None:
+                    self.close()
+                    raise RuntimeError(f"ardurover did not open TCP {self.serial0}: see {self.log_path}")
+                time.sleep(0.2)
+        if self.gcs.wait_heartbeat(timeout=30) is None:
+            self.close()
+            raise RuntimeError(f"no heartbeat from ardurover: see {self.log_path}")
+        self.statustexts: List[str] = []
+
+    def open_companion(self) -> Companion:
+        self.companion = Companion(f"tcp:127.0.0.1:{self.serial0 + 2}", self.gcs.target_system)
+        return self.companion
+
+    def set_rc(self, channel: int, pwm: int) -> None:
+        self.radio.set(channel, pwm)
+
     def close(self) -> None:
+        if getattr(self, "companion", None) is not None:
+            self.companion.close()
         if getattr(self, "radio", None) is not None:
             self.radio.close()
         if getattr(self, "gcs", None) is not None:
@@ -250,6 +318,76 @@ class Firmware:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _free_tcp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class SimEndpoint(Gcs):
+    """Our simulated autopilot (sitl.autopilot.SimAutopilot, loading rover-companion.parm) served like the
+    firmware: real-time steps in a thread, a ground station (254) and a companion (255) on two TCP links,
+    the radio set directly."""
+
+    name = "SimAutopilot"
+
+    def __init__(self, home=HOME) -> None:
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink import mavutil
+
+        from firmware_bridge.transport import open_transport
+        from sitl.autopilot import SimAutopilot
+        from sitl.vehicle import BicycleModel
+
+        self.ap = SimAutopilot(BicycleModel(), home[0], home[1], params_file=str(PARM), home_alt_m=home[2])
+        for ch, pwm in enumerate([1500, 1500, 1500, 1500, 1500, 1500, 1100, 1100], 1):
+            self.ap.rc.set(ch, pwm)
+        self.ports = [_free_tcp_port(), _free_tcp_port()]
+        self.transports = [open_transport("tcpin:127.0.0.1:%d" % p) for p in self.ports]
+        for t in self.transports:
+            self.ap.add_link(t)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="simautopilot", daemon=True)
+        self._thread.start()
+        self.gcs = mavutil.mavlink_connection("tcp:127.0.0.1:%d" % self.ports[0], source_system=254,
+                                              source_component=190, autoreconnect=False, dialect="ardupilotmega")
+        self.gcs.wait_heartbeat(timeout=10)
+        self.statustexts = []
+        self.companion = None
+
+    def _run(self) -> None:
+        prev = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            with self._lock:
+                self.ap.step(min(0.05, now - prev) or 0.001)
+            prev = now
+            self._stop.wait(0.01)
+
+    def open_companion(self) -> Companion:
+        self.companion = Companion("tcp:127.0.0.1:%d" % self.ports[1], self.gcs.target_system)
+        return self.companion
+
+    def set_rc(self, channel: int, pwm: int) -> None:
+        with self._lock:
+            self.ap.rc.set(channel, pwm)
+
+    def close(self) -> None:
+        if self.companion is not None:
+            self.companion.close()
+        try:
+            self.gcs.close()
+        except OSError:
+            pass
+        self._stop.set()
+        self._thread.join(2.0)
+        for t in self.transports:
+            t.close()
 
 
 def mode_numbers() -> Dict[str, int]:

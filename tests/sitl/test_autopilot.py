@@ -107,7 +107,7 @@ def test_set_message_interval_changes_only_that_links_rate(sim):
     assert sum(1 for m in other.inbox if m.get_type() == "GLOBAL_POSITION_INT") in range(18, 22)
     assert g.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, -1) == 0
     assert g.count("GLOBAL_POSITION_INT", 1.0) == 0
-    assert g.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == mavlink.MAV_RESULT_FAILED
+    assert g.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == mavlink.MAV_RESULT_DENIED
 
 
 def test_request_data_stream_sets_group_rates(sim):
