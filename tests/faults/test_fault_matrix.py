@@ -225,3 +225,47 @@ def test_camera_faults(mode):
     finally:
         r.close()
         srv.close()
+
+
+# ---------------------------------------------------------------- the mission
+
+HOME = (47.3977, 8.5456)
+OLD_MISSION = [HOME, (HOME[0] + 0.00036, HOME[1]), (HOME[0] + 0.00036, HOME[1] + 0.0005)]  # 40 m north, then east
+NEW_MISSION = [HOME, (HOME[0], HOME[1] + 0.0066), (HOME[0] + 0.0005, HOME[1] + 0.0066)]  # 500 m east, then north
+
+
+def test_autopilot_restart_with_another_mission():
+    """Contract: within 0.5 s of the new mission being seen drive is released or follows a replanned route;
+    it never drives the old route (routes' MissionFollower replans or stops, issue 17 item 3)."""
+    from inference.route import load_route_source
+
+    r = DriveRig(route=lambda link, cfg: load_route_source("autopilot", link, cfg.route),
+                 endpoint_kw=dict(mission=OLD_MISSION))
+    try:
+        r.wait_engaged(10.0)
+        r.settle(0.5)
+        v0 = r.link.mission_version
+        t_fault = time.monotonic()
+        t_back = r.ep.restart(2.0, armed=True, mission=NEW_MISSION)
+        t_seen = None
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and t_seen is None:
+            if r.link.mission_version != v0:
+                t_seen = time.monotonic()
+            time.sleep(0.005)
+        assert t_seen is not None, "the new mission was never seen"
+        r.settle(2.0)
+        rel = r.ep.first(t_fault, released)
+        assert rel is not None and rel <= REACT_S
+        # Nothing engaged from the release until the new mission was known (the old route is not driven) ...
+        assert not [o for o in r.ep.since(t_fault + rel) if o.engaged and o.t < t_seen]
+        # ... and anything engaged after it drives the replanned route.
+        later = [o for o in r.ep.since(t_seen) if o.engaged]
+        wps = [(round(w.lat_deg, 6), round(w.lon_deg, 6)) for w in r.route.route.waypoints]
+        if later:
+            assert wps[-2:] == [(round(a, 6), round(b, 6)) for a, b in NEW_MISSION[1:]], wps
+        record("autopilot restart with another mission (500 m away)", release_s=rel,
+               mission_seen_after_back_s=t_seen - t_back,
+               reaction="replanned, drives the new route" if later else "stopped (route stop), released")
+    finally:
+        r.close()
