@@ -271,7 +271,7 @@ class VehicleLink:
         with self._rx_lock:
             mav = self._codec()
             try:
-                msgs = mav.parse_buffer(data) or []
+                msgs = mh.parse_resync(mav, data)
             except Exception as exc:  # robust parsing should not raise; a codec bug must not kill the link
                 self._stats["bad_frames"] += 1
                 log.warning("MAVLink parser error (%s); parser reset", exc)

@@ -89,6 +89,52 @@ def new_codec(file, system_id: int, component_id: int) -> "mavlink2.MAVLink":
     return mav
 
 
+# Bytes re-scanned per parse call after frames that failed their CRC, at most: a MAVLink 2 frame is <= 280
+# bytes, so this covers several corrupt headers in one read at a bounded cost.
+RESYNC_MAX_BYTES = 4096
+
+
+def parse_resync(mav: "mavlink2.MAVLink", data: bytes) -> list:
+    """``mav.parse_buffer(data)``, except that a frame failing its CRC is re-scanned from its second byte.
+
+    A corrupt or truncated header announces a length the parser then waits for, and the frames that follow
+    are consumed as its body; pymavlink drops them with it. Putting the bad frame's bytes after its start
+    marker back in front of the buffer lets the parser find them (what MAVLink's C parser does byte by byte
+    after a bad CRC). Returns the messages, BAD_DATA included, in stream order.
+    """
+    out = []
+    budget = RESYNC_MAX_BYTES
+    m = mav.parse_char(data)
+    while m is not None:
+        out.append(m)
+        raw = _consumed_bytes(m)
+        if raw is not None and 1 < len(raw) <= budget:
+            budget -= len(raw)
+            mav.buf = bytearray(raw[1:]) + mav.buf[mav.buf_index:]
+            mav.buf_index = 0
+            mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        m = mav.parse_char(b"")
+    return out
+
+
+def _consumed_bytes(m) -> Optional[bytes]:
+    """The bytes a frame the parser could not trust consumed (to re-scan), or None for a good frame.
+
+    Re-scanned: a bad CRC, bad header flags, and a message id this dialect does not know (pymavlink cannot
+    check its CRC, so a random header that happens to name one swallows what follows just the same).
+    Not re-scanned: "Bad prefix" runs (no frame start in them) and signature rejects (a whole, valid frame).
+    """
+    typ = m.get_type()
+    if typ == "BAD_DATA":
+        reason = str(getattr(m, "reason", ""))
+        if reason.startswith("Bad prefix") or "signature" in reason.lower():
+            return None
+        return bytes(m.data)
+    if typ.startswith("UNKNOWN_"):
+        return bytes(m.get_msgbuf())
+    return None
+
+
 _V2_HEADER = struct.Struct("<BBBBBBBHB")
 
 

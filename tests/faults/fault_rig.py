@@ -63,6 +63,16 @@ class DriveRig:
         self.loop = DriveLoop(self.camera, self.policy, self.route, self.link, config=self.cfg,
                               status=lambda line: None)
         self.error: Optional[BaseException] = None
+        self.released_steps: List[tuple] = []  # (monotonic time, reason) of each step that did not drive
+        step = self.loop.step
+
+        def recording_step():
+            r = step()
+            if not r.sent.engaged:
+                self.released_steps.append((time.monotonic(), r.reason or str(self.link.engagement())))
+            return r
+
+        self.loop.step = recording_step
         self._thread = threading.Thread(target=self._run, name="drive-loop", daemon=True)
         self._thread.start()
 

@@ -133,7 +133,7 @@ def test_random_bytes_and_truncated_frames(rig):
         time.sleep(0.01)
     got = rig.ep.since(t0)
     stats = rig.link.stats()
-    assert got and all(o.engaged for o in got), "released under garbage: %s" % rig.link.engagement()
+    assert got and all(o.engaged for o in got), "released under garbage: %s" % (rig.released_steps[-5:],)
     assert stats.bad_frames > 50 and stats.handler_errors == 0
     record("random bytes and truncated frames, 100/s for 4 s", releases=0, bad_frames=stats.bad_frames)
 

@@ -331,3 +331,20 @@ def test_udp_listen_relocks_after_the_autopilot_restarts_on_a_new_port():
             second.close()
         except NameError:
             pass
+
+
+def test_frames_swallowed_by_a_corrupt_header_are_recovered():
+    r = Rig().connect()
+    r.ap.telemetry_enabled = False
+    r.pump(0.2)
+    texts = [m.MAVLink_statustext_message(6, b"after junk %d" % i) for i in range(5)]
+    r.b.write(b"\xfd\xff" + bytes(8))  # a v2 header announcing 255 bytes of payload
+    for t in texts:
+        r.ap.send(t)
+    r.ap.send(m.MAVLink_statustext_message(6, b"x" * 50))
+    r.ap.send(m.MAVLink_statustext_message(6, b"y" * 50))
+    r.ap.send(m.MAVLink_statustext_message(6, b"z" * 50))
+    r.link.poll()
+    got = [t for _, t in r.link.statustexts()]
+    assert [t for t in got if t.startswith("after junk")] == ["after junk %d" % i for i in range(5)]
+    assert r.link.stats().bad_frames >= 1 and r.link.stats().handler_errors == 0

@@ -89,3 +89,40 @@ def test_frame_packer_frames_parse_back():
 def test_frame_packer_refuses_array_messages():
     with pytest.raises(ValueError, match="array fields"):
         mh.FramePacker(m.MAVLink_gps_rtcm_data_message)  # uint8_t data[180]
+
+
+def test_parse_resync_recovers_frames_behind_corrupt_headers():
+    import random
+
+    from pymavlink.dialects.v20 import ardupilotmega as m
+
+    from firmware_bridge.mavlink_helpers import new_codec, parse_resync
+
+    class Sink:
+        def write(self, b):
+            pass
+
+    tx = m.MAVLink(Sink(), 1, 1)
+    rng = random.Random(5)
+    hb = m.MAVLink_heartbeat_message(10, 3, 129, 0, 4, 3).pack(tx)
+    counts = {}
+    for resync in (False, True):
+        rx = new_codec(None, 255, 191)
+        parse = (lambda d: parse_resync(rx, d)) if resync else (lambda d: rx.parse_buffer(d) or [])
+        got = sent = 0
+        for i in range(600):
+            k = rng.random()
+            if k < 0.4:
+                junk = bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300)))
+            elif k < 0.8:
+                junk = hb[:rng.randint(1, len(hb) - 1)]  # truncated frame
+            else:
+                junk = b"\xfd" + bytes(rng.getrandbits(8) for _ in range(9))  # a random v2 header
+            got += sum(x.get_type() == "STATUSTEXT" for x in parse(junk))
+            if i % 3 == 0:
+                sent += 1
+                got += sum(x.get_type() == "STATUSTEXT"
+                           for x in parse(m.MAVLink_statustext_message(6, b"real %d" % i).pack(tx)))
+        counts[resync] = (sent, got)
+    assert counts[True][1] == counts[True][0]  # every real frame, whatever junk came before it
+    assert counts[False][1] < 0.6 * counts[False][0]  # pymavlink alone loses those swallowed by a bad header
