@@ -123,6 +123,7 @@ def test_parse_resync_recovers_frames_behind_corrupt_headers():
                 sent += 1
                 got += sum(x.get_type() == "STATUSTEXT"
                            for x in parse(m.MAVLink_statustext_message(6, b"real %d" % i).pack(tx)))
+        got += sum(x.get_type() == "STATUSTEXT" for x in parse(bytes(600)))  # completes a header still waiting
         counts[resync] = (sent, got)
     assert counts[True][1] == counts[True][0]  # every real frame, whatever junk came before it
     assert counts[False][1] < 0.6 * counts[False][0]  # pymavlink alone loses those swallowed by a bad header
