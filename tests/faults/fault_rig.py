@@ -9,8 +9,8 @@ from pathlib import Path
 from typing import List, Optional
 
 import numpy as np
-
 from fault_endpoint import FaultEndpoint
+
 from firmware_bridge.link import VehicleLink
 from firmware_bridge.transport import open_transport
 from inference.camera import CameraSource, open_camera

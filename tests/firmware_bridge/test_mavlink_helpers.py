@@ -108,7 +108,7 @@ def test_parse_resync_recovers_frames_behind_corrupt_headers():
     counts = {}
     for resync in (False, True):
         rx = new_codec(None, 255, 191)
-        parse = (lambda d: parse_resync(rx, d)) if resync else (lambda d: rx.parse_buffer(d) or [])
+        parse = (lambda d, rx=rx: parse_resync(rx, d)) if resync else (lambda d, rx=rx: rx.parse_buffer(d) or [])
         got = sent = 0
         for i in range(600):
             k = rng.random()

@@ -5,9 +5,16 @@ from fb_peer import Rig
 from pymavlink.dialects.v20 import ardupilotmega as m
 
 from firmware_bridge import mavlink_helpers as mh
-from firmware_bridge.rc import (RC_PLAUSIBLE_MAX_US, RC_PLAUSIBLE_MIN_US, SWITCH_CONFIRM_FRAMES, SWITCH_CONFIRM_S,
-                                SWITCH_MAX_GAP_S,
-                                SwitchFilter, implausible_channel, plausible_pwm)
+from firmware_bridge.rc import (
+    RC_PLAUSIBLE_MAX_US,
+    RC_PLAUSIBLE_MIN_US,
+    SWITCH_CONFIRM_FRAMES,
+    SWITCH_CONFIRM_S,
+    SWITCH_MAX_GAP_S,
+    SwitchFilter,
+    implausible_channel,
+    plausible_pwm,
+)
 from firmware_bridge.types import Controls, Telemetry
 
 MS = 1_000_000
