@@ -165,3 +165,27 @@ def test_folder_of_only_corrupt_jpegs_is_an_error(tmp_path):
             loop.run(duration_s=5.0)
     assert "none of the 5 images in the folder is readable (5 corrupt)" in str(exc.value)
     assert "release" in link.events
+
+
+def test_drive_cli_on_a_folder_of_corrupt_jpegs_is_one_line_and_exit_2(tmp_path, root):
+    import os
+    import subprocess
+    import sys
+
+    from probe_models import DATA
+
+    model = DATA / "probe_cil.onnx"
+    if not model.exists():
+        pytest.skip("probe model missing")
+    for i in range(3):
+        (tmp_path / f"{i:03d}.jpg").write_bytes(b"\xff\xd8 truncated")
+    env = dict(os.environ, PYTHONPATH=str(root))
+    p = subprocess.run([sys.executable, "-m", "inference.cli", "--vehicle", "sim", "--model", str(model),
+                        "--camera", str(tmp_path), "--command", "FOLLOW", "--dry-run", "--set",
+                        'policy.providers=["CPUExecutionProvider"]', "--set", "policy.warmup_runs=1"],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 2, p.stderr[-2000:]
+    errors = [line for line in p.stderr.splitlines() if line.startswith("drive: error:")]
+    assert len(errors) == 1 and "none of the 3 images in the folder is readable" in errors[0]
+    assert "Traceback" not in p.stderr
+    assert "release" in p.stdout.splitlines()  # neutral/release before the error
