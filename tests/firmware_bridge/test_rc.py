@@ -171,3 +171,27 @@ def test_real_flip_engages_the_link_within_confirm_time():
         r.pump(0.01)
         waited += 0.01
     assert SWITCH_CONFIRM_S <= waited <= SWITCH_CONFIRM_S + 0.25  # + up to two 10 Hz RC frames
+
+
+def test_sweep_every_channel_value_across_both_limits():
+    """Layer-2 style sweep: a steady frame engages iff every channel is a value a receiver reports."""
+    for pwm in range(RC_PLAUSIBLE_MIN_US - 50, RC_PLAUSIBLE_MAX_US + 51):
+        for ch in (1, 3, 7, 16):
+            f = SwitchFilter(7, 1700)
+            frames = []
+            for _ in range(5):
+                chans = frame(1900)
+                chans[ch - 1] = pwm
+                frames.append(chans)
+            on = held(f, frames)[0]
+            switch_on = pwm > 1700 if ch == 7 else True
+            assert on is (plausible_pwm(pwm) and switch_on), (ch, pwm)
+
+
+def test_sweep_hold_time_across_the_confirmation():
+    for hold_ms in range(0, 601, 10):
+        f = SwitchFilter(7, 1700)
+        n = hold_ms // 10 + 1
+        for i in range(n):  # RC frames every 10 ms for hold_ms
+            f.update(frame(1900), i * 10 * MS)
+        assert f.state()[0] is (hold_ms >= SWITCH_CONFIRM_S * 1000 and n >= SWITCH_CONFIRM_FRAMES), hold_ms
