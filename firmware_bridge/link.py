@@ -20,10 +20,12 @@ from typing import Callable, Deque, Dict, List, Optional, Tuple
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from firmware_bridge import mavlink_helpers as mh
-from firmware_bridge.config import ChannelConfig, LinkConfig, ServoChannel
+from firmware_bridge.config import ChannelConfig, LinkConfig, ServoChannel, channel_problem
 from firmware_bridge.errors import UserError
 from firmware_bridge.mission import MissionDownload, MissionUpload, navigation_items
+from firmware_bridge.plausible import position_ok, speed_ok
 from firmware_bridge.pwm import value_to_pwm
+from firmware_bridge.rc import SwitchFilter
 from firmware_bridge.signing import enable_signing, load_key
 from firmware_bridge.tlog import TlogWriter
 from firmware_bridge.transport import Transport, open_transport
@@ -48,6 +50,11 @@ REASON_GRACE_S = 0.3
 # Poll period of the receive thread when nothing arrives: bounds tick() latency (command retries,
 # heartbeat jitter) to 20 ms.
 THREAD_READ_TIMEOUT_S = 0.02
+# Heartbeats carry armed and mode. Liveness is judged by any message from the autopilot (10 Hz telemetry,
+# so link.heartbeat_timeout_s holds many of them), but the armed/mode state is only as good as the last
+# heartbeat: this long without one (5 of its 1 Hz periods; = ArduPilot's default FS_GCS_TIMEOUT) ends
+# engagement even while telemetry flows. One or two lost heartbeats (30 % loss) never do.
+HEARTBEAT_STATE_MAX_AGE_S = 5.0
 # Recent STATUSTEXTs kept for error messages.
 STATUSTEXT_KEEP = 32
 # Below this ground speed the velocity vector's direction is GPS noise (u-blox M8 speed accuracy ~0.05 m/s rms,
@@ -67,6 +74,8 @@ _TELEMETRY_MESSAGES = (
     (mavlink2.MAVLINK_MSG_ID_VFR_HUD, mavlink2.MAV_DATA_STREAM_EXTRA2),
     (mavlink2.MAVLINK_MSG_ID_RC_CHANNELS, mavlink2.MAV_DATA_STREAM_RC_CHANNELS),
     (mavlink2.MAVLINK_MSG_ID_SYS_STATUS, mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS),
+    # Its item count tells a mission changed by a ground station while we drive (1 Hz, as SYS_STATUS).
+    (mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT, mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS),
 )
 
 # Heartbeats from these are not autopilots, whatever their autopilot field says.
@@ -85,6 +94,7 @@ class LinkStats:
     handler_errors: int = 0
     reconnects: int = 0
     mission_changes: int = 0
+    implausible_values: int = 0  # decoded values no sensor reports (lat 214 deg, 463 m/s): dropped
 
 
 class _CommandOp:
@@ -126,6 +136,9 @@ class VehicleLink:
         clock: Callable[[], int] = time.monotonic_ns,
         on_wait: Optional[Callable[[], None]] = None,
     ) -> None:
+        problem = channel_problem(channels)
+        if problem is not None:  # the loader refuses these already; a link built by hand must too
+            raise UserError(f"{problem[0]}: {problem[1]}")
         self.cfg = link_cfg
         self.channels = channels
         self._clock = clock
@@ -155,6 +168,8 @@ class VehicleLink:
         self._mission_ops: List[object] = []
         self._mission: Optional[List[MissionItem]] = None
         self._mission_version = 0
+        self._mission_all: Optional[List[MissionItem]] = None  # every item as downloaded, home (seq 0) included
+        self._mission_count_seen: Optional[Tuple[int, int]] = None  # MISSION_CURRENT (total, mission_id)
         self._resync_download: Optional[MissionDownload] = None
         self._next_heartbeat_ns = 0
         self._was_alive = False
@@ -162,6 +177,8 @@ class VehicleLink:
         self._gate_reason = ""
         self._stats = {k: 0 for k in LinkStats.__dataclass_fields__}
         self._warned_bad_ns = 0
+        self._peer_signs = False  # the autopilot's heartbeats carry a MAVLink 2 signature
+        self._switch = SwitchFilter(channels.autonomy_switch_channel, channels.autonomy_switch_threshold_pwm)
 
     # ------------------------------------------------------------------ plumbing
 
@@ -169,6 +186,9 @@ class VehicleLink:
         if self._mav is None:
             if self._transport is None:
                 self._transport = open_transport(self.cfg.connection, self.cfg.baud)
+            if hasattr(self._transport, "relock_after_s"):
+                # UDP listen: another sender may take over only once this link calls the autopilot dead.
+                self._transport.relock_after_s = self.cfg.heartbeat_timeout_s
             if self.cfg.tlog and self._tlog is None:
                 self._tlog = TlogWriter(self.cfg.tlog)
             mav = mh.new_codec(_CodecSink(self), self.cfg.source_system, self.cfg.source_component)
@@ -251,7 +271,7 @@ class VehicleLink:
         with self._rx_lock:
             mav = self._codec()
             try:
-                msgs = mav.parse_buffer(data) or []
+                msgs = mh.parse_resync(mav, data)
             except Exception as exc:  # robust parsing should not raise; a codec bug must not kill the link
                 self._stats["bad_frames"] += 1
                 log.warning("MAVLink parser error (%s); parser reset", exc)
@@ -297,6 +317,7 @@ class VehicleLink:
                 key = f"{typ} from {src[0]}/{src[1]}"
                 self._heard[key] = self._heard.get(key, 0) + 1
                 return True
+            self._heard_from_target(now)
             self._latest[typ] = (msg, now)
             handler = getattr(self, "_on_" + typ.lower(), None)
             if handler is not None:
@@ -316,12 +337,22 @@ class VehicleLink:
                 src[0], src[1], mh.enum_name("MAV_TYPE", msg.type), mh.enum_name("MAV_AUTOPILOT", msg.autopilot))
             self._heard[key] = self._heard.get(key, 0) + 1
             return
-        prev = self._tel.get("heartbeat_t_ns", 0)
-        gap_s = (now - prev) / 1e9 if prev else 0.0
+        self._heard_from_target(now)
+        flags = getattr(getattr(msg, "_header", None), "incompat_flags", 0)
+        self._peer_signs = bool(flags & mavlink2.MAVLINK_IFLAG_SIGNED)
+        confirm = getattr(self._transport, "confirm_source", None)
+        if confirm is not None:
+            confirm()  # UDP listen: from now on only this sender is the autopilot
         self._latest["HEARTBEAT"] = (msg, now)
         self._tel["heartbeat_t_ns"] = now
         self._tel["armed"] = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
         self._tel["mode"] = mh.mode_name(self._autopilot, msg.custom_mode)
+
+    def _heard_from_target(self, now: int) -> None:
+        """Any message from the autopilot: liveness, and a reconnect when the link was dead before it."""
+        prev = self._tel.get("rx_t_ns", 0)
+        self._tel["rx_t_ns"] = now
+        gap_s = (now - prev) / 1e9 if prev else 0.0
         if self._connected and prev and gap_s > self.cfg.heartbeat_timeout_s:
             self._on_reconnect(gap_s, now)
 
@@ -329,41 +360,84 @@ class VehicleLink:
         """Heartbeats resumed after a gap (autopilot reboot, cable, radio): its stream rates are
         back to defaults and its mission may have changed, so ask again for both."""
         self._stats["reconnects"] += 1
-        log.warning("autopilot heartbeats resumed after %.1f s: re-requesting rates%s", gap_s,
+        log.warning("autopilot heard again after %.1f s of silence: re-requesting rates%s", gap_s,
                     " and re-checking the mission" if self._mission is not None else "")
         self._start_rate_requests(now)
+        self._start_mission_recheck(now)
+
+    def _start_mission_recheck(self, now: int) -> None:
         if self._mission is not None and self._resync_download is None:
             dl = MissionDownload(self._send, self._target[0], self._target[1])
             self._resync_download = dl
             self._mission_ops.append(dl)
             dl.start(now)
 
+    def _on_mission_current(self, msg, now: int) -> None:
+        """A ground station replaced the mission while we are connected: its item count (or its
+        mission_id, where the autopilot fills it) changes; re-read it as after a reconnect."""
+        key = (int(getattr(msg, "total", 0)), int(getattr(msg, "mission_id", 0) or 0))
+        seen = self._mission_count_seen
+        self._mission_count_seen = key
+        if seen is not None and key != seen:
+            log.warning("MISSION_CURRENT says the mission changed (%d -> %d items): re-checking it", seen[0], key[0])
+            self._start_mission_recheck(now)
+
+    def _implausible(self, what: str, now: int) -> None:
+        self._stats["implausible_values"] += 1
+        if now - self._warned_bad_ns > 5_000_000_000:
+            self._warned_bad_ns = now
+            log.warning("dropping an implausible %s from the autopilot (corrupted or forged frame?)", what)
+
     def _on_gps_raw_int(self, msg, now: int) -> None:
+        vel_mps = math.nan if msg.vel == mh.UINT16_MAX else msg.vel / 100.0
+        if msg.fix_type >= 2 and not position_ok(mh.deg_e7(msg.lat), mh.deg_e7(msg.lon)):
+            self._implausible("GPS fix position", now)
+            return
+        if math.isfinite(vel_mps) and not speed_ok(vel_mps):
+            self._implausible("GPS speed", now)
+            return
         self._tel.update(fix_type=int(msg.fix_type), satellites=int(msg.satellites_visible), gps_t_ns=now)
         cog = mh.cdeg_or_nan(msg.cog)
         if math.isfinite(cog):
             self._tel["gps_course_deg"] = cog
 
     def _on_global_position_int(self, msg, now: int) -> None:
+        if msg.lat == 0 and msg.lon == 0 and msg.vx == 0 and msg.vy == 0:
+            return  # ArduPilot's "no position estimate yet" (before the first fix): VFR_HUD has the speed
+        lat, lon = mh.deg_e7(msg.lat), mh.deg_e7(msg.lon)
+        if position_ok(lat, lon):
+            self._tel.update(lat_deg=lat, lon_deg=lon, alt_m=msg.alt / 1000.0, position_t_ns=now)
+        else:
+            self._implausible("position", now)
         vn, ve = msg.vx / 100.0, msg.vy / 100.0  # cm/s NED -> m/s
         speed = math.hypot(vn, ve)
-        self._tel.update(lat_deg=mh.deg_e7(msg.lat), lon_deg=mh.deg_e7(msg.lon), alt_m=msg.alt / 1000.0,
-                         position_t_ns=now, ground_speed_mps=speed, velocity_t_ns=now,
-                         heading_deg=mh.cdeg_or_nan(msg.hdg))
+        if not speed_ok(speed):
+            self._implausible("ground speed", now)
+            return
+        self._tel.update(ground_speed_mps=speed, velocity_t_ns=now, heading_deg=mh.cdeg_or_nan(msg.hdg))
         if speed >= COURSE_MIN_SPEED_MPS:
             self._tel["course_deg"] = math.degrees(math.atan2(ve, vn)) % 360.0
         else:
             self._tel["course_deg"] = self._tel.get("gps_course_deg", math.nan)
 
     def _on_vfr_hud(self, msg, now: int) -> None:
+        speed = float(msg.groundspeed)
+        if not speed_ok(speed):
+            self._implausible("VFR_HUD ground speed", now)
+            return
         if "position_t_ns" not in self._tel:  # GLOBAL_POSITION_INT is the primary source when present
-            self._tel.update(ground_speed_mps=float(msg.groundspeed), heading_deg=float(msg.heading),
-                             velocity_t_ns=now)
+            self._tel.update(ground_speed_mps=speed, heading_deg=float(msg.heading), velocity_t_ns=now)
+        else:
+            # The same EKF ground speed as GLOBAL_POSITION_INT's vx/vy, from a second 10 Hz stream: the
+            # speed (and the drive loop's stale-telemetry check) stays fresh when one of the two is lost.
+            self._tel.update(ground_speed_mps=speed, velocity_t_ns=now)
 
     def _on_rc_channels(self, msg, now: int) -> None:
         count = msg.chancount if 0 < msg.chancount <= 18 else 18
-        self._tel["rc_channels_pwm"] = tuple(int(getattr(msg, f"chan{i}_raw")) for i in range(1, count + 1))
+        chans = tuple(int(getattr(msg, f"chan{i}_raw")) for i in range(1, count + 1))
+        self._tel["rc_channels_pwm"] = chans
         self._tel["rc_t_ns"] = now
+        self._switch.update(chans, now)
 
     def _on_sys_status(self, msg, now: int) -> None:
         volts = math.nan if msg.voltage_battery == mh.UINT16_MAX else msg.voltage_battery / 1000.0
@@ -378,6 +452,9 @@ class VehicleLink:
 
     def _on_param_value(self, msg, now: int) -> None:
         pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
+        if not math.isfinite(msg.param_value):
+            self._implausible("parameter value", now)
+            return
         self._params[pid.rstrip("\x00")] = (float(msg.param_value), now)
 
     def _on_command_ack(self, msg, now: int) -> None:
@@ -411,10 +488,11 @@ class VehicleLink:
             self._advance_rates(now)
             for op in list(self._mission_ops):
                 op.tick(now)
-            self._finish_resync()
+            self._finish_resync(now)
             alive = self._alive(now)
             if self._was_alive and not alive:
-                log.warning("link lost: no autopilot heartbeat for %.1f s", self.cfg.heartbeat_timeout_s)
+                log.warning("link lost: nothing from the autopilot for %.1f s (or no heartbeat for %.1f s)",
+                            self.cfg.heartbeat_timeout_s, max(HEARTBEAT_STATE_MAX_AGE_S, self.cfg.heartbeat_timeout_s))
             self._was_alive = alive
 
     def _send_command(self, op: _CommandOp, now: int) -> None:
@@ -435,7 +513,8 @@ class VehicleLink:
     def _start_rate_requests(self, now: int) -> None:
         rate = self.cfg.telemetry_rate_hz
         items = tuple(
-            (mid, SYS_STATUS_RATE_HZ if mid == mavlink2.MAVLINK_MSG_ID_SYS_STATUS else rate, stream)
+            (mid, SYS_STATUS_RATE_HZ if mid in (mavlink2.MAVLINK_MSG_ID_SYS_STATUS,
+                                                 mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT) else rate, stream)
             for mid, stream in _TELEMETRY_MESSAGES
         )
         self._rates = _RateRequests(items)
@@ -473,23 +552,30 @@ class VehicleLink:
             self._cmd_ops[rr.op.command] = rr.op
             self._send_command(rr.op, now)
 
-    def _finish_resync(self) -> None:
+    def _finish_resync(self, now: int) -> None:
         dl = self._resync_download
         if dl is None or not dl.done:
             return
         self._mission_ops.remove(dl)
         self._resync_download = None
         if dl.error:
-            log.warning("mission re-check after reconnect failed: %s", dl.error)
+            # Still unknown: ask again (mission_recheck_pending stays true, nobody drives the old one).
+            log.warning("mission re-check failed: %s; trying again", dl.error)
+            self._start_mission_recheck(now)
             return
         items = navigation_items(dl.items, skip_home=self._skip_home())
-        if items != self._mission:
+        before = self._mission_all
+        self._mission_all = sorted(dl.items, key=lambda it: it.seq)
+        skip = 1 if self._skip_home() else 0
+        # Every item but ArduPilot's home (re-set on each arming): the command marks count too.
+        if before is None or [it for it in before if it.seq >= skip] != [it for it in self._mission_all if it.seq >= skip]:
             self._mission = items
             self._mission_version += 1
             self._stats["mission_changes"] += 1
-            log.warning("the mission on the autopilot changed while the link was down (%d waypoints now)", len(items))
+            log.warning("the mission on the autopilot changed (%d waypoints now)", len(items))
         else:
-            log.info("mission unchanged after reconnect")
+            self._mission = items
+            log.info("mission unchanged after the re-check")
 
     # ------------------------------------------------------------------ waiting
 
@@ -589,6 +675,12 @@ class VehicleLink:
     def _check_gcs_sysid(self, name: str) -> None:
         # SYSID_MYGCS until ArduPilot 4.6, MAV_GCS_SYSID from 4.7: ask for both, take whichever answers.
         pname, raw = self._read_params(("SYSID_MYGCS", "MAV_GCS_SYSID"), PARAM_TIMEOUT_S * PARAM_ATTEMPTS)
+        if raw is None and self._peer_signs and not self.cfg.signing_key_file:
+            raise UserError(
+                f"autopilot on {name} signs its MAVLink (MAVLink 2 signing is on) and ignores the companion's "
+                "unsigned messages: set link.signing_key_file to the autopilot's signing key (or turn signing off "
+                "on the autopilot)"
+            )
         if raw is None:
             raise UserError(
                 f"autopilot on {name} did not answer a read of SYSID_MYGCS/MAV_GCS_SYSID: without it RC override "
@@ -648,8 +740,12 @@ class VehicleLink:
     # ------------------------------------------------------------------ telemetry
 
     def _alive(self, now: int) -> bool:
+        """A message from the autopilot within heartbeat_timeout_s and its armed/mode state (the heartbeat)
+        younger than HEARTBEAT_STATE_MAX_AGE_S (or the timeout, if longer)."""
+        rx = self._tel.get("rx_t_ns", 0)
         hb = self._tel.get("heartbeat_t_ns", 0)
-        return bool(hb) and (now - hb) <= self.cfg.heartbeat_timeout_s * 1e9
+        hb_max_ns = max(HEARTBEAT_STATE_MAX_AGE_S, self.cfg.heartbeat_timeout_s) * 1e9
+        return bool(hb) and (now - rx) <= self.cfg.heartbeat_timeout_s * 1e9 and (now - hb) <= hb_max_ns
 
     def telemetry(self) -> Telemetry:
         now = self._clock()
@@ -694,8 +790,8 @@ class VehicleLink:
             alive = self._alive(now)
             armed = self._tel.get("armed", False)
             mode = self._tel.get("mode", "")
-            rc = self._tel.get("rc_channels_pwm", ())
             rc_t = self._tel.get("rc_t_ns", 0)
+            switch_on, switch_why = self._switch.state()
         if not alive:
             return False, "link lost"
         if not armed:
@@ -703,15 +799,11 @@ class VehicleLink:
         allowed_modes = tuple(m.upper() for m in self.cfg.allowed_modes)
         if mode.upper() not in allowed_modes:
             return False, f"mode {mode} not in {'/'.join(allowed_modes)}"
-        ch = self.channels.autonomy_switch_channel
         # RC input older than the heartbeat timeout is as good as none (receiver or stream lost).
-        rc_fresh = rc_t and (now - rc_t) <= self.cfg.heartbeat_timeout_s * 1e9
-        pwm = rc[ch - 1] if rc_fresh and 1 <= ch <= len(rc) and rc[ch - 1] not in (0, mh.UINT16_MAX) else None
-        if pwm is None:
-            return False, f"no RC input on autonomy switch ch{ch}"
-        if pwm <= self.channels.autonomy_switch_threshold_pwm:
-            return False, f"autonomy switch off (ch{ch} {pwm} us)"
-        return True, "engaged"
+        if not (rc_t and (now - rc_t) <= self.cfg.heartbeat_timeout_s * 1e9):
+            return False, f"no RC input on autonomy switch ch{self.channels.autonomy_switch_channel}"
+        # Range, off-at-once and on-only-when-held: firmware_bridge/rc.py.
+        return switch_on, switch_why
 
     def send_controls(self, controls: Controls) -> Controls:
         """Send ``controls`` if engagement allows it, a release otherwise; returns what was sent."""
@@ -824,8 +916,20 @@ class VehicleLink:
 
     @property
     def mission_version(self) -> int:
-        """Increments whenever a re-check after reconnect found a different mission."""
+        """Increments whenever a re-check (after a reconnect, or a change MISSION_CURRENT showed) found a
+        different mission."""
         return self._mission_version
+
+    @property
+    def mission_recheck_pending(self) -> bool:
+        """True while the mission is being re-read after a reconnect or a change: don't trust the old one."""
+        with self._lock:
+            return self._resync_download is not None
+
+    def mission_items(self) -> Optional[List[MissionItem]]:
+        """Every item of the last mission read (download or re-check), home (seq 0) included; None before any."""
+        with self._lock:
+            return None if self._mission_all is None else list(self._mission_all)
 
     @property
     def mission(self) -> Optional[List[MissionItem]]:
@@ -833,17 +937,20 @@ class VehicleLink:
         with self._lock:
             return None if self._mission is None else list(self._mission)
 
-    def download_mission(self, timeout_s: float = 30.0, navigation_only: bool = True) -> List[MissionItem]:
-        """The autopilot's mission in sequence order, ArduPilot's home (seq 0) skipped: navigation
-        waypoints only, or every item (DO_ commands too) when ``navigation_only`` is False."""
+    def download_mission(self, timeout_s: float = 30.0, navigation_only: bool = True,
+                         include_home: bool = False) -> List[MissionItem]:
+        """The autopilot's mission in sequence order, ArduPilot's home (seq 0) skipped unless
+        ``include_home``: navigation waypoints only, or every item (DO_ commands too) when
+        ``navigation_only`` is False."""
         ts, tc = self._require_target()
         dl = MissionDownload(self._send, ts, tc)
         self._run_mission_op(dl, timeout_s, "download")
-        items = navigation_items(dl.items, skip_home=self._skip_home())
+        items = navigation_items(dl.items, skip_home=self._skip_home() and not include_home)
         with self._lock:
-            self._mission = items
+            self._mission = navigation_items(dl.items, skip_home=self._skip_home())
+            self._mission_all = sorted(dl.items, key=lambda it: it.seq)
         if not navigation_only:
-            skip = 1 if self._skip_home() else 0
+            skip = 1 if self._skip_home() and not include_home else 0
             return [it for it in dl.items if it.seq >= skip]
         log.info("mission downloaded: %d items, %d navigation waypoints, %d retries",
                  dl.count or 0, len(items), dl.retries_used)
@@ -862,8 +969,8 @@ class VehicleLink:
         up = MissionUpload(self._send, ts, tc, items)
         self._run_mission_op(up, timeout_s, "upload")
         with self._lock:
-            self._mission = navigation_items(
-                [dataclasses.replace(it, seq=i) for i, it in enumerate(items)], skip_home=self._skip_home())
+            self._mission_all = [dataclasses.replace(it, seq=i) for i, it in enumerate(items)]
+            self._mission = navigation_items(self._mission_all, skip_home=self._skip_home())
 
     def _run_mission_op(self, op, timeout_s: float, what: str) -> None:
         with self._lock:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, Mapping, Optional, Tuple
 
-from firmware_bridge.config import ChannelConfig, LimitsConfig, LinkConfig, spec
+from firmware_bridge.config import ChannelConfig, LimitsConfig, LinkConfig, channel_problem, spec
 from firmware_bridge.errors import UserError
 
 if sys.version_info >= (3, 11):
@@ -32,6 +32,9 @@ class CameraConfig:
     crop_top: int = spec(0, min=0, max=4096)
     crop_bottom: int = spec(0, min=0, max=4096)
     stall_timeout_s: float = spec(1.0, min=0.05, max=60.0, help="no new frame for this long = stalled")
+    # Stalled already means neutral; a camera still dead after this long (reopen backoff tried several
+    # times: a USB camera re-enumerates in ~0.5 s) ends drive with an error so systemd restarts it.
+    dead_timeout_s: float = spec(5.0, min=0.5, max=3600.0, help="no frame for this long ends drive with an error")
     # Mounting, as a pinhole camera: the simulator renders from it and crop_top/crop_bottom follow from it.
     # Defaults: CARLA's CoRL 2017 camera (1.4 m high, 15 deg down, 100 deg FOV) scaled to the 1/5 truck.
     hfov_deg: float = spec(100.0, min=10.0, max=179.0, help="horizontal field of view")
@@ -100,6 +103,8 @@ class RouteConfig:
     command_hysteresis_m: float = spec(3.0, min=0.0, max=50.0, help="a turn command drops only this far back (1.5 x GPS noise)")
     position_filter_gain: float = spec(0.4, min=0.01, max=1.0, help="per fix; 1 = raw GPS, lower = smoother")
     jump_reset_m: float = spec(10.0, min=1.0, max=1000.0, help="a fix this far from the prediction resets the filter")
+    source: str = spec("", help="where drive's route comes from without --route/--command: autopilot (the mission "
+                                "on the Pixhawk), a route file, or fixed:FOLLOW; empty = give --route")
 
 
 @dataclass(frozen=True)
@@ -299,4 +304,8 @@ def load_vehicle_config(path: Optional[str] = None, overrides: Iterable[str] = (
     if overrides:
         data = apply_overrides(data, overrides)
         where = where + " with --set"
-    return build(VehicleConfig, data, where)
+    cfg = build(VehicleConfig, data, where)
+    problem = channel_problem(cfg.channels)
+    if problem is not None:
+        raise UserError("%s: %s: %s" % (where, problem[0], problem[1]))
+    return cfg
