@@ -277,7 +277,7 @@ class Firmware(Gcs):
             except OSError:
                 if time.monotonic() > deadline or self.proc.poll() is not None:
                     self.close()
-                    raise RuntimeError(f"ardurover did not open TCP {self.serial0}: see {self.log_path}")
+                    raise RuntimeError(f"ardurover did not open TCP {self.serial0}: see {self.log_path}") from None
                 time.sleep(0.2)
         if self.gcs.wait_heartbeat(timeout=30) is None:
             self.close()

@@ -15,7 +15,6 @@ import os
 import time
 
 import pytest
-
 from real_firmware import PARM, Firmware, SimEndpoint, find_ardurover, skip_reason
 
 mavutil = pytest.importorskip("pymavlink.mavutil")
@@ -261,3 +260,20 @@ def test_parameters_of_our_parm_file(ap):
     # board the hardware-only BRD_SER2_RTSCTS (a Pixhawk has it; docs/conformance.md).
     allowed = {"SYSID_MYGCS", "MAV_GCS_SYSID"} | ({"BRD_SER2_RTSCTS"} if ap.name == "ardurover" else set())
     assert set(unknown) <= allowed, unknown
+
+
+def test_preflight_reads_the_gcs_id_under_either_name(ap):
+    """inference/preflight.py's parameter rows against each autopilot: the GCS id row passes on both (4.7
+    answers MAV_GCS_SYSID only, and the row says so)."""
+    from inference.config import load_vehicle_config
+    from inference.preflight import PASS, check_params, param_rules
+
+    cfg = load_vehicle_config("sim")
+    rows = check_params(lambda name: ap.param(name, 1.0), param_rules(cfg))
+    by_name = {r.name: r for r in rows}
+    gcs = by_name["param SYSID_MYGCS"]
+    failed = sorted(r.name for r in rows if r.status != PASS)
+    record("drive --check parameter rows (vehicle sim)", ap,
+           f"GCS id row {gcs.status}: {gcs.detail}; not PASS: {', '.join(failed) or 'none'}")
+    assert gcs.status == PASS
+    assert ("as MAV_GCS_SYSID" in gcs.detail) == (ap.name == "ardurover")

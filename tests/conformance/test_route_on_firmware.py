@@ -11,11 +11,9 @@ import json
 import math
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-
 from real_firmware import HOME, Firmware, find_ardurover, skip_reason
 
 cv2 = pytest.importorskip("cv2")

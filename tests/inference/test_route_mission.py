@@ -6,13 +6,13 @@ The drives are the GPS sample generator of test_route (truck along a polyline at
 import math
 
 import pytest
+from test_route import CFG, PLACES, codes, drive, first_stop, make_route
 
 from firmware_bridge.errors import UserError
 from firmware_bridge.mission_file import write_qgc_wpl
 from firmware_bridge.types import MissionItem
 from inference.route import MissionFollower, RouteFollower, load_route_source, replay
 from inference.routefile import Route, read_route, route_from_autopilot, route_to_mission
-from test_route import CFG, PLACES, codes, drive, first_stop, make_route
 
 F, L, R, S = 2, 3, 4, 5
 HOME = PLACES["zurich"]
