@@ -284,6 +284,11 @@ class Firmware(Gcs):
             raise RuntimeError(f"no heartbeat from ardurover: see {self.log_path}")
         self.statustexts: List[str] = []
 
+    @property
+    def link_url(self) -> str:
+        """Where drive's VehicleLink connects: SERIAL2 (TELEM2 on the truck)."""
+        return f"tcp:127.0.0.1:{self.serial2}"
+
     def open_companion(self) -> Companion:
         self.companion = Companion(f"tcp:127.0.0.1:{self.serial0 + 2}", self.gcs.target_system)
         return self.companion
@@ -346,7 +351,7 @@ class SimEndpoint(Gcs):
         self.ap = SimAutopilot(BicycleModel(), home[0], home[1], params_file=str(PARM), home_alt_m=home[2])
         for ch, pwm in enumerate([1500, 1500, 1500, 1500, 1500, 1500, 1100, 1100], 1):
             self.ap.rc.set(ch, pwm)
-        self.ports = [_free_tcp_port(), _free_tcp_port()]
+        self.ports = [_free_tcp_port(), _free_tcp_port(), _free_tcp_port()]  # GCS, companion, drive's link
         self.transports = [open_transport("tcpin:127.0.0.1:%d" % p) for p in self.ports]
         for t in self.transports:
             self.ap.add_link(t)
@@ -368,6 +373,11 @@ class SimEndpoint(Gcs):
                 self.ap.step(min(0.05, now - prev) or 0.001)
             prev = now
             self._stop.wait(0.01)
+
+    @property
+    def link_url(self) -> str:
+        """Where drive's VehicleLink connects (the firmware: SERIAL2 = TELEM2)."""
+        return "tcp:127.0.0.1:%d" % self.ports[2]
 
     def open_companion(self) -> Companion:
         self.companion = Companion("tcp:127.0.0.1:%d" % self.ports[1], self.gcs.target_system)

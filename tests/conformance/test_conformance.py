@@ -277,3 +277,37 @@ def test_preflight_reads_the_gcs_id_under_either_name(ap):
            f"GCS id row {gcs.status}: {gcs.detail}; not PASS: {', '.join(failed) or 'none'}")
     assert gcs.status == PASS
     assert ("as MAV_GCS_SYSID" in gcs.detail) == (ap.name == "ardurover")
+
+
+def test_our_link_notices_a_mission_replaced_by_a_ground_station(ap):
+    """firmware_bridge.link against each autopilot: a ground station replaces the mission while the link is
+    up; MISSION_CURRENT's item count changes, the link re-reads it (mission_recheck_pending) and counts a new
+    mission_version: the route is replanned or the truck stops (docs/routes.md)."""
+    from firmware_bridge.config import ChannelConfig, LinkConfig
+    from firmware_bridge.link import VehicleLink
+
+    pos = ap.recv("GLOBAL_POSITION_INT", 3.0, cond=lambda m: m.lat != 0)
+    lat, lon = pos.lat / 1e7, pos.lon / 1e7
+    home = (M.MAV_CMD_NAV_WAYPOINT, lat, lon)
+    assert ap.upload_mission([home, (16, lat + 0.0003, lon), (16, lat + 0.0003, lon + 0.0003)]) == 0
+    link = VehicleLink(LinkConfig(connection=ap.link_url, source_system=255), ChannelConfig())
+    try:
+        link.connect(20.0)
+        link.start()
+        items = link.download_mission(timeout_s=10.0, navigation_only=False, include_home=True)
+        time.sleep(1.5)  # a MISSION_CURRENT with the current count (1 Hz)
+        v0 = link.mission_version
+        t0 = time.monotonic()
+        assert ap.upload_mission([home, (16, lat - 0.0005, lon)]) == 0
+        seen_pending = False
+        while time.monotonic() - t0 < 6.0 and link.mission_version == v0:
+            seen_pending = seen_pending or link.mission_recheck_pending
+            time.sleep(0.02)
+        dt = time.monotonic() - t0
+        new = link.mission_items()
+    finally:
+        link.close()
+    record("our link: mission replaced by a ground station while connected (MISSION_CURRENT.total)", ap,
+           f"{len(items)} items read; after the upload: re-check {'seen' if seen_pending else 'not seen'}, "
+           f"mission_version {v0} -> {link.mission_version} in {dt:.1f} s, {len(new or [])} items")
+    assert link.mission_version == v0 + 1 and seen_pending and len(new) == 2
