@@ -116,6 +116,13 @@ class _RateRequests:
         self.done = False
 
 
+def _plan_key(items: List[MissionItem], skip: int) -> List[Tuple]:
+    """What makes two missions the same plan."""
+    return [(it.seq, it.command, it.frame, round(it.lat_deg, 7), round(it.lon_deg, 7), round(it.alt_m, 2),
+             round(it.param1, 4), round(it.param2, 4), round(it.param3, 4), round(it.param4, 4), it.autocontinue)
+            for it in items if it.seq >= skip]
+
+
 class VehicleLink:
     """See the module docstring. ``on_wait`` (optional) is called while a blocking call waits for a
     reply instead of sleeping: a lockstep simulation steps its autopilot there."""
@@ -506,8 +513,9 @@ class VehicleLink:
         before = self._mission_all
         self._mission_all = sorted(dl.items, key=lambda it: it.seq)
         skip = 1 if self._skip_home() else 0
-        # Every item but ArduPilot's home (re-set on each arming): the command marks count too.
-        if before is None or [it for it in before if it.seq >= skip] != [it for it in self._mission_all if it.seq >= skip]:
+        # Every item but ArduPilot's home (re-set on each arming): the command marks count too; not the
+        # `current` flag (progress, not plan) nor float noise below the 1e-7 deg of MISSION_ITEM_INT.
+        if before is None or _plan_key(before, skip) != _plan_key(self._mission_all, skip):
             self._mission = items
             self._mission_version += 1
             self._stats["mission_changes"] += 1

@@ -222,3 +222,15 @@ def test_download_with_home(rig):
     items = rig.link.download_mission(timeout_s=10, navigation_only=False, include_home=True)
     assert items[0].seq == 0 and items[0].lat_deg == pytest.approx(-35.2, abs=1e-7)
     assert len(items) == len(ROUTE) + 1 and rig.link.mission_items() == items
+
+
+def test_a_recheck_that_differs_only_in_the_current_flag_is_the_same_mission(rig):
+    rig.ap.set_mission(ROUTE)
+    rig.link.download_mission(timeout_s=10)
+    for msg in rig.ap.mission:
+        msg.current = 1 if msg.seq == 3 else 0  # the autopilot moved on to item 3: progress, not another plan
+    rig.ap.heartbeat_enabled = False
+    rig.pump(2.5)
+    rig.ap.heartbeat_enabled = True
+    rig.pump(2.0)
+    assert rig.link.stats().reconnects == 1 and rig.link.mission_version == 0
