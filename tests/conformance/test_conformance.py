@@ -20,6 +20,7 @@ from real_firmware import PARM, Firmware, SimEndpoint, find_ardurover, skip_reas
 mavutil = pytest.importorskip("pymavlink.mavutil")
 M = mavutil.mavlink
 BIN = find_ardurover()
+pytestmark = pytest.mark.e2e  # starts the firmware (and serves MAVLink over TCP): not in `make test-fast`
 RESULTS = {}  # scenario -> autopilot name -> observed (text)
 RADIO_STEER = 1500
 

@@ -19,7 +19,7 @@ from real_firmware import HOME, Firmware, find_ardurover, skip_reason
 cv2 = pytest.importorskip("cv2")
 np = pytest.importorskip("numpy")
 BIN = find_ardurover()
-pytestmark = pytest.mark.skipif(BIN is None, reason=skip_reason())
+pytestmark = [pytest.mark.e2e, pytest.mark.skipif(BIN is None, reason=skip_reason())]
 ROOT = Path(__file__).resolve().parents[2]
 MODEL = ROOT / "tests" / "data" / "probe_cil.onnx"
 FPS = 20.0
