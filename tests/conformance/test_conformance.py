@@ -15,12 +15,12 @@ import os
 import time
 
 import pytest
-
 from real_firmware import PARM, Firmware, SimEndpoint, find_ardurover, skip_reason
 
 mavutil = pytest.importorskip("pymavlink.mavutil")
 M = mavutil.mavlink
 BIN = find_ardurover()
+pytestmark = pytest.mark.e2e  # starts the firmware (and serves MAVLink over TCP): not in `make test-fast`
 RESULTS = {}  # scenario -> autopilot name -> observed (text)
 RADIO_STEER = 1500
 
@@ -261,3 +261,54 @@ def test_parameters_of_our_parm_file(ap):
     # board the hardware-only BRD_SER2_RTSCTS (a Pixhawk has it; docs/conformance.md).
     allowed = {"SYSID_MYGCS", "MAV_GCS_SYSID"} | ({"BRD_SER2_RTSCTS"} if ap.name == "ardurover" else set())
     assert set(unknown) <= allowed, unknown
+
+
+def test_preflight_reads_the_gcs_id_under_either_name(ap):
+    """inference/preflight.py's parameter rows against each autopilot: the GCS id row passes on both (4.7
+    answers MAV_GCS_SYSID only, and the row says so)."""
+    from inference.config import load_vehicle_config
+    from inference.preflight import PASS, check_params, param_rules
+
+    cfg = load_vehicle_config("sim")
+    rows = check_params(lambda name: ap.param(name, 1.0), param_rules(cfg))
+    by_name = {r.name: r for r in rows}
+    gcs = by_name["param SYSID_MYGCS"]
+    failed = sorted(r.name for r in rows if r.status != PASS)
+    record("drive --check parameter rows (vehicle sim)", ap,
+           f"GCS id row {gcs.status}: {gcs.detail}; not PASS: {', '.join(failed) or 'none'}")
+    assert gcs.status == PASS
+    assert ("as MAV_GCS_SYSID" in gcs.detail) == (ap.name == "ardurover")
+
+
+def test_our_link_notices_a_mission_replaced_by_a_ground_station(ap):
+    """firmware_bridge.link against each autopilot: a ground station replaces the mission while the link is
+    up; MISSION_CURRENT's item count changes, the link re-reads it (mission_recheck_pending) and counts a new
+    mission_version: the route is replanned or the truck stops (docs/routes.md)."""
+    from firmware_bridge.config import ChannelConfig, LinkConfig
+    from firmware_bridge.link import VehicleLink
+
+    pos = ap.recv("GLOBAL_POSITION_INT", 3.0, cond=lambda m: m.lat != 0)
+    lat, lon = pos.lat / 1e7, pos.lon / 1e7
+    home = (M.MAV_CMD_NAV_WAYPOINT, lat, lon)
+    assert ap.upload_mission([home, (16, lat + 0.0003, lon), (16, lat + 0.0003, lon + 0.0003)]) == 0
+    link = VehicleLink(LinkConfig(connection=ap.link_url, source_system=255), ChannelConfig())
+    try:
+        link.connect(20.0)
+        link.start()
+        items = link.download_mission(timeout_s=10.0, navigation_only=False, include_home=True)
+        time.sleep(1.5)  # a MISSION_CURRENT with the current count (1 Hz)
+        v0 = link.mission_version
+        t0 = time.monotonic()
+        assert ap.upload_mission([home, (16, lat - 0.0005, lon)]) == 0
+        seen_pending = False
+        while time.monotonic() - t0 < 6.0 and link.mission_version == v0:
+            seen_pending = seen_pending or link.mission_recheck_pending
+            time.sleep(0.02)
+        dt = time.monotonic() - t0
+        new = link.mission_items()
+    finally:
+        link.close()
+    record("our link: mission replaced by a ground station while connected (MISSION_CURRENT.total)", ap,
+           f"{len(items)} items read; after the upload: re-check {'seen' if seen_pending else 'not seen'}, "
+           f"mission_version {v0} -> {link.mission_version} in {dt:.1f} s, {len(new or [])} items")
+    assert link.mission_version == v0 + 1 and seen_pending and len(new) == 2
