@@ -782,8 +782,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         args = p.parse_args(args_list)
         setup_logging(args.verbose)
         cfg = load_vehicle_config(args.vehicle, args.overrides).route
-        follower = RouteFollower(read_route(args.route), cfg)
+        route = read_route(args.route)
+        follower = MissionFollower(route, cfg) if route.starts_at_home else RouteFollower(route, cfg)
         print("\n".join(plan_summary(follower.plan)))
+        if route.starts_at_home:
+            print(f"  a mission: the first leg runs from home (wp 0 above), or from where the truck stands when it "
+                  f"first engages if that is farther than {cfg.off_route_stop_m:g} m from home (docs/routes.md)")
         return 0
 
     return run_cli("python -m inference.route", body, argv)

@@ -256,3 +256,15 @@ def test_route_to_mission_round_trip_keeps_home(tmp_path):
                                  + items)
     assert isinstance(again, Route) and again.starts_at_home
     assert [(w.lat_deg, w.lon_deg) for w in again.waypoints] == [(w.lat_deg, w.lon_deg) for w in route.waypoints]
+
+
+def test_preview_of_a_mission_file_shows_the_leg_from_home(tmp_path, capsys):
+    from inference.route import main
+
+    frame = _frame()
+    path = tmp_path / "m.waypoints"
+    items = _mission_items(frame, [(0.0, 40.0), (30.0, 40.0)])
+    write_qgc_wpl(path, items[1:], home=items[0])
+    assert main([str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "home (mission item 0)" in out and "RIGHT" in out and "first engages" in out
