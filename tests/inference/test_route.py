@@ -738,8 +738,9 @@ def test_route_preview_cli(capsys):
     path = Path(__file__).resolve().parent.parent / "data" / "routes" / "zurich_mission_planner.waypoints"
     assert main([str(path), "--vehicle", "sim"]) == 0
     out = capsys.readouterr().out
-    assert "4 waypoints" in out and "(home)" in out
-    assert "STRAIGHT" in out and "explicit" in out and "RIGHT    at wp 2 (+90 deg)" in out
+    # A mission: home (item 0) is wp 0 of the preview, the file's 4 waypoints follow it.
+    assert "5 waypoints" in out and "(home)" in out and "home (mission item 0)" in out
+    assert "STRAIGHT" in out and "explicit" in out and "RIGHT    at wp 3 (+90 deg)" in out
     assert main([str(path.parent / "missing.csv")]) == 2
     assert "error: " in capsys.readouterr().err
 
