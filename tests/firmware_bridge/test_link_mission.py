@@ -229,8 +229,8 @@ def test_a_recheck_that_differs_only_in_the_current_flag_is_the_same_mission(rig
     rig.link.download_mission(timeout_s=10)
     for msg in rig.ap.mission:
         msg.current = 1 if msg.seq == 3 else 0  # the autopilot moved on to item 3: progress, not another plan
-    rig.ap.heartbeat_enabled = False
+    rig.ap.heartbeat_enabled = rig.ap.telemetry_enabled = False  # silence: any message keeps the link alive
     rig.pump(2.5)
-    rig.ap.heartbeat_enabled = True
+    rig.ap.heartbeat_enabled = rig.ap.telemetry_enabled = True
     rig.pump(2.0)
     assert rig.link.stats().reconnects == 1 and rig.link.mission_version == 0
