@@ -318,6 +318,17 @@ def _carla_files(path: Path) -> List[Path]:
     return sorted(p for p in path.rglob("*") if p.suffix.lower() in H5_SUFFIXES and p.is_file())
 
 
+def h5_problem(path: Path, exc: OSError) -> str:
+    """What is wrong with an HDF5 file h5py cannot open, in words (truncated copy, not HDF5 at all, ...)."""
+    text = str(exc)
+    m = re.search(r"truncated file: eof = (\d+).*stored_eof = (\d+)", text)
+    if m:
+        return "truncated HDF5 file (%s of %s bytes on disk): copy it again" % (m.group(1), m.group(2))
+    if "file signature not found" in text:
+        return "not an HDF5 file (no HDF5 signature): give CARLA CoRL2017 .h5 files"
+    return "not a readable HDF5 file: %s" % text
+
+
 def _read_h5(path: Path, col: Optional["_Collector"], images: bool):
     """(rgb or None, targets) of one file, or None after reporting it as a bad file."""
     import h5py
@@ -334,7 +345,7 @@ def _read_h5(path: Path, col: Optional["_Collector"], images: bool):
             n_rgb, rgb_shape, rgb_dtype = f[key].shape[0], f[key].shape, f[key].dtype
     except OSError as exc:
         if col:
-            col.issue("bad_file", path, 0, "not a readable HDF5 file: %s" % exc)
+            col.issue("bad_file", path, 0, h5_problem(path, exc))
         return None
     if len(rgb_shape) != 4 or rgb_shape[3] != 3 or rgb_dtype != np.uint8 or targets.ndim != 2 or \
             targets.shape[1] <= CARLA_NOISE or targets.shape[0] != n_rgb:
@@ -349,19 +360,34 @@ def _episode_name(chain: Sequence[str]) -> str:
     return chain[0] if len(chain) == 1 else "%s..%s" % (chain[0], chain[-1])
 
 
-def _scan_carla(files: Sequence[Path], source: str) -> List["GroupRef"]:
+class _ScanIssues:
+    """Files found unusable while scanning: fatal at once, or a warning each and skipped."""
+
+    def __init__(self, on_bad: str):
+        self.on_bad = on_bad
+        self.items: List[DataIssue] = []
+
+    def issue(self, kind: str, path, row: int, detail: str) -> None:
+        item = DataIssue(kind, str(path), int(row), detail)
+        if self.on_bad == "fatal":
+            raise UserError("%s: fix or drop it, or pass --on-bad skip" % item)
+        log.warning("skipped %s", item)
+        self.items.append(item)
+
+
+def _scan_carla(files: Sequence[Path], source: str, issues: _ScanIssues) -> List["GroupRef"]:
     """Episodes of consecutive files: a new one where the game clock runs backwards or the car jumps.
-    Reads only ``targets``; a file that cannot be read becomes its own group (reported when loaded)."""
+    Reads only ``targets``; a file that cannot be read (truncated, not HDF5, wrong datasets) is reported
+    through ``issues`` and ends the episode before it."""
     out: List[GroupRef] = []
     chain: List[str] = []
     rows = 0
     last = None
     for path in files:
-        got = _read_h5(path, None, images=False)
+        got = _read_h5(path, issues, images=False)
         if got is None:
             if chain:
                 out.append(GroupRef("carla", _episode_name(chain), tuple(chain), rows, source))
-            out.append(GroupRef("carla", str(path), (str(path),), 0, source))
             chain, rows, last = [], 0, None
             continue
         targets = got[1]
@@ -447,17 +473,26 @@ def _count_run_rows(run: Path) -> int:
         return 0
 
 
-def scan_groups(paths: Iterable) -> List[GroupRef]:
-    """Every run / CARLA episode under ``paths``, in order, without decoding a frame."""
+def scan_groups(paths: Iterable, on_bad: str = "skip") -> List[GroupRef]:
+    """Every run / CARLA episode under ``paths``, in order, without decoding a frame.
+
+    An unreadable CARLA file (truncated, not HDF5, without ``rgb``/``targets``) is a one-line error with
+    ``on_bad="fatal"``, else a warning naming it and what is wrong, and it is left out; when nothing usable
+    is left, the error names the files and why, rather than counting runs later."""
     out: List[GroupRef] = []
+    issues = _ScanIssues(on_bad)
     for item in paths:
         p = Path(item).expanduser()
         if not p.exists():
             raise UserError("%s: no such file or folder: give recorded runs or CARLA .h5 files" % p)
         if _is_carla(p):
-            out.extend(_scan_carla(_carla_files(p), str(p)))
+            out.extend(_scan_carla(_carla_files(p), str(p), issues))
         else:
             out.extend(GroupRef("run", str(r), (str(r),), _count_run_rows(r), str(p)) for r in find_runs([p]))
+    if not out and issues.items:
+        first = issues.items[0]
+        more = " (and %d more unusable files)" % (len(issues.items) - 1) if len(issues.items) > 1 else ""
+        raise UserError("%s: %s%s" % (first.path, first.detail, more))
     return out
 
 

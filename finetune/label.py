@@ -51,11 +51,18 @@ class LabelFile:
     def __init__(self, run: Path):
         self.reader = RunReader(run)  # checks it is a run (labels.csv + meta.json)
         self.path = self.reader.path / "labels.csv"
-        text = self.path.read_text(encoding="utf-8")
-        self.trailing_newline = text.endswith("\n")
+        text = read_labels_text(self.path)
         lines = text.splitlines()
         if not lines:
             raise UserError("%s is empty: record the run again" % self.path)
+        # A last line without its newline is a row the recorder was writing when it was killed: it is
+        # kept out of labelling and out of the rewritten file (a rewrite would otherwise end it with a
+        # newline and turn the fragment into a row that every reader then trusts).
+        self.cut_row: Optional[str] = None
+        if not text.endswith("\n") and len(lines) > 1:
+            self.cut_row = lines.pop()
+            log.warning("%s: last row is incomplete (the recorder was killed): %r is left out", self.path,
+                        self.cut_row)
         self.header_raw = lines[0]
         self.header = next(csv.reader([lines[0]]))
         for col in ("frame", "command"):
@@ -102,13 +109,39 @@ class LabelFile:
         return min(frames), max(frames)
 
     def save(self) -> None:
-        body = "\n".join([self.header_raw] + [ln.raw for ln in self.lines])
+        """Replace labels.csv atomically: a temporary file in the same folder, fsynced, then renamed over it.
+        Any failure leaves the old file as it was and no temporary behind. A cut last row is not written."""
+        body = "".join(line + "\n" for line in [self.header_raw] + [ln.raw for ln in self.lines])
         tmp = self.path.with_name("labels.csv.tmp")
-        with open(tmp, "w", encoding="utf-8", newline="") as f:
-            f.write(body + ("\n" if self.trailing_newline or self.lines else ""))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(str(tmp), str(self.path))
+        try:
+            with open(tmp, "w", encoding="utf-8", newline="") as f:
+                f.write(body)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(str(tmp), str(self.path))
+        except OSError as exc:
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+            raise UserError("%s: could not rewrite it (%s): free space or fix permissions; the file is unchanged"
+                            % (self.path, exc.strerror or exc)) from None
+        if self.cut_row is not None:
+            log.warning("%s: the incomplete last row was dropped from the file", self.path)
+            self.cut_row = None
+
+
+def read_labels_text(path: Path) -> str:
+    """labels.csv as text, or a one-line UserError for a file that is not UTF-8 text or cannot be read."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise UserError("%s: cannot read it (%s): check the file and its permissions" % (path, exc.strerror or exc)) from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise UserError("%s is not a text CSV file (byte %d is not UTF-8): restore it from the recording or a "
+                        "backup" % (path, exc.start)) from None
 
 
 def parse_range(text: str, first: int, last: int) -> Tuple[int, int]:
@@ -190,7 +223,13 @@ def _thumb(reader: RunReader, frame: int, name: str) -> np.ndarray:
 
 def write_sheets(lf: LabelFile, out_dir: Path) -> List[Path]:
     """One PNG per contiguous command range: up to SHEET_MAX frames spread evenly, each captioned."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError("--sheets %s: cannot create the folder (%s): give a writable folder"
+                        % (out_dir, exc.strerror or exc)) from None
+    if not os.access(str(out_dir), os.W_OK):
+        raise UserError("--sheets %s: the folder is not writable: give a writable folder" % out_dir)
     rows = lf.rows()
     entries = [(ln.frame, lf.command_of(ln)) for ln in rows]
     written = []
@@ -207,7 +246,11 @@ def write_sheets(lf: LabelFile, out_dir: Path) -> List[Path]:
             r, c = divmod(k, SHEET_COLS)
             sheet[30 + r * THUMB_H:30 + (r + 1) * THUMB_H, c * THUMB_W:(c + 1) * THUMB_W] = tile
         path = out_dir / ("range_%06d-%06d_%s.png" % (lo, hi, name))
-        if not cv2.imwrite(str(path), sheet):
+        try:
+            ok = cv2.imwrite(str(path), sheet)
+        except cv2.error:
+            ok = False
+        if not ok:
             raise UserError("%s: could not write the contact sheet: check the folder is writable" % path)
         written.append(path)
     return written

@@ -647,14 +647,14 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
     t_data = time.perf_counter()
     common = dict(on_bad=cfg.on_bad, crop=cfg.crop, include_policy=cfg.include_policy,
                   max_memory_mb=cfg.max_memory_mb)
-    refs = scan_groups(cfg.data)
+    refs = scan_groups(cfg.data, on_bad=cfg.on_bad)
     if not refs:
         raise UserError("no runs or CARLA files in %s: check --data" % ", ".join(cfg.data))
     sharded = dist_.world > 1 and not cfg.split_block
     max_frames = cfg.max_frames // dist_.world if (cfg.max_frames and sharded) else cfg.max_frames
     if cfg.val_data or not cfg.split_block:
         if cfg.val_data:
-            train_refs, val_refs = refs, scan_groups(cfg.val_data)
+            train_refs, val_refs = refs, scan_groups(cfg.val_data, on_bad=cfg.on_bad)
             split_desc = "--val-data %s" % ", ".join(cfg.val_data)
         else:
             held = set(split_units([r.rows for r in refs], cfg.val_fraction, cfg.seed))
