@@ -56,7 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch threads: 0 = cores / ranks (default); auto = time each step and use the faster of "
                         "cores, cores/2, 1 (for shared machines; results then vary in the last bits between reruns)")
     p.add_argument("--max-frames", type=int, help="use at most this many frames of --data")
-    p.add_argument("--max-memory-mb", type=float, default=4000.0, help="preloaded-frame budget")
+    p.add_argument("--max-memory-mb", type=float, default=4000.0,
+                   help="memory for frames: data that fits is preloaded, larger data is streamed from disk "
+                        "(--loader auto); default %(default)s")
+    p.add_argument("--loader", default="auto", choices=("auto", "preload", "stream"),
+                   help="auto (default): preload when the frames fit --max-memory-mb, else stream; preload: "
+                        "decode every frame first; stream: read frames on demand in the DataLoader workers")
     p.add_argument("--on-bad", default="skip", choices=("skip", "fatal"), help="bad rows/images: skip or stop")
     p.add_argument("--crop-top", type=int, help="override each run's meta.json camera crop_top")
     p.add_argument("--crop-bottom", type=int, help="override each run's meta.json camera crop_bottom")
@@ -120,7 +125,8 @@ def _train_main(argv: List[str]) -> int:
         patience=args.patience, loss_weights=args.loss_weights, freeze=args.freeze, balance=args.balance,
         augment=args.augment, perturbed=args.perturbed, val_fraction=args.val_fraction,
         split_block=args.split_block, seed=args.seed, workers=args.workers, threads=args.threads,
-        max_frames=args.max_frames, max_memory_mb=args.max_memory_mb, on_bad=args.on_bad, crop=crop,
+        max_frames=args.max_frames, max_memory_mb=args.max_memory_mb, loader=args.loader, on_bad=args.on_bad,
+        crop=crop,
         include_policy=args.include_policy, progress=not args.no_progress, precision=args.precision)
     report = train(cfg)
     if report:

@@ -49,6 +49,7 @@ CARLA_MIN_SPEED_KMH = -1.0
 CARLA_EPISODE_JUMP_M = 20.0
 KMH_TO_MPS = 1.0 / 3.6
 H5_SUFFIXES = (".h5", ".hdf5")
+STREAM_MODES = ("auto", "preload", "stream")
 MAX_EXAMPLES = 20  # bad-data lines kept for the report; the log has all of them
 
 
@@ -111,7 +112,8 @@ class FrameSet:
         remap[used] = np.arange(len(used), dtype=np.int32)
         groups = tuple(self.groups[g] for g in used)
         hashes = tuple(self.group_hashes[g] for g in used)
-        return FrameSet(self.images[index], self.controls[index], self.speed_mps[index], self.command[index],
+        images = self.images.subset(index) if hasattr(self.images, "subset") else self.images[index]
+        return FrameSet(images, self.controls[index], self.speed_mps[index], self.command[index],
                         self.perturbed[index], remap[self.group[index]], groups, hashes,
                         summarize(self.command[index], self.perturbed[index], groups, self.summary.issues,
                                   self.summary.skipped, self.summary.sources, self.summary.examples))
@@ -153,9 +155,11 @@ class _Collector:
         self.hashes: List = []  # per group
         self.checked_roundtrip = False
 
+    lazy = False  # a _StreamCollector records where each frame is instead of decoding it
+
     @property
     def full(self) -> bool:
-        return self.max_frames is not None and len(self.images) >= self.max_frames
+        return self.max_frames is not None and len(self.labels) >= self.max_frames
 
     def issue(self, kind: str, path, row: int, detail: str) -> None:
         item = DataIssue(kind, str(path), int(row), detail)
@@ -173,8 +177,8 @@ class _Collector:
             steer: float, gas: float, brake: float, speed_mps: float, command: int, perturbed: bool,
             group: int) -> None:
         if (len(self.images) + 1) * self.frame_bytes > self.max_bytes:
-            raise UserError("the data needs more than --max-memory-mb %.0f MB of preloaded frames: raise it or "
-                            "pass --max-frames" % (self.max_bytes / 1e6))
+            raise UserError("the data needs more than --max-memory-mb %.0f MB of preloaded frames: raise it, "
+                            "pass --loader stream (frames read from disk) or --max-frames" % (self.max_bytes / 1e6))
         chw = preprocess(image_bgr, self.meta, crop_top, crop_bottom)  # float32 (3, H, W)
         u8 = np.clip(np.rint((chw + self.offset) / self.gain), 0, 255).astype(np.uint8)
         if not self.checked_roundtrip:
@@ -189,12 +193,13 @@ class _Collector:
         self.hashes[group].update(raw)
         self.hashes[group].update(np.array([steer, gas, brake, speed_mps, command, perturbed], np.float64).tobytes())
 
+    def count(self) -> int:
+        return len(self.labels)
+
     def finish(self, sources: Sequence[str], allow_empty: bool = False) -> FrameSet:
-        if not self.images and not allow_empty:
+        if not self.count() and not allow_empty:
             raise UserError("no usable frames in %s (%s): label the runs (finetune label) or check the paths"
                             % (", ".join(sources), "; ".join(self._counts_text()) or "no rows"))
-        h, w = int(self.meta.input_height), int(self.meta.input_width)
-        images = np.stack(self.images) if self.images else np.zeros((0, h, w, 3), np.uint8)
         lab = self.labels
         controls = np.array([r[0:3] for r in lab], np.float32).reshape(-1, 3)
         speed = np.array([r[3] for r in lab], np.float32)
@@ -212,12 +217,51 @@ class _Collector:
         summary = summarize(command, perturbed, groups, issues, skipped, sources,
                             tuple(str(i) for i in self.issues[:MAX_EXAMPLES]))
         hashes = tuple(self.hashes[g].hexdigest() for g in used)
-        return FrameSet(images, controls, speed, command, perturbed, remap[group], groups, hashes, summary)
+        return FrameSet(self.image_store(), controls, speed, command, perturbed, remap[group], groups, hashes,
+                        summary)
+
+    def image_store(self):
+        h, w = int(self.meta.input_height), int(self.meta.input_width)
+        return np.stack(self.images) if self.images else np.zeros((0, h, w, 3), np.uint8)
 
     def _counts_text(self) -> List[str]:
         c = Counter(i.kind for i in self.issues)
         c.update(self.skipped)
         return ["%s %d" % kv for kv in sorted(c.items())]
+
+
+class _StreamCollector(_Collector):
+    """Labels in memory, frames left on disk: records (file, row) per frame for ``stream.LazyImages``.
+
+    The group hash covers the labels and, per frame, a stamp (a run's JPEG size; a CARLA file's image
+    shape and row) instead of the image bytes, which are not read before training: the hash of a streamed
+    set differs from the preloaded one's and says so in the summary's sources ("streamed")."""
+
+    lazy = True
+
+    def __init__(self, meta: ModelMetadata, on_bad: str, max_frames: Optional[int], max_memory_mb: float):
+        super().__init__(meta, on_bad, max_frames, max_memory_mb)
+        self.files: Dict[Tuple[str, str], int] = {}
+        self.file_info: List[Tuple[str, int, str, Tuple[int, int]]] = []
+        self.refs: List[Tuple[int, int]] = []
+
+    def add_ref(self, kind, file, key, crop, row, stamp, steer, gas, brake, speed_mps, command, perturbed,
+                group) -> None:
+        f = self.files.get((file, key))
+        if f is None:
+            f = self.files[(file, key)] = len(self.file_info)
+            self.file_info.append((file, int(kind), key, (int(crop[0]), int(crop[1]))))
+        self.refs.append((f, int(row)))
+        self.labels.append((steer, gas, brake, speed_mps, int(command), bool(perturbed), group))
+        self.hashes[group].update(stamp)
+        self.hashes[group].update(np.array([steer, gas, brake, speed_mps, command, perturbed], np.float64).tobytes())
+
+    def image_store(self):
+        from finetune.stream import LazyImages
+
+        ref = np.array(self.refs, np.int64).reshape(-1, 2)
+        return LazyImages(self.meta, [i[0] for i in self.file_info], [i[1] for i in self.file_info],
+                          [i[2] for i in self.file_info], [i[3] for i in self.file_info], ref[:, 0], ref[:, 1])
 
 
 # -- recorded runs -------------------------------------------------------------------------------------------
@@ -297,6 +341,17 @@ def _load_run(ref: "GroupRef", col: _Collector, crop: Optional[Tuple[int, int]],
             col.skipped["policy_rows"] += 1
             continue
         frame_path = reader.frame_path(row.frame)
+        if col.lazy:
+            try:
+                size = frame_path.stat().st_size
+            except OSError:
+                size = 0
+            if size == 0:
+                col.issue("missing_image", csv_path, line, "%s not found or empty" % frame_path)
+                continue
+            col.add_ref(0, str(reader.path), "", (crop_top, crop_bottom), row.frame, np.int64(size).tobytes(),
+                        row.steer, row.throttle, row.brake, row.speed_mps, int(row.command), row.perturbed, group)
+            continue
         try:
             raw = frame_path.read_bytes()
         except OSError:
@@ -330,7 +385,8 @@ def h5_problem(path: Path, exc: OSError) -> str:
 
 
 def _read_h5(path: Path, col: Optional["_Collector"], images: bool):
-    """(rgb or None, targets) of one file, or None after reporting it as a bad file."""
+    """(rgb, targets) of one file (the image dataset's name instead of rgb when ``images`` is False), or None
+    after reporting it as a bad file."""
     import h5py
 
     try:
@@ -341,7 +397,7 @@ def _read_h5(path: Path, col: Optional["_Collector"], images: bool):
                     col.issue("bad_file", path, 0, "needs datasets 'rgb' and 'targets', has %s" % sorted(f.keys()))
                 return None
             targets = np.asarray(f["targets"][()], np.float64)
-            rgb = f[key][()] if images else None
+            rgb = f[key][()] if images else key  # without images: the image dataset's name
             n_rgb, rgb_shape, rgb_dtype = f[key].shape[0], f[key].shape, f[key].dtype
     except OSError as exc:
         if col:
@@ -410,13 +466,14 @@ def _load_carla(ref: "GroupRef", col: _Collector) -> None:
         if col.full:
             col.skipped["max_frames"] += _count_h5_rows(path)
             continue
-        got = _read_h5(path, col, images=True)
+        got = _read_h5(path, col, images=not col.lazy)
         if got is None:
             continue
         rgb, targets = got
-        for i in range(rgb.shape[0]):
+        n_rows = targets.shape[0]
+        for i in range(n_rows):
             if col.full:
-                col.skipped["max_frames"] += rgb.shape[0] - i
+                col.skipped["max_frames"] += n_rows - i
                 break
             t = targets[i]
             if not np.all(np.isfinite(t[[CARLA_STEER, CARLA_GAS, CARLA_BRAKE, CARLA_SPEED_KMH, CARLA_COMMAND]])):
@@ -431,6 +488,10 @@ def _load_carla(ref: "GroupRef", col: _Collector) -> None:
                 continue
             steer = float(np.clip(t[CARLA_STEER], -1.0, 1.0))
             gas, brake = float(np.clip(t[CARLA_GAS], 0.0, 1.0)), float(np.clip(t[CARLA_BRAKE], 0.0, 1.0))
+            if col.lazy:
+                col.add_ref(1, str(path), rgb, (0, 0), i, np.array([n_rows, i], np.int64).tobytes(), steer, gas,
+                            brake, float(t[CARLA_SPEED_KMH]) * KMH_TO_MPS, code, bool(t[CARLA_NOISE] > 0.5), group)
+                continue
             image = np.ascontiguousarray(rgb[i, :, :, ::-1])  # the file is RGB; preprocess takes camera BGR
             col.add(image, 0, 0, rgb[i].tobytes(), steer, gas, brake, float(t[CARLA_SPEED_KMH]) * KMH_TO_MPS,
                     code, bool(t[CARLA_NOISE] > 0.5), group)
@@ -499,19 +560,35 @@ def scan_groups(paths: Iterable, on_bad: str = "skip") -> List[GroupRef]:
 def load_groups(refs: Sequence[GroupRef], meta: ModelMetadata, *, on_bad: str = "skip",
                 crop: Optional[Tuple[int, int]] = None, include_policy: bool = False,
                 max_frames: Optional[int] = None, max_memory_mb: float = 4000.0,
-                allow_empty: bool = False) -> FrameSet:
+                allow_empty: bool = False, stream: str = "preload") -> FrameSet:
     """Decode and preprocess the frames of ``refs`` (in order) into one FrameSet.
 
     ``crop`` (top, bottom) overrides each run's ``meta.json`` camera crop; CARLA frames are never cropped.
     ``allow_empty``: an empty result is a FrameSet of 0 frames instead of an error (a rank's empty shard).
+    ``stream``: "preload" decodes every frame now (within ``max_memory_mb``); "stream" keeps only the labels
+    and reads frames on demand (``finetune.stream``); "auto" preloads when the frames fit ``max_memory_mb``.
     """
-    col = _Collector(meta, on_bad, max_frames, max_memory_mb)
+    if stream not in STREAM_MODES:
+        raise UserError("--loader %r: use one of %s" % (stream, ", ".join(STREAM_MODES)))
+    if stream == "auto":
+        from finetune.stream import estimate_preload_mb
+
+        need = estimate_preload_mb(refs, meta)
+        if max_frames is not None:
+            need = min(need, max_frames * 3 * int(meta.input_height) * int(meta.input_width) / 1e6)
+        stream = "stream" if need > max_memory_mb else "preload"
+        if stream == "stream":
+            log.info("data: up to %.0f MB of preprocessed frames, over --max-memory-mb %.0f: streaming them from "
+                     "disk", need, max_memory_mb)
+    col = (_StreamCollector if stream == "stream" else _Collector)(meta, on_bad, max_frames, max_memory_mb)
     for ref in refs:
         if ref.kind == "carla":
             _load_carla(ref, col)
         else:
             _load_run(ref, col, crop, include_policy)
     sources = list(dict.fromkeys(r.source for r in refs))
+    if col.lazy:
+        sources = [s + " (streamed)" for s in sources]
     frames = col.finish(sources, allow_empty=allow_empty)
     for line in frames.summary.lines():
         log.info("data: %s", line)

@@ -32,6 +32,7 @@ from finetune.augment import augment, build_augmenter
 from finetune.data import DataSummary, FrameSet, combine_hashes, load_groups, scan_groups
 from finetune.loss import branch_masked_loss, select_branch, weights_named
 from finetune.sampling import assign_shards, epoch_order, shard, split_by_group, split_units
+from finetune.stream import is_streamed, stream_order
 from inference.errors import UserError
 from inference.metadata import ModelMetadata
 from inference.types import CommandCode
@@ -78,6 +79,8 @@ class TrainConfig:
     threads: int = 0  # torch intra-op threads; 0 = CPU cores / ranks; -1 = auto (ThreadTuner)
     max_frames: Optional[int] = None
     max_memory_mb: float = 4000.0
+    # auto: preload the frames when they fit max_memory_mb, else stream them from disk (finetune/stream.py)
+    loader: str = "auto"
     on_bad: str = "skip"
     crop: Optional[Tuple[int, int]] = None
     include_policy: bool = False
@@ -646,7 +649,7 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
     # ranks; a block split (one long run) needs the frames first, so there every rank holds all of them.
     t_data = time.perf_counter()
     common = dict(on_bad=cfg.on_bad, crop=cfg.crop, include_policy=cfg.include_policy,
-                  max_memory_mb=cfg.max_memory_mb)
+                  max_memory_mb=cfg.max_memory_mb, stream=cfg.loader)
     refs = scan_groups(cfg.data, on_bad=cfg.on_bad)
     if not refs:
         raise UserError("no runs or CARLA files in %s: check --data" % ", ".join(cfg.data))
@@ -726,6 +729,8 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
     for epoch in range(1, cfg.epochs + 1):
         t0 = time.perf_counter()
         order = epoch_order(train_set.command, train_set.group, cfg.balance, rng)
+        if is_streamed(train_set):  # the same multiset, reordered so reads stay within a few files
+            order = stream_order(order, train_set.images, rng)
         if not sharded:
             order = shard(order, dist_.rank, dist_.world)
         batches = [order[i:i + cfg.batch_size].tolist() for i in range(0, len(order), cfg.batch_size)]
