@@ -5,6 +5,7 @@
   finetune --data carla/ --arch cil --max-frames 20000 --out pre/   pretrain on CARLA CoRL2017 .h5 files
   torchrun --nproc_per_node 2 -m finetune --data ... --out ...      DistributedDataParallel (gloo)
   finetune label RUN_DIR --set LEFT 120:180 [--propose ROUTE] [--list-unlabelled] [--sheets]
+  finetune import SRC --out runs/run_NNN [--csv F | --tlog F]  a Donkeycar tub, images + CSV, or a video
 
 The output folder gets model.onnx (exported and parity-checked, with provenance), ckpt.pt (best epoch by
 validation loss), report.md / report.json (before/after validation metrics per command) and curves.png.
@@ -141,6 +142,10 @@ def _main(argv: List[str]) -> int:
         from finetune.label import main as label_main
 
         return label_main(argv[1:])
+    if argv and argv[0] == "import":
+        from finetune.importer import main as import_main
+
+        return import_main(argv[1:])
     return _train_main(argv)
 
 

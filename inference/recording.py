@@ -156,10 +156,26 @@ class RunWriter:
         ok, buf = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, self._quality])
         if not ok:
             raise ValueError(f"could not JPEG-encode an image of shape {image_bgr.shape!r}")
+        return self._store(buf.tobytes(), row)
+
+    def write_jpeg(self, jpeg: bytes, row: LabelRow) -> LabelRow:
+        """Like ``write`` for a frame that already is a JPEG (an import): its bytes are kept as they are,
+        without a second lossy encode. The caller checks that they decode."""
+        if self._csv_file.closed:
+            raise RuntimeError("RunWriter.write_jpeg after close")
+        if row.frame == -1:
+            row = dataclasses.replace(row, frame=self._next)
+        elif row.frame < self._next:
+            raise ValueError(f"frame index {row.frame} already used (next free is {self._next})")
+        if row.source not in SOURCES:
+            raise ValueError(f"source {row.source!r} is not one of {SOURCES}")
+        return self._store(bytes(jpeg), row)
+
+    def _store(self, jpeg: bytes, row: LabelRow) -> LabelRow:
         final = self._frames / (FRAME_NAME % row.frame)
         tmp = final.with_suffix(".jpg.tmp")
         with open(tmp, "wb") as f:
-            f.write(buf.tobytes())
+            f.write(jpeg)
             if self._fsync:
                 f.flush()
                 os.fsync(f.fileno())

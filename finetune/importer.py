@@ -1,0 +1,572 @@
+"""``finetune import SRC --out RUN``: other people's driving data -> a recorded run (inference/recording.py).
+
+  finetune import ~/mycar/data/tub_3 --out runs/run_010                  a Donkeycar tub (v2 layout)
+  finetune import photos/ --out runs/run_011 [--csv photos/labels.csv]  images + frame,steer,throttle[,...]
+  finetune import drive.mp4 --csv inputs.csv --out runs/run_012         video + t_s,steer,throttle[,...]
+  finetune import drive.mp4 --tlog flight.tlog --vehicle maxx --video-start 1765000000.0 --out runs/run_013
+
+Then ``finetune label RUN --set LEFT 120:180 ...`` (or ``--propose ROUTE`` where the run has GPS) gives the
+frames their commands: imported frames are unlabelled unless the source carries a ``command`` column.
+
+Sources:
+
+- Donkeycar tub v2: ``manifest.json`` (five JSON lines: inputs, types, metadata, manifest metadata, catalog
+  metadata with ``paths``, ``current_index`` and ``deleted_indexes``), ``catalog_N.catalog`` (one JSON record
+  per line: the image file name under the image input's key, ``user/angle`` and ``user/throttle`` in [-1, 1],
+  ``user/mode``, ``_index``, ``_timestamp_ms``), ``catalog_N.catalog_manifest`` and ``images/``. Deleted
+  indexes are left out. ``user/mode`` "user" rows are the human's driving (source human); "local_angle" and
+  "local" rows were driven by Donkey's pilot (source policy, which finetune skips unless --include-policy).
+  Donkey's angle is +1 = right like ours; a negative throttle (the ESC's brake/reverse) becomes brake.
+  Speed is taken from ``car/speed`` or ``enc/speed`` (m/s) when the tub records one, else 0.
+- Image folder: a CSV with the columns ``frame,steer,throttle`` and optionally ``brake,speed,command,t_s``
+  (checked; any other column is an error). ``frame`` is an image file name in the folder, or a number
+  matching an image's numeric stem (``000123.jpg``). ``speed`` is m/s; ``command`` a name or 2..5.
+- Video: a CSV with ``t_s`` (seconds from the first video frame, after ``--time-offset-s``) instead of
+  ``frame``, or a ``.tlog`` of the radio's inputs: RC_CHANNELS / RC_CHANNELS_RAW on the vehicle config's
+  steering and throttle channels, converted with its PWM calibration (firmware_bridge.pwm), and the
+  GLOBAL_POSITION_INT fixes (lat/lon, speed, course). Each frame gets the inputs linearly interpolated at its
+  time stamp; frames further than ``--max-gap-s`` from any input sample are dropped and counted.
+
+Bad rows end the import with one line naming the file and the row (``--on-bad skip`` skips them with a
+warning each). The run is written into a hidden folder next to ``--out`` and renamed into place only when
+complete, so an error never leaves a half-written run; ``--out`` must be new or empty.
+"""
+import argparse
+import bisect
+import csv
+import json
+import logging
+import math
+import os
+import shutil
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+
+from inference.errors import UserError
+from inference.recording import LabelRow, RunWriter
+from inference.types import CommandCode
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".m4v", ".h264", ".webm")
+CSV_REQUIRED = {"folder": ("frame", "steer", "throttle"), "video": ("t_s", "steer", "throttle")}
+CSV_OPTIONAL = ("brake", "speed", "command", "t_s", "frame")
+# Donkeycar writes inputs in these keys (donkeycar templates: user/angle, user/throttle, user/mode).
+TUB_ANGLE, TUB_THROTTLE, TUB_MODE = "user/angle", "user/throttle", "user/mode"
+TUB_SPEED_KEYS = ("car/speed", "enc/speed")
+TUB_MODE_SOURCE = {"user": "human", "local_angle": "policy", "local": "policy", "pilot": "policy"}
+# A video frame further than this from every input sample gets no label (a 10 Hz RC stream: 0.1 s apart).
+DEFAULT_MAX_GAP_S = 0.25
+
+
+@dataclass
+class Sample:
+    """One frame's inputs before it is written; ``image`` is read lazily by the source."""
+
+    where: str  # "file:row" for error lines
+    t_s: float
+    steer: float
+    throttle: float  # [-1, 1] in; split into throttle / brake on write
+    brake: float = 0.0
+    speed_mps: float = 0.0
+    command: Optional[int] = None
+    source: str = "human"
+    lat_deg: float = math.nan
+    lon_deg: float = math.nan
+    course_deg: float = math.nan
+
+
+class BadRow(Exception):
+    def __init__(self, where: str, detail: str):
+        super().__init__("%s: %s" % (where, detail))
+        self.where, self.detail = where, detail
+
+
+class _Rows:
+    """Bad rows: fatal at once (a UserError naming file and row) or, with --on-bad skip, warned and counted."""
+
+    def __init__(self, on_bad: str):
+        self.on_bad = on_bad
+        self.skipped = 0
+
+    def bad(self, where: str, detail: str) -> None:
+        if self.on_bad == "fatal":
+            raise UserError("%s: %s: fix or delete the row, or pass --on-bad skip" % (where, detail))
+        log.warning("skipped %s: %s", where, detail)
+        self.skipped += 1
+
+
+def _number(text, name: str, where: str, lo: float = -math.inf, hi: float = math.inf) -> float:
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        raise BadRow(where, "%s %r is not a number" % (name, text)) from None
+    if not math.isfinite(v):
+        raise BadRow(where, "%s is %r" % (name, text))
+    if not lo <= v <= hi:
+        raise BadRow(where, "%s %g outside [%g, %g]" % (name, v, lo, hi))
+    return v
+
+
+def _command(text, where: str) -> Optional[int]:
+    t = ("" if text is None else str(text)).strip()
+    if not t:
+        return None
+    try:
+        return int(CommandCode.parse(t))
+    except UserError:
+        raise BadRow(where, "command %r: use FOLLOW, LEFT, RIGHT, STRAIGHT or 2..5 (or leave it empty)" % t) from None
+
+
+def _split_throttle(throttle: float, brake: float) -> Tuple[float, float]:
+    """Signed throttle [-1, 1] (negative = the ESC's brake) and an explicit brake -> (throttle, brake) [0, 1]."""
+    if throttle < 0.0:
+        return 0.0, min(1.0, max(brake, -throttle))
+    return min(1.0, throttle), min(1.0, max(0.0, brake))
+
+
+# -- Donkeycar tub v2 ------------------------------------------------------------------------------------
+
+def _json_lines(path: Path) -> List[Tuple[int, str]]:
+    """(line number, text) of the non-empty lines; a last line without its newline (killed writer) is left out."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise UserError("%s: cannot read it (%s)" % (path, exc.strerror or exc)) from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise UserError("%s:%d: not UTF-8 text: restore the file" % (path, data[:exc.start].count(b"\n") + 1)) from None
+    lines = text.split("\n")
+    if lines and lines[-1].strip():
+        log.warning("%s: last line is incomplete (the writer was stopped): left out", path)
+    return [(n, ln) for n, ln in enumerate(lines[:-1], start=1) if ln.strip()]
+
+
+def _tub_manifest(tub: Path) -> Dict:
+    path = tub / "manifest.json"
+    lines = [ln for _, ln in _json_lines(path)]
+    if len(lines) < 5:
+        raise UserError("%s: %d lines, a tub v2 manifest has 5 (inputs, types, metadata, manifest metadata, "
+                        "catalogs): is this a Donkeycar tub?" % (path, len(lines)))
+    parsed = []
+    for n, text in enumerate(lines[:5], start=1):
+        try:
+            parsed.append(json.loads(text))
+        except ValueError as exc:
+            raise UserError("%s:%d: not valid JSON (%s): restore the manifest" % (path, n, exc)) from None
+    inputs, types, catalogs = parsed[0], parsed[1], parsed[4]
+    if not (isinstance(inputs, list) and isinstance(types, list) and len(inputs) == len(types)):
+        raise UserError("%s:1-2: inputs and types must be JSON lists of the same length" % path)
+    if not isinstance(catalogs, dict) or not isinstance(catalogs.get("paths"), list):
+        raise UserError("%s:5: catalog metadata lacks 'paths': is this a Donkeycar tub v2?" % path)
+    image_keys = [k for k, t in zip(inputs, types) if t == "image_array"]
+    for key in (TUB_ANGLE, TUB_THROTTLE):
+        if key not in inputs:
+            raise UserError("%s:1: the tub does not record %s (inputs: %s)" % (path, key, ", ".join(map(str, inputs))))
+    if not image_keys:
+        raise UserError("%s:2: the tub records no image_array input: nothing to import" % path)
+    return {"image_key": image_keys[0], "paths": [str(p) for p in catalogs["paths"]],
+            "deleted": set(int(i) for i in catalogs.get("deleted_indexes") or []), "inputs": inputs,
+            "metadata": parsed[2] if isinstance(parsed[2], dict) else {}}
+
+
+def tub_samples(tub: Path, rows: _Rows) -> Iterator[Tuple[Sample, Path]]:
+    man = _tub_manifest(tub)
+    speed_key = next((k for k in TUB_SPEED_KEYS if k in man["inputs"]), None)
+    if speed_key is None:
+        log.warning("%s records no speed (%s): speed_mps is 0 in the run", tub, " or ".join(TUB_SPEED_KEYS))
+    t0 = None
+    deleted = 0
+    for name in man["paths"]:
+        cat = tub / name
+        if not cat.is_file():
+            raise UserError("%s: listed in %s but missing: copy the whole tub" % (cat, tub / "manifest.json"))
+        if not (tub / (Path(name).stem + ".catalog_manifest")).is_file():
+            log.warning("%s: its .catalog_manifest is missing (Donkeycar needs it; this reader does not)", cat)
+        for n, text in _json_lines(cat):
+            where = "%s:%d" % (cat, n)
+            try:
+                rec = json.loads(text)
+                if not isinstance(rec, dict):
+                    raise BadRow(where, "not a JSON object")
+            except ValueError as exc:
+                rows.bad(where, "not valid JSON (%s)" % exc)
+                continue
+            except BadRow as exc:
+                rows.bad(exc.where, exc.detail)
+                continue
+            if int(rec.get("_index", -1)) in man["deleted"]:
+                deleted += 1
+                continue
+            try:
+                ts = _number(rec.get("_timestamp_ms"), "_timestamp_ms", where)
+                t0 = ts if t0 is None else t0
+                throttle, brake = _split_throttle(_number(rec.get(TUB_THROTTLE), TUB_THROTTLE, where, -1, 1), 0.0)
+                mode = str(rec.get(TUB_MODE, "user"))
+                if mode not in TUB_MODE_SOURCE:
+                    raise BadRow(where, "%s %r is not one of %s" % (TUB_MODE, mode, ", ".join(TUB_MODE_SOURCE)))
+                image = rec.get(man["image_key"])
+                if not isinstance(image, str) or not image:
+                    raise BadRow(where, "no image file under %s" % man["image_key"])
+                speed = _number(rec[speed_key], speed_key, where, 0, 100) if speed_key and speed_key in rec else 0.0
+                s = Sample(where, (ts - t0) / 1000.0, _number(rec.get(TUB_ANGLE), TUB_ANGLE, where, -1, 1),
+                           throttle, brake, speed, None, TUB_MODE_SOURCE[mode])
+            except BadRow as exc:
+                rows.bad(exc.where, exc.detail)
+                continue
+            yield s, tub / "images" / image
+    if deleted:
+        log.info("%s: %d deleted records left out", tub, deleted)
+
+
+# -- CSV (image folder, video) ---------------------------------------------------------------------------
+
+def _read_csv(path: Path, kind: str) -> Tuple[List[str], List[Tuple[int, Dict[str, str]]]]:
+    try:
+        text = path.read_bytes().decode("utf-8-sig")
+    except OSError as exc:
+        raise UserError("%s: cannot read it (%s)" % (path, exc.strerror or exc)) from None
+    except UnicodeDecodeError:
+        raise UserError("%s is not a text CSV file: give the labels as UTF-8 CSV" % path) from None
+    lines = text.splitlines()
+    if not lines:
+        raise UserError("%s is empty: it needs a header %s" % (path, ",".join(CSV_REQUIRED[kind])))
+    if not text.endswith("\n") and len(lines) > 1:
+        log.warning("%s: last row is incomplete: left out", path)
+        lines = lines[:-1]
+    header = [h.strip() for h in next(csv.reader([lines[0]]))]
+    allowed = list(CSV_REQUIRED[kind]) + [c for c in CSV_OPTIONAL if c not in CSV_REQUIRED[kind]]
+    if kind == "video":
+        allowed.remove("frame")
+    for col in header:
+        if col not in allowed:
+            raise UserError("%s:1: unknown column %r: the columns are %s (optional: %s)" % (
+                path, col, ",".join(CSV_REQUIRED[kind]), ",".join(c for c in allowed if c not in CSV_REQUIRED[kind])))
+    dup = sorted({c for c in header if header.count(c) > 1})
+    if dup:
+        raise UserError("%s:1: column %s appears twice" % (path, dup[0]))
+    missing = [c for c in CSV_REQUIRED[kind] if c not in header]
+    if missing:
+        raise UserError("%s:1: header lacks %s: the columns are %s[,%s]" % (
+            path, ",".join(missing), ",".join(CSV_REQUIRED[kind]),
+            ",".join(c for c in allowed if c not in CSV_REQUIRED[kind])))
+    out = []
+    for n, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        cells = next(csv.reader([line]))
+        if len(cells) != len(header):
+            out.append((n, {"__bad__": "%d cells, the header has %d" % (len(cells), len(header))}))
+            continue
+        out.append((n, dict(zip(header, (c.strip() for c in cells)))))
+    return header, out
+
+
+def _csv_sample(path: Path, n: int, rec: Dict[str, str], t_default: float) -> Sample:
+    where = "%s:%d" % (path, n)
+    if "__bad__" in rec:
+        raise BadRow(where, rec["__bad__"])
+    throttle = _number(rec["throttle"], "throttle", where, 0, 1)
+    brake = _number(rec["brake"], "brake", where, 0, 1) if rec.get("brake", "") != "" else 0.0
+    t_s = _number(rec["t_s"], "t_s", where) if rec.get("t_s", "") != "" else t_default
+    return Sample(where, t_s, _number(rec["steer"], "steer", where, -1, 1), throttle, brake,
+                  _number(rec["speed"], "speed", where, 0, 100) if rec.get("speed", "") != "" else 0.0,
+                  _command(rec.get("command"), where))
+
+
+def _find_csv(folder: Path, given: Optional[str]) -> Path:
+    if given:
+        p = Path(given).expanduser()
+        if not p.is_file():
+            raise UserError("--csv %s: no such file" % p)
+        return p
+    found = sorted(folder.glob("*.csv"))
+    if len(found) != 1:
+        raise UserError("%s: %s: name the labels with --csv FILE" % (
+            folder, "no .csv file" if not found else "%d .csv files (%s)" % (len(found), ", ".join(p.name for p in found))))
+    return found[0]
+
+
+def folder_samples(folder: Path, csv_path: Path, rows: _Rows, fps: float) -> Iterator[Tuple[Sample, Path]]:
+    _, records = _read_csv(csv_path, "folder")
+    images = {p.name: p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES}
+    by_number: Dict[int, Path] = {}
+    for p in images.values():
+        try:
+            by_number.setdefault(int(p.stem), p)
+        except ValueError:
+            pass
+    for k, (n, rec) in enumerate(records):
+        try:
+            s = _csv_sample(csv_path, n, rec, k / fps)
+            name = rec["frame"]
+            image = images.get(name) or images.get(Path(name).name)
+            if image is None and name.isdigit():
+                image = by_number.get(int(name))
+            if image is None:
+                raise BadRow(s.where, "frame %r: no such image in %s" % (name, folder))
+        except BadRow as exc:
+            rows.bad(exc.where, exc.detail)
+            continue
+        yield s, image
+
+
+# -- video -----------------------------------------------------------------------------------------------
+
+class _Track:
+    """Time-stamped input samples (sorted) -> values interpolated at a time, None beyond ``max_gap_s``."""
+
+    def __init__(self, samples: Sequence[Sample], max_gap_s: float):
+        self.s = list(samples)
+        self.t = [x.t_s for x in self.s]
+        self.max_gap_s = max_gap_s
+
+    def at(self, t: float) -> Optional[Sample]:
+        if not self.s:
+            return None
+        j = bisect.bisect_left(self.t, t)
+        before = self.s[j - 1] if j > 0 else None
+        after = self.s[j] if j < len(self.s) else None
+        gap = self.max_gap_s + 1e-9  # sample times are decimal text: 2.2 - 2.0 is 0.2000000000000002
+        if after is not None and after.t_s == t:
+            return replace(after)  # a copy: the caller fills in its frame's fields
+        if before is None or after is None:
+            near = before or after
+            return replace(near) if abs(near.t_s - t) <= gap else None
+        if min(t - before.t_s, after.t_s - t) > gap:
+            return None
+        w = (t - before.t_s) / (after.t_s - before.t_s)
+
+        def lerp(a: float, b: float) -> float:
+            return a + w * (b - a)
+
+        return Sample("%s..%s" % (before.where, after.where), t, lerp(before.steer, after.steer),
+                      lerp(before.throttle, after.throttle), lerp(before.brake, after.brake),
+                      lerp(before.speed_mps, after.speed_mps), before.command, before.source,
+                      lerp(before.lat_deg, after.lat_deg), lerp(before.lon_deg, after.lon_deg),
+                      before.course_deg)  # a course is not interpolated across 0/360
+
+
+def _csv_track(csv_path: Path, rows: _Rows) -> List[Sample]:
+    _, records = _read_csv(csv_path, "video")
+    out: List[Sample] = []
+    for n, rec in records:
+        try:
+            s = _csv_sample(csv_path, n, rec, math.nan)
+            if out and s.t_s <= out[-1].t_s:
+                raise BadRow(s.where, "t_s %g does not increase (previous row %g)" % (s.t_s, out[-1].t_s))
+        except BadRow as exc:
+            rows.bad(exc.where, exc.detail)
+            continue
+        out.append(s)
+    if not out:
+        raise UserError("%s: no usable rows" % csv_path)
+    return out
+
+
+def _tlog_tracks(tlog: Path, vehicle: Optional[str], video_start: Optional[float]):
+    """(input samples, position samples) on the video's clock (0 = first frame)."""
+    from firmware_bridge.pwm import pwm_to_value
+    from firmware_bridge.tlog_reader import plausible, read_inputs
+    from inference.config import load_vehicle_config
+
+    ch = load_vehicle_config(vehicle, []).channels
+    rc, pos = read_inputs(tlog)
+    si, ti = ch.steering.channel - 1, ch.throttle.channel - 1
+    usable = [r for r in rc if len(r.pwm) > max(si, ti) and plausible(r.pwm[si]) and plausible(r.pwm[ti])]
+    if not usable:
+        raise UserError("%s: no RC_CHANNELS / RC_CHANNELS_RAW with plausible pulses on channels %d (steering) and "
+                        "%d (throttle): check --vehicle's [channels] and that the tlog streams RC_CHANNELS"
+                        % (tlog, ch.steering.channel, ch.throttle.channel))
+    if len(usable) < len(rc):
+        log.warning("%s: %d RC samples with a pulse outside %s-%s us on the steering/throttle channel left out",
+                    tlog, len(rc) - len(usable), 800, 2200)
+    if video_start is None:
+        video_start = usable[0].t_unix_s
+        log.warning("%s: no --video-start: assuming the video starts at the first RC sample (%.3f)", tlog, video_start)
+    samples = []
+    for k, r in enumerate(usable):
+        throttle, brake = _split_throttle(pwm_to_value(r.pwm[ti], ch.throttle), 0.0)
+        samples.append(Sample("%s:RC#%d" % (tlog, k), r.t_unix_s - video_start,
+                              pwm_to_value(r.pwm[si], ch.steering), throttle, brake))
+    fixes = [Sample("%s:GPS#%d" % (tlog, k), p.t_unix_s - video_start, 0.0, 0.0, 0.0, p.speed_mps,
+                    lat_deg=p.lat_deg, lon_deg=p.lon_deg, course_deg=p.course_deg) for k, p in enumerate(pos)]
+    return samples, fixes
+
+
+def video_samples(video: Path, track: List[Sample], fixes: List[Sample], offset_s: float, max_gap_s: float,
+                  stats: Dict[str, int]) -> Iterator[Tuple[Sample, np.ndarray]]:
+    cap = cv2.VideoCapture(str(video))
+    if not cap.isOpened():
+        raise UserError("%s: OpenCV cannot open this video: convert it to MP4 (H.264) or give a folder of images"
+                        % video)
+    fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+    inputs, gps = _Track(track, max_gap_s), _Track(fixes, max_gap_s * 4)
+    k = 0
+    try:
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            # Frame k is at k / fps (the container's constant rate); raw streams without one use the
+            # decoder's position.
+            t = k / fps if fps > 0 else float(cap.get(cv2.CAP_PROP_POS_MSEC) or 0.0) / 1000.0
+            k += 1
+            s = inputs.at(t + offset_s)
+            if s is None:
+                stats["no_inputs"] += 1
+                continue
+            g = gps.at(t + offset_s)
+            if g is not None:
+                s.lat_deg, s.lon_deg, s.course_deg = g.lat_deg, g.lon_deg, g.course_deg
+                if s.speed_mps == 0.0:  # the RC inputs carry no speed; the fix does
+                    s.speed_mps = g.speed_mps
+            s.t_s = t
+            s.where = "%s:frame %d (%s)" % (video, k - 1, s.where)
+            yield s, frame
+    finally:
+        cap.release()
+    if k == 0:
+        raise UserError("%s: no frame decodes: the file is damaged or not a video" % video)
+
+
+# -- writing ---------------------------------------------------------------------------------------------
+
+def _claim_out(out: Path) -> Path:
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UserError("--out %s exists and is not empty: give a new folder (runs are never overwritten)" % out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError("--out %s: cannot create its folder (%s)" % (out, exc.strerror or exc)) from None
+    tmp = out.parent / (".%s.importing-%d" % (out.name, os.getpid()))
+    if tmp.exists():
+        shutil.rmtree(str(tmp))
+    return tmp
+
+
+def write_run(out: Path, items: Iterator[Tuple[Sample, object]], meta_extra: Dict, crop: Tuple[int, int],
+              rows: _Rows) -> Dict[str, int]:
+    """Write every (sample, image path or BGR array) to a new run at ``out``; atomic (hidden folder, rename)."""
+    tmp = _claim_out(out)
+    writer = None
+    counts = {"frames": 0, "bad_rows": 0}
+    try:
+        for s, image in items:
+            jpeg = None
+            if isinstance(image, Path):
+                try:
+                    raw = image.read_bytes()
+                except OSError:
+                    raw = b""
+                img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
+                if img is None:
+                    rows.bad(s.where, "image %s is missing or does not decode" % image)
+                    continue
+                if image.suffix.lower() in (".jpg", ".jpeg") and raw[:2] == b"\xff\xd8":
+                    jpeg = raw  # kept byte for byte: no second lossy encode
+            else:
+                img = image
+            if writer is None:
+                h, w = img.shape[:2]
+                if crop[0] + crop[1] >= h:
+                    raise UserError("--crop-top %d + --crop-bottom %d leave nothing of the %d-row images"
+                                    % (crop[0], crop[1], h))
+                camera = {"width": int(w), "height": int(h), "crop_top": int(crop[0]), "crop_bottom": int(crop[1])}
+                writer = RunWriter(tmp, camera, meta_extra.pop("vehicle", "imported"), meta_extra)
+            elif img.shape[:2] != (writer._meta["camera"]["height"], writer._meta["camera"]["width"]):
+                rows.bad(s.where, "image is %dx%d, the first was %dx%d" % (
+                    img.shape[1], img.shape[0], writer._meta["camera"]["width"], writer._meta["camera"]["height"]))
+                continue
+            throttle, brake = _split_throttle(s.throttle, s.brake)
+            put = (lambda row, _j=jpeg: writer.write_jpeg(_j, row)) if jpeg is not None else \
+                (lambda row, _i=img: writer.write(_i, row))
+            put(LabelRow(t_s=s.t_s, steer=s.steer, throttle=throttle, brake=brake,
+                                       speed_mps=s.speed_mps, command=s.command, lat_deg=s.lat_deg,
+                                       lon_deg=s.lon_deg, course_deg=s.course_deg, source=s.source))
+            counts["frames"] += 1
+        if writer is None:
+            raise UserError("nothing to import: no row with a readable image (%d bad rows skipped)" % rows.skipped)
+        writer.close()
+        if out.exists():
+            out.rmdir()  # new and empty (checked above)
+        os.replace(str(tmp), str(out))
+    except BaseException:
+        if writer is not None:
+            writer.close()
+        shutil.rmtree(str(tmp), ignore_errors=True)
+        raise
+    counts["bad_rows"] = rows.skipped
+    return counts
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="finetune import", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("src", help="a Donkeycar tub folder, a folder of images with a CSV, or a video file")
+    p.add_argument("--out", required=True, help="the new run folder (new or empty), e.g. runs/run_010")
+    p.add_argument("--csv", help="the labels CSV (image folder: default the folder's only .csv; video: t_s,...)")
+    p.add_argument("--tlog", help="video: a .tlog of the radio's inputs instead of --csv")
+    p.add_argument("--vehicle", default="maxx", help="vehicle config whose [channels] PWM calibration converts "
+                                                     "the tlog's RC inputs (default %(default)s)")
+    p.add_argument("--video-start", type=float, help="video + tlog: Unix time (s) of the first video frame "
+                                                     "(default: the first RC sample)")
+    p.add_argument("--time-offset-s", type=float, default=0.0,
+                   help="video: add this to each frame's time before looking up its inputs")
+    p.add_argument("--max-gap-s", type=float, default=DEFAULT_MAX_GAP_S,
+                   help="video: a frame further than this from any input sample is dropped (default %(default)s)")
+    p.add_argument("--fps", type=float, default=20.0, help="image folder without t_s: frame rate for t_s")
+    p.add_argument("--crop-top", type=int, default=0, help="camera rows above the road, written to meta.json")
+    p.add_argument("--crop-bottom", type=int, default=0, help="camera rows of own bumper, written to meta.json")
+    p.add_argument("--on-bad", default="fatal", choices=("fatal", "skip"), help="a bad row stops (default) or is skipped")
+    p.add_argument("-v", "--verbose", action="count", default=1)
+    return p
+
+
+def main(argv: List[str]) -> int:
+    from inference.cliutil import setup_logging
+
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    src, out = Path(args.src).expanduser(), Path(args.out).expanduser()
+    if not src.exists():
+        raise UserError("%s: no such file or folder: give a Donkeycar tub, an image folder or a video" % src)
+    if args.crop_top < 0 or args.crop_bottom < 0:
+        raise UserError("--crop-top / --crop-bottom must be >= 0")
+    rows = _Rows(args.on_bad)
+    meta: Dict = {"imported_from": str(src)}
+    stats = {"no_inputs": 0}
+    if src.is_dir() and (src / "manifest.json").is_file():
+        meta["import_format"] = "donkeycar_tub_v2"
+        items: Iterator = tub_samples(src, rows)
+    elif src.is_dir():
+        csv_path = _find_csv(src, args.csv)
+        meta.update(import_format="image_folder_csv", labels_csv=str(csv_path))
+        items = folder_samples(src, csv_path, rows, args.fps)
+    elif src.suffix.lower() in VIDEO_SUFFIXES:
+        if bool(args.csv) == bool(args.tlog):
+            raise UserError("%s: a video needs exactly one of --csv FILE (t_s,steer,throttle,...) and --tlog FILE" % src)
+        if args.csv:
+            track, fixes = _csv_track(Path(args.csv).expanduser(), rows), []
+            meta.update(import_format="video_csv", labels_csv=args.csv)
+        else:
+            track, fixes = _tlog_tracks(Path(args.tlog).expanduser(), args.vehicle, args.video_start)
+            meta.update(import_format="video_tlog", tlog=args.tlog, vehicle=args.vehicle)
+        items = video_samples(src, track, fixes, args.time_offset_s, args.max_gap_s, stats)
+    else:
+        raise UserError("%s: not a Donkeycar tub (no manifest.json), a folder or a video (%s)" % (
+            src, " ".join(VIDEO_SUFFIXES)))
+    counts = write_run(out, items, meta, (args.crop_top, args.crop_bottom), rows)
+    extra = ", %d video frames without inputs dropped" % stats["no_inputs"] if stats["no_inputs"] else ""
+    print("imported %d frames into %s (%d bad rows skipped%s); label commands with: finetune label %s --set ..."
+          % (counts["frames"], out, counts["bad_rows"], extra, out))
+    return 0
+
+
+__all__ = ("main", "tub_samples", "folder_samples", "video_samples", "write_run")
