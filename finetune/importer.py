@@ -456,6 +456,7 @@ def write_run(out: Path, items: Iterator[Tuple[Sample, object]], meta_extra: Dic
     """Write every (sample, image path or BGR array) to a new run at ``out``; atomic (hidden folder, rename)."""
     tmp = _claim_out(out)
     writer = None
+    camera: Dict[str, int] = {}
     counts = {"frames": 0, "bad_rows": 0}
     try:
         for s, image in items:
@@ -480,16 +481,18 @@ def write_run(out: Path, items: Iterator[Tuple[Sample, object]], meta_extra: Dic
                                     % (crop[0], crop[1], h))
                 camera = {"width": int(w), "height": int(h), "crop_top": int(crop[0]), "crop_bottom": int(crop[1])}
                 writer = RunWriter(tmp, camera, meta_extra.pop("vehicle", "imported"), meta_extra)
-            elif img.shape[:2] != (writer._meta["camera"]["height"], writer._meta["camera"]["width"]):
+            elif img.shape[:2] != (camera["height"], camera["width"]):
                 rows.bad(s.where, "image is %dx%d, the first was %dx%d" % (
-                    img.shape[1], img.shape[0], writer._meta["camera"]["width"], writer._meta["camera"]["height"]))
+                    img.shape[1], img.shape[0], camera["width"], camera["height"]))
                 continue
             throttle, brake = _split_throttle(s.throttle, s.brake)
-            put = (lambda row, _j=jpeg: writer.write_jpeg(_j, row)) if jpeg is not None else \
-                (lambda row, _i=img: writer.write(_i, row))
-            put(LabelRow(t_s=s.t_s, steer=s.steer, throttle=throttle, brake=brake,
-                                       speed_mps=s.speed_mps, command=s.command, lat_deg=s.lat_deg,
-                                       lon_deg=s.lon_deg, course_deg=s.course_deg, source=s.source))
+            row = LabelRow(t_s=s.t_s, steer=s.steer, throttle=throttle, brake=brake, speed_mps=s.speed_mps,
+                           command=s.command, lat_deg=s.lat_deg, lon_deg=s.lon_deg, course_deg=s.course_deg,
+                           source=s.source)
+            if jpeg is not None:
+                writer.write_jpeg(jpeg, row)
+            else:
+                writer.write(img, row)
             counts["frames"] += 1
         if writer is None:
             raise UserError("nothing to import: no row with a readable image (%d bad rows skipped)" % rows.skipped)

@@ -43,6 +43,19 @@ MAX_OPEN_FILES = 32
 NEIGHBOUR_SEARCH = 8
 
 
+class StreamError(UserError):
+    """A damaged file met while streaming. Raised in a DataLoader worker, torch re-raises it in the training
+    process as ``StreamError("Caught StreamError in DataLoader worker ...\nOriginal Traceback ...")``; the
+    message is cut back to the original one line here, so the CLI still prints one line."""
+
+    def __init__(self, message: str):
+        text = str(message)
+        if "Original Traceback" in text:
+            last = text.rstrip().splitlines()[-1]
+            text = last.split("StreamError: ", 1)[-1]
+        super().__init__(text)
+
+
 class LazyImages:
     """Stands in for the (N, H, W, 3) uint8 frame array of a FrameSet; ``[i]`` / ``[array]`` read from disk."""
 
@@ -142,7 +155,7 @@ class LazyImages:
                         log.warning("%s: frame %d does not decode while streaming: replaced by frame %d",
                                     self.files[f], row, cand)
                         return img
-        raise UserError("%s: frame %d and its neighbours do not decode while streaming: the file is damaged; "
+        raise StreamError("%s: frame %d and its neighbours do not decode while streaming: the file is damaged; "
                         "copy it again or leave it out of --data" % (self.files[f], row))
 
 

@@ -124,6 +124,21 @@ def test_training_streamed_matches_preloaded_counts_and_learns(mixed, tmp_path):
 
 
 @pytest.mark.needs_torch
+def test_a_file_damaged_while_streaming_is_one_line_even_from_a_worker(tmp_path):
+    from finetune.stream import StreamError
+
+    f = write_carla(tmp_path / "data_00000.h5", n=40, seed=0)
+    st = load_frames([f], META, stream="stream")
+    data = f.read_bytes()
+    f.write_bytes(data[:len(data) // 2])  # truncated after the scan: every read of it fails
+    loader = torch.utils.data.DataLoader(st.images, batch_size=4, num_workers=1)
+    with pytest.raises(StreamError) as got:
+        next(iter(loader))
+    msg = str(got.value)
+    assert "\n" not in msg and "data_00000.h5: frame 0" in msg and "copy it again" in msg
+
+
+@pytest.mark.needs_torch
 def test_torchrun_two_processes_streaming_carla(mixed, tmp_path):
     out = tmp_path / "ddp"
     torchrun = Path(sys.executable).parent / "torchrun"
