@@ -117,7 +117,8 @@ class LazyImages:
             return h
         import h5py
 
-        h = h5py.File(self.files[f], "r")[self.keys[f]]
+        # No raw-chunk cache: rows are read once per epoch, and 32 open files x 1 MB default is memory for nothing.
+        h = h5py.File(self.files[f], "r", rdcc_nbytes=0)[self.keys[f]]
         self._handles[f] = h
         while len(self._handles) > MAX_OPEN_FILES:
             _, old = self._handles.popitem(last=False)
