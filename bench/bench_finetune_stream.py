@@ -12,7 +12,9 @@ training process) and ``stream_w1`` (the same with one DataLoader worker reading
 frames over the training loop's wall time (data waits included, the preload's decode excluded as it happens
 before); ``ratio`` = that of the row / that of ``preload`` on the same data, with the target 0.8. The rows
 alternate preload / stream so a change of load on a shared machine hits both; ``load_avg`` says how busy
-the machine was (2 cores here).
+the machine was (2 cores here). On a machine shared with other jobs the step time swings with the load and
+dominates ``ratio``; ``wait_ms_per_frame`` (time the loop waited for its batch, per trained frame) is the
+loader's own cost and the column to compare there.
 """
 import os
 import shutil
@@ -80,7 +82,11 @@ def run() -> List[Dict]:
                              "frames_per_s": round(fps, 1), "ratio": round(fps / base, 3),
                              "target_ratio": TARGET_RATIO, "met": fps / base >= TARGET_RATIO or name == "preload",
                              "load_s": round(t["load_s"], 1), "wait_s": round(t["batch_wait_s"], 1),
-                             "step_s": round(t["step_s"], 1), "wall_s": round(time.perf_counter() - t0, 1),
+                             "step_s": round(t["step_s"], 1),
+                             # per trained frame: waiting for data (decode/augment/collate, or a worker) and
+                             # the training step; the step is the same work in every row, the wait is the loader
+                             "wait_ms_per_frame": round(1e3 * t["batch_wait_s"] / max(1, report["train_frames"]), 2),
+                             "step_ms_per_frame": round(1e3 * t["step_s"] / max(1, report["train_frames"]), 2), "wall_s": round(time.perf_counter() - t0, 1),
                              "cpu_s": round(time.process_time() - c0, 1), "precision": report["config"]["precision"],
                              "load_avg": "%.2f-%.2f" % (load, os.getloadavg()[0]), "cores": os.cpu_count()})
     finally:

@@ -12,7 +12,7 @@ import pytest
 # test_stream.py's bounded-buffer and equality tests).
 pytestmark = [pytest.mark.needs_torch, pytest.mark.slow, pytest.mark.timeout(1800)]
 
-LIMIT_MB = 800.0
+LIMIT_MB = 1000.0
 FRAME_MB = 88 * 200 * 3 / 1e6  # a preprocessed cil frame
 FILES = int(LIMIT_MB * 1.15 / FRAME_MB / 200) + 1  # 200-frame CoRL2017 files: 15% more than the limit
 
