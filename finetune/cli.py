@@ -127,8 +127,7 @@ def _train_main(argv: List[str]) -> int:
         augment=args.augment, perturbed=args.perturbed, val_fraction=args.val_fraction,
         split_block=args.split_block, seed=args.seed, workers=args.workers, threads=args.threads,
         max_frames=args.max_frames, max_memory_mb=args.max_memory_mb, loader=args.loader, on_bad=args.on_bad,
-        crop=crop,
-        include_policy=args.include_policy, progress=not args.no_progress, precision=args.precision)
+        crop=crop, include_policy=args.include_policy, progress=not args.no_progress, precision=args.precision)
     report = train(cfg)
     if report:
         print("best epoch %d of %d: validation loss %.4f -> %.4f; wrote %s"
