@@ -22,6 +22,32 @@ def _fmt(v):
     return str(v)
 
 
+def write_markdown(report: dict, path: Path) -> None:
+    """The markdown table of a results document (latest.json's shape), one section per module."""
+    lines = ["# Benchmarks", "", "%s, Python %s, %s" % (report["machine"], report["python"], report["created"]), ""]
+    for name, sec in report["sections"].items():
+        rows = sec["rows"]
+        lines += ["## %s" % name[len("bench_"):], "", "measured %s in %.0f s" % (sec.get("created", "?"), sec["wall_s"]), ""]
+        if not rows:
+            lines += ["(no rows)", ""]
+            continue
+        # Rows of different shapes (latencies, ratios against targets, ...) get a table each, in order.
+        groups = []
+        for r in rows:
+            keys = list(r)
+            if groups and groups[-1][0] == keys:
+                groups[-1][1].append(r)
+            else:
+                groups.append((keys, [r]))
+        for cols, group in groups:
+            lines.append("| " + " | ".join(cols) + " |")
+            lines.append("|" + "---|" * len(cols))
+            for r in group:
+                lines.append("| " + " | ".join(_fmt(r.get(c, "")) for c in cols) + " |")
+            lines.append("")
+    path.write_text("\n".join(lines))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="bench")
     p.add_argument("--only", nargs="*", default=None, help="module names without bench_ (e.g. models)")
@@ -60,28 +86,7 @@ def main(argv=None) -> int:
         kept.update(report["sections"])
         report["sections"] = dict(sorted(kept.items()))
     (out / "latest.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
-    lines = ["# Benchmarks", "", "%s, Python %s, %s" % (report["machine"], report["python"], report["created"]), ""]
-    for name, sec in report["sections"].items():
-        rows = sec["rows"]
-        lines += ["## %s" % name[len("bench_"):], "", "measured %s in %.0f s" % (sec.get("created", "?"), sec["wall_s"]), ""]
-        if not rows:
-            lines += ["(no rows)", ""]
-            continue
-        # Rows of different shapes (latencies, ratios against targets, ...) get a table each, in order.
-        groups = []
-        for r in rows:
-            keys = list(r)
-            if groups and groups[-1][0] == keys:
-                groups[-1][1].append(r)
-            else:
-                groups.append((keys, [r]))
-        for cols, group in groups:
-            lines.append("| " + " | ".join(cols) + " |")
-            lines.append("|" + "---|" * len(cols))
-            for r in group:
-                lines.append("| " + " | ".join(_fmt(r.get(c, "")) for c in cols) + " |")
-            lines.append("")
-    (out / "latest.md").write_text("\n".join(lines))
+    write_markdown(report, out / "latest.md")
     print("wrote %s and %s" % (out / "latest.json", out / "latest.md"))
     return 1 if failed else 0
 

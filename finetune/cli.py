@@ -6,6 +6,7 @@
   torchrun --nproc_per_node 2 -m finetune --data ... --out ...      DistributedDataParallel (gloo)
   finetune label RUN_DIR --set LEFT 120:180 [--propose ROUTE] [--list-unlabelled] [--sheets]
   finetune label RUN_DIR --web 8090 [--propose ROUTE]                 label in the browser
+  finetune import SRC --out runs/run_NNN [--csv F | --tlog F]  a Donkeycar tub, images + CSV, or a video
 
 The output folder gets model.onnx (exported and parity-checked, with provenance), ckpt.pt (best epoch by
 validation loss), report.md / report.json (before/after validation metrics per command) and curves.png.
@@ -57,7 +58,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch threads: 0 = cores / ranks (default); auto = time each step and use the faster of "
                         "cores, cores/2, 1 (for shared machines; results then vary in the last bits between reruns)")
     p.add_argument("--max-frames", type=int, help="use at most this many frames of --data")
-    p.add_argument("--max-memory-mb", type=float, default=4000.0, help="preloaded-frame budget")
+    p.add_argument("--max-memory-mb", type=float, default=4000.0,
+                   help="memory for frames: data that fits is preloaded, larger data is streamed from disk "
+                        "(--loader auto); default %(default)s")
+    p.add_argument("--loader", default="auto", choices=("auto", "preload", "stream"),
+                   help="auto (default): preload when the frames fit --max-memory-mb, else stream; preload: "
+                        "decode every frame first; stream: read frames on demand in the DataLoader workers")
     p.add_argument("--on-bad", default="skip", choices=("skip", "fatal"), help="bad rows/images: skip or stop")
     p.add_argument("--crop-top", type=int, help="override each run's meta.json camera crop_top")
     p.add_argument("--crop-bottom", type=int, help="override each run's meta.json camera crop_bottom")
@@ -121,8 +127,8 @@ def _train_main(argv: List[str]) -> int:
         patience=args.patience, loss_weights=args.loss_weights, freeze=args.freeze, balance=args.balance,
         augment=args.augment, perturbed=args.perturbed, val_fraction=args.val_fraction,
         split_block=args.split_block, seed=args.seed, workers=args.workers, threads=args.threads,
-        max_frames=args.max_frames, max_memory_mb=args.max_memory_mb, on_bad=args.on_bad, crop=crop,
-        include_policy=args.include_policy, progress=not args.no_progress, precision=args.precision)
+        max_frames=args.max_frames, max_memory_mb=args.max_memory_mb, loader=args.loader, on_bad=args.on_bad,
+        crop=crop, include_policy=args.include_policy, progress=not args.no_progress, precision=args.precision)
     report = train(cfg)
     if report:
         print("best epoch %d of %d: validation loss %.4f -> %.4f; wrote %s"
@@ -136,6 +142,10 @@ def _main(argv: List[str]) -> int:
         from finetune.labelweb import main as label_main  # finetune.label's CLI, plus --web
 
         return label_main(argv[1:])
+    if argv and argv[0] == "import":
+        from finetune.importer import main as import_main
+
+        return import_main(argv[1:])
     return _train_main(argv)
 
 
