@@ -6,6 +6,9 @@ geometric change -- a mirrored road swaps LEFT and RIGHT, and a shifted horizon 
 The thesis keeps dropout / noise / salt-and-pepper as the "fixed" road-focusing group and varies colour and
 brightness for weather robustness; here each is drawn independently with its own probability.
 
+``thesis`` is ``default`` plus the thesis's rain (figure 6-11: imgaug's Rain, here albumentations'
+RandomRain: slanted streaks, slight blur and darkening), drawn with probability 0.2.
+
 Frames are augmented after crop + resize (88x200), in RGB.
 """
 from typing import Any, Dict, Tuple
@@ -14,7 +17,8 @@ import numpy as np
 
 from inference.errors import UserError
 
-STRENGTHS = ("none", "light", "default")
+STRENGTHS = ("none", "light", "default", "thesis")
+RAIN_P = 0.2  # the thesis shows rain as one of five augmented variants of a scenario (6.6.4)
 
 
 def _coarse_salt_and_pepper_cls():
@@ -84,6 +88,10 @@ def build_augmenter(strength: str = "default", seed: int = 0):
         A.CoarseDropout(num_holes_range=(1, 4), hole_height_range=(0.05, 0.25), hole_width_range=(0.05, 0.2),
                         fill=0, p=0.2 * k),
     ]
+    if strength == "thesis":
+        # drop_length scales with the 88-row input (imgaug's Rain drops are a few pixels long at this size).
+        transforms.append(A.RandomRain(slant_range=(-10, 10), drop_length=8, drop_width=1, drop_color=(200, 200, 200),
+                                       blur_value=3, brightness_coefficient=0.8, rain_type="default", p=RAIN_P))
     return A.Compose(transforms, seed=seed)
 
 

@@ -1,10 +1,16 @@
 """``finetune``: train or fine-tune the policy on recorded, hand-labelled frames.
 
   finetune --data runs/ --arch cil --out out/                       train from scratch
-  finetune --data real_runs/ --init model.onnx --out ft/            fine-tune (lower LR, 10 epochs)
+  finetune --data real_runs/ --init model.onnx --out ft/            fine-tune (lower LR, 10 epochs), rehearsing
+                                                                    the set beside the model (finetune/rehearse.py)
+  finetune --data new/ --init model.onnx --rehearse OLD --check-sim --out ft/
+                                                                    + original data in every batch, sitl bench
+                                                                    before and after
+  finetune --data runs/ --arch supercam3d --recipe thesis --out out/  the source thesis's training options
   finetune --data carla/ --arch cil --max-frames 20000 --out pre/   pretrain on CARLA CoRL2017 .h5 files
   torchrun --nproc_per_node 2 -m finetune --data ... --out ...      DistributedDataParallel (gloo)
   finetune label RUN_DIR --set LEFT 120:180 [--propose ROUTE] [--list-unlabelled] [--sheets]
+  finetune rehearsal-set --model M.onnx --data ORIGINAL... --out M/rehearsal   a compact rehearsal set
 
 The output folder gets model.onnx (exported and parity-checked, with provenance), ckpt.pt (best epoch by
 validation loss), report.md / report.json (before/after validation metrics per command) and curves.png.
@@ -21,9 +27,10 @@ log = logging.getLogger(__name__)
 
 def build_parser() -> argparse.ArgumentParser:
     from finetune.augment import STRENGTHS
-    from finetune.loss import PRESETS
-    from finetune.sampling import BALANCE_MODES
-    from finetune.train import FINETUNE, FREEZE_MODES, PERTURBED_MODES, PRECISIONS, SCRATCH
+    from finetune.loss import LOSS_KINDS, PRESETS
+    from finetune.rehearse import DEFAULT_RATIO
+    from finetune.sampling import BALANCE_MODES, BATCHINGS
+    from finetune.train import FINETUNE, FREEZE_MODES, PERTURBED_MODES, PRECISIONS, RECIPES, SCRATCH
 
     p = argparse.ArgumentParser(prog="finetune", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", nargs="+", help="recorded-run folders (or folders of runs) and/or CARLA .h5 files/folders")
@@ -38,13 +45,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, help="default %d / %d" % (SCRATCH["batch_size"], FINETUNE["batch_size"]))
     p.add_argument("--lr", type=float, help="Adam learning rate; default %g / %g" % (SCRATCH["lr"], FINETUNE["lr"]))
     p.add_argument("--patience", type=int, default=5, help="early stop after this many epochs without improvement")
-    p.add_argument("--loss-weights", default="coiltraine", metavar="|".join(sorted(PRESETS)) + "|steer=W,gas=W,...",
-                   help="a preset, or explicit weights such as steer=0.6,gas=0.35,brake=0.05; default %(default)s")
+    p.add_argument("--recipe", default="coiltraine", choices=RECIPES,
+                   help="thesis: the source thesis's options (from scratch lr 1e-3 and batch 120, loss weights "
+                        "thesis, one command per batch, rain augmentation, MSE for supercam*); explicit options "
+                        "override it; default %(default)s")
+    p.add_argument("--loss-weights", metavar="|".join(sorted(PRESETS)) + "|steer=W,gas=W,...",
+                   help="a preset, or explicit weights such as steer=0.6,gas=0.35,brake=0.05; default coiltraine "
+                        "(--recipe thesis: thesis)")
+    p.add_argument("--loss", choices=LOSS_KINDS, help="error of the branch and speed terms; default l1 (--recipe "
+                                                      "thesis: mse for supercam*)")
+    p.add_argument("--batching", choices=BATCHINGS,
+                   help="mixed: shuffled batches; command: one command per batch, in turn (thesis 5.5); default "
+                        "mixed (--recipe thesis: command)")
+    p.add_argument("--rehearse", default="auto", metavar="auto|bundled|none|PATH",
+                   help="mix original data into every batch: auto (default) = the rehearsal set beside --init "
+                        "(MODEL_DIR/<model name>/rehearsal), if any; bundled = the bundled model's set; PATH = a "
+                        "rehearsal set or the original training data; none")
+    p.add_argument("--rehearse-ratio", type=float, default=DEFAULT_RATIO,
+                   help="share of each batch taken from the rehearsal data; default %(default)s")
+    p.add_argument("--check-sim", action="store_true",
+                   help="sitl bench before and after, on the new data's vehicle config (and the original data's, "
+                        "when it differs); success rates in the report")
+    p.add_argument("--check-sim-episodes", type=int, default=1, help="episodes per task for --check-sim; default 1")
+    p.add_argument("--check-sim-weathers", default="", help="comma list; default the new data's weathers")
+    p.add_argument("--check-sim-vehicle", default="", help="vehicle config to bench; default the new data's")
     p.add_argument("--freeze", default="none", choices=FREEZE_MODES)
     p.add_argument("--balance", default="upsample", choices=BALANCE_MODES,
                    help="upsample: repeat the last third of LEFT/RIGHT segments (thesis 6.6.3); sampler: "
                         "command-balanced sampling with replacement")
-    p.add_argument("--augment", default="default", choices=STRENGTHS)
+    p.add_argument("--augment", choices=STRENGTHS, help="default default (--recipe thesis: thesis = default + rain)")
     p.add_argument("--perturbed", default="keep", choices=PERTURBED_MODES,
                    help="noise-injected rows: keep (their steer is the expert's correction), drop-steer, drop")
     p.add_argument("--val-fraction", type=float, default=0.2, help="share of frames held out, as whole runs")
@@ -109,7 +138,8 @@ def _train_main(argv: List[str]) -> int:
     from finetune.loss import weights_named
     from finetune.train import TrainConfig, train
 
-    weights_named(args.loss_weights)  # a bad --loss-weights fails now, not after loading the data
+    if args.loss_weights:
+        weights_named(args.loss_weights)  # a bad --loss-weights fails now, not after loading the data
     crop = None
     if args.crop_top is not None or args.crop_bottom is not None:
         crop = (int(args.crop_top or 0), int(args.crop_bottom or 0))
@@ -117,8 +147,11 @@ def _train_main(argv: List[str]) -> int:
         data=tuple(args.data), out=args.out, init=args.init or "", arch=args.arch or "", width=args.width,
         arch_overrides=parse_arch_sets(args.arch_set),
         val_data=tuple(args.val_data), epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-        patience=args.patience, loss_weights=args.loss_weights, freeze=args.freeze, balance=args.balance,
-        augment=args.augment, perturbed=args.perturbed, val_fraction=args.val_fraction,
+        patience=args.patience, loss_weights=args.loss_weights or "", freeze=args.freeze, balance=args.balance,
+        augment=args.augment or "", perturbed=args.perturbed, recipe=args.recipe, loss=args.loss or "",
+        batching=args.batching or "", rehearse=args.rehearse, rehearse_ratio=args.rehearse_ratio,
+        check_sim=args.check_sim, check_sim_episodes=args.check_sim_episodes,
+        check_sim_weathers=args.check_sim_weathers, check_sim_vehicle=args.check_sim_vehicle, val_fraction=args.val_fraction,
         split_block=args.split_block, seed=args.seed, workers=args.workers, threads=args.threads,
         max_frames=args.max_frames, max_memory_mb=args.max_memory_mb, on_bad=args.on_bad, crop=crop,
         include_policy=args.include_policy, progress=not args.no_progress, precision=args.precision)
@@ -135,6 +168,10 @@ def _main(argv: List[str]) -> int:
         from finetune.label import main as label_main
 
         return label_main(argv[1:])
+    if argv and argv[0] == "rehearsal-set":
+        from finetune.rehearse import main as rehearsal_main
+
+        return rehearsal_main(argv[1:])
     return _train_main(argv)
 
 

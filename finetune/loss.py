@@ -8,6 +8,9 @@ sample. Per sample:
 
 Speed is compared in the model's normalised units (m/s / ``speed_norm_mps``, as coiltraine does with its
 SPEED_FACTOR) so that a 1 m/s error does not outweigh the controls, which live in [-1, 1] / [0, 1].
+
+``kind="mse"`` squares the errors instead (source thesis 7.2: the SuperCam variants were trained with an
+MSE loss; its CIL section 5.6 keeps the absolute error), with the same weights and masking.
 """
 from dataclasses import asdict, dataclass
 from typing import Dict, Optional
@@ -35,6 +38,7 @@ THESIS = LossWeights(steer=0.45, gas=0.45, brake=0.45, branch=0.95, speed=0.05)
 # simulator: |steer| median 0.015), L1 pulls steer towards the median; a larger steer share counters that.
 STEER = LossWeights(steer=0.8, gas=0.15, brake=0.05, branch=0.95, speed=0.05)
 PRESETS: Dict[str, LossWeights] = {"coiltraine": COILTRAINE, "thesis": THESIS, "steer": STEER}
+LOSS_KINDS = ("l1", "mse")
 
 
 def weights_named(name: str) -> LossWeights:
@@ -68,19 +72,24 @@ def select_branch(branches: torch.Tensor, command: torch.Tensor) -> torch.Tensor
 
 def branch_masked_loss(branches: torch.Tensor, speed_pred: torch.Tensor, controls: torch.Tensor,
                        speed_mps: torch.Tensor, command: torch.Tensor, weights: LossWeights,
-                       speed_norm_mps: float, steer_mask: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+                       speed_norm_mps: float, steer_mask: Optional[torch.Tensor] = None,
+                       kind: str = "l1") -> Dict[str, torch.Tensor]:
     """Per-sample and mean loss terms.
 
     branches (B,4,3), speed_pred (B,1) m/s, controls (B,3) targets steer/gas/brake, speed_mps (B,),
     command (B,) codes, steer_mask (B,) 1 = train steer on this sample (0 drops only the steer term,
-    e.g. for perturbed rows when the user asks for it). Returns {"loss": scalar, "per_sample": (B,),
+    e.g. for perturbed rows when the user asks for it), kind l1 | mse. Returns {"loss": scalar, "per_sample": (B,),
     "branch": scalar, "speed": scalar}.
     """
+    if kind not in LOSS_KINDS:
+        raise UserError("unknown loss %r: use one of %s" % (kind, ", ".join(LOSS_KINDS)))
     pred = select_branch(branches, command)  # (B,3)
-    err = (pred - controls).abs()  # (B,3)
+    diff = pred - controls
+    err = diff * diff if kind == "mse" else diff.abs()  # (B,3)
     steer_err = err[:, 0] if steer_mask is None else err[:, 0] * steer_mask
     branch_term = weights.steer * steer_err + weights.gas * err[:, 1] + weights.brake * err[:, 2]  # (B,)
-    speed_term = (speed_pred.view(-1) - speed_mps.view(-1)).abs() / float(speed_norm_mps)  # (B,)
+    sdiff = (speed_pred.view(-1) - speed_mps.view(-1)) / float(speed_norm_mps)  # (B,) normalised units
+    speed_term = sdiff * sdiff if kind == "mse" else sdiff.abs()
     per_sample = weights.branch * branch_term + weights.speed * speed_term
     return {"loss": per_sample.mean(), "per_sample": per_sample,
             "branch": branch_term.mean(), "speed": speed_term.mean()}

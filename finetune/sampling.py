@@ -13,6 +13,12 @@ from inference.errors import UserError
 from inference.types import CommandCode
 
 BALANCE_MODES = ("upsample", "sampler", "none")
+# mixed: every batch a shuffled slice of the epoch; command: one command per batch, the commands in turn
+# (source thesis 5.5: a LEFT batch, then RIGHT, FOLLOW, STRAIGHT, repeated over the data set).
+BATCHINGS = ("mixed", "command")
+# The thesis's order of the per-command batches (5.5).
+THESIS_COMMAND_ORDER = (int(CommandCode.LEFT), int(CommandCode.RIGHT), int(CommandCode.FOLLOW),
+                        int(CommandCode.STRAIGHT))
 # Up-sampling repeats the last third of each LEFT/RIGHT segment; at most this many extra copies of a
 # segment's tail, so a 20-frame tail is not memorised (the command-balanced sampler has no such limit).
 MAX_TAIL_COPIES = 3
@@ -151,3 +157,29 @@ def shard(order: np.ndarray, rank: int, world: int) -> np.ndarray:
     """This rank's share; every rank gets the same count (the tail that does not divide is dropped)."""
     n = (len(order) // world) * world
     return order[rank:n:world]
+
+
+def make_batches(order: np.ndarray, command: np.ndarray, batch_size: int, batching: str = "mixed") -> List[List[int]]:
+    """The epoch's positions ``order`` cut into batches.
+
+    ``mixed``: consecutive slices. ``command``: each batch holds one command (its positions in epoch order);
+    the commands take turns LEFT, RIGHT, FOLLOW, STRAIGHT while each has batches left, so an epoch is not
+    biased towards one branch for long stretches. A command's last short batch is kept (a single frame is
+    dropped: batch norm cannot train on one sample, unless it is the only batch)."""
+    if batching not in BATCHINGS:
+        raise UserError("unknown --batching %r: use one of %s" % (batching, ", ".join(BATCHINGS)))
+    order = np.asarray(order, np.int64)
+    if batching == "mixed":
+        out = [order[i:i + batch_size].tolist() for i in range(0, len(order), batch_size)]
+        if len(out) > 1 and len(out[-1]) < 2:
+            out.pop()
+        return out
+    per: List[List[List[int]]] = []
+    for code in THESIS_COMMAND_ORDER:
+        pos = order[command[order] == code]
+        chunks = [pos[i:i + batch_size].tolist() for i in range(0, len(pos), batch_size)]
+        per.append([c for c in chunks if len(c) >= 2] or chunks[:1])
+    out = []
+    for k in range(max((len(p) for p in per), default=0)):
+        out.extend(p[k] for p in per if k < len(p))
+    return out

@@ -28,10 +28,19 @@ import numpy as np
 import torch
 from torch import nn
 
+from finetune import rehearse as rehearsal
 from finetune.augment import augment, build_augmenter
 from finetune.data import DataSummary, FrameSet, combine_hashes, load_groups, scan_groups
-from finetune.loss import branch_masked_loss, select_branch, weights_named
-from finetune.sampling import assign_shards, epoch_order, shard, split_by_group, split_units
+from finetune.loss import LOSS_KINDS, branch_masked_loss, select_branch, weights_named
+from finetune.sampling import (
+    BATCHINGS,
+    assign_shards,
+    epoch_order,
+    make_batches,
+    shard,
+    split_by_group,
+    split_units,
+)
 from inference.errors import UserError
 from inference.metadata import ModelMetadata
 from inference.types import CommandCode
@@ -51,6 +60,13 @@ SPEED_PREFIXES = ("speed_fc.", "speed_head.")
 # batches (700 frames at 120 are only 6 steps an epoch) and "a few more epochs" (thesis 8.2).
 SCRATCH = {"lr": 2e-4, "batch_size": 120, "epochs": 30}
 FINETUNE = {"lr": 5e-5, "batch_size": 32, "epochs": 10}
+RECIPES = ("coiltraine", "thesis")
+# --recipe thesis: the source thesis's options where they differ from coiltraine's. Adam at 1e-3 with batch
+# 120 (7.2; from scratch only: the thesis gives no fine-tuning rate, so --init keeps FINETUNE's), its loss
+# weights 0.45/0.45/0.45 (5.6), one command per batch (5.5), rain among the augmentations (6.6.4), and MSE
+# for the SuperCam variants (7.2; the CIL of 5.6 keeps L1). Explicit options override any of them.
+THESIS_SCRATCH = {"lr": 1e-3, "batch_size": 120}
+SEQUENCE_ARCH_PREFIX = "supercam"
 
 
 @dataclass(frozen=True)
@@ -66,10 +82,10 @@ class TrainConfig:
     batch_size: Optional[int] = None
     lr: Optional[float] = None
     patience: int = 5  # epochs without a validation improvement before stopping
-    loss_weights: str = "coiltraine"
+    loss_weights: str = ""  # a preset or weights; "" = the recipe's (coiltraine's, or thesis's)
     freeze: str = "none"
     balance: str = "upsample"
-    augment: str = "default"
+    augment: str = ""  # "" = the recipe's (default; thesis: default + rain)
     perturbed: str = "keep"
     val_fraction: float = 0.2
     split_block: int = 0  # >0: hold out contiguous blocks of this many frames (a single long run)
@@ -87,17 +103,37 @@ class TrainConfig:
     # validation stay float32; the export is float32). "auto" (default): bf16 where the CPU has AMX-BF16
     # (oneDNN then runs the bf16 convs and GEMMs on the AMX tiles), fp32 elsewhere -- see resolve_precision.
     precision: str = "auto"
+    recipe: str = "coiltraine"  # coiltraine | thesis (see THESIS_SCRATCH)
+    loss: str = ""  # l1 | mse; "" = the recipe's
+    batching: str = ""  # mixed | command (one command per batch); "" = the recipe's
+    rehearse: str = "auto"  # auto | bundled | none | a rehearsal set or original data (finetune/rehearse.py)
+    rehearse_ratio: float = rehearsal.DEFAULT_RATIO
+    check_sim: bool = False  # sitl bench before and after (finetune/simcheck.py)
+    check_sim_episodes: int = 1
+    check_sim_weathers: str = ""  # "" = the weathers of the new data
+    check_sim_vehicle: str = ""  # "" = the vehicle config of the new data
 
     @property
     def finetuning(self) -> bool:
         return bool(self.init)
 
-    def resolved(self) -> "TrainConfig":
-        d = FINETUNE if self.finetuning else SCRATCH
+    def resolved(self, arch_name: str = "") -> "TrainConfig":
+        """Defaults filled in: scratch or fine-tuning, then the recipe; ``arch_name`` picks the thesis loss."""
+        if self.recipe not in RECIPES:
+            raise UserError("unknown --recipe %r: use one of %s" % (self.recipe, ", ".join(RECIPES)))
+        thesis = self.recipe == "thesis"
+        d = dict(FINETUNE if self.finetuning else SCRATCH)
+        if thesis and not self.finetuning:
+            d.update(THESIS_SCRATCH)
+        sequence = (arch_name or self.arch).startswith(SEQUENCE_ARCH_PREFIX)
         return replace(self, lr=self.lr if self.lr is not None else d["lr"],
                        batch_size=self.batch_size if self.batch_size is not None else d["batch_size"],
                        epochs=self.epochs if self.epochs is not None else d["epochs"],
-                       precision=resolve_precision(self.precision)[0])
+                       precision=resolve_precision(self.precision)[0],
+                       loss_weights=self.loss_weights or ("thesis" if thesis else "coiltraine"),
+                       augment=self.augment or ("thesis" if thesis else "default"),
+                       loss=self.loss or ("mse" if thesis and sequence else "l1"),
+                       batching=self.batching or ("command" if thesis else "mixed"))
 
 
 def cpu_has_amx_bf16() -> bool:
@@ -447,7 +483,7 @@ class Scaler:
 # -- evaluation ------------------------------------------------------------------------------------------------
 
 def evaluate(module: nn.Module, frames: FrameSet, meta: ModelMetadata, weights, batch_size: int,
-             dist_: Dist = Dist(), sharded: bool = False) -> Dict[str, Any]:
+             dist_: Dist = Dist(), sharded: bool = False, loss_kind: str = "l1") -> Dict[str, Any]:
     """Validation loss and per-command MAE of steer/gas/brake (commanded branch), speed MAE; all ranks agree.
 
     ``sharded``: each rank holds its own validation frames; otherwise every rank holds all and takes a stride."""
@@ -463,7 +499,7 @@ def evaluate(module: nn.Module, frames: FrameSet, meta: ModelMetadata, weights, 
             idx = mine[start:start + batch_size]
             img, ctl, spd, cmd, _ = torch.utils.data.default_collate([samples[i] for i in idx])
             _, branches, speed_pred = module(scaler(img), spd.view(-1, 1), cmd)
-            out = branch_masked_loss(branches, speed_pred, ctl, spd, cmd, weights, meta.speed_norm_mps)
+            out = branch_masked_loss(branches, speed_pred, ctl, spd, cmd, weights, meta.speed_norm_mps, kind=loss_kind)
             err = (select_branch(branches, cmd) - ctl).abs()
             serr = (speed_pred.view(-1) - spd).abs()
             for b in range(len(CommandCode)):
@@ -574,17 +610,77 @@ def write_report(out: Path, report: Dict[str, Any]) -> None:
                  r["timing_s"]["step_s"], r["timing_s"]["batch_wait_s"], r["timing_s"]["eval_s"],
                  r["timing_s"]["export_s"], ", ".join("%s for %d steps" % kv for kv in
                                                        r["threads"]["steps_per_threads"].items() if kv[1])),
-             ""] + ["**Warning:** %s" % w for w in r.get("warnings", [])] + [
-             "", "## Validation before / after (commanded branch, MAE)", ""]
+             ] + _recipe_lines(r) + [""] + ["**Warning:** %s" % w for w in r.get("warnings", [])] + [
+             "", "## Validation before / after%s (commanded branch, MAE)" % (
+                 " on the new data" if r.get("rehearsal") else ""), ""]
     lines += _metrics_table(r["before"], r["after"])
     lines += ["", "Speed MAE: %.3f m/s before, %.3f m/s after." % (r["before"]["speed_mae_mps"],
-                                                                   r["after"]["speed_mae_mps"]),
-              "", "## Data", ""] + ["- train: " + x for x in r["train_lines"]] + ["- validation: " + x for x in r["val_lines"]]
+                                                                   r["after"]["speed_mae_mps"])]
+    lines += _rehearsal_lines(r)
+    if r.get("sim_check"):
+        from finetune import simcheck
+
+        lines += simcheck.report_lines(r["sim_check"])
+    lines += ["", "## Data", ""] + ["- train: " + x for x in r["train_lines"]] + \
+        ["- validation: " + x for x in r["val_lines"]]
     if r.get("bad_data_examples"):
         lines += ["", "Bad data (first reports):", ""] + ["- `%s`" % e for e in r["bad_data_examples"]]
     lines += ["", "## Outputs", ""] + ["- `%s`" % k for k in r["outputs"]]
     lines += ["", "![training curves](curves.png)", ""]
     (out / "report.md").write_text("\n".join(lines))
+
+
+def _recipe_lines(r: Dict[str, Any]) -> List[str]:
+    rec = r.get("recipe") or {}
+    if not rec:
+        return []
+    reh = r.get("rehearsal")
+    return ["- recipe %s: loss %s, batching %s; rehearsal: %s" % (
+        rec["name"], rec["loss"], rec["batching"],
+        "none" if not reh else "%s, %d of every %d frames of a batch" % (reh["source"], reh["per_batch"],
+                                                                         r["config"]["batch_size"]))]
+
+
+def _rehearsal_lines(r: Dict[str, Any]) -> List[str]:
+    reh = r.get("rehearsal")
+    if not reh:
+        return []
+    t = reh["train_summary"]
+    lines = ["", "## Rehearsal", "", "- %s: %d frames rehearsed (%s)" % (
+        reh["source"], t["frames"], ", ".join("%s %d" % kv for kv in t["per_command"].items()))]
+    if reh.get("before") is None:
+        return lines + ["- no held-out original data: forgetting is not measured (give a rehearsal set with "
+                        "a val/ folder)"]
+    lines += ["- held-out original data: %d frames from %d runs/episodes (never trained on)" % (
+        reh["val_summary"]["frames"], reh["val_summary"]["groups"]),
+        "", "### Validation before / after on held-out original data", ""]
+    return lines + _metrics_table(reh["before"], reh["after"]) + [
+        "", "Speed MAE: %.3f m/s before, %.3f m/s after." % (reh["before"]["speed_mae_mps"],
+                                                            reh["after"]["speed_mae_mps"])]
+
+
+# -- closed-loop check -------------------------------------------------------------------------------------------
+
+def check_sim(cfg: TrainConfig, module: nn.Module, init_state, best_state, new_runs: Sequence[str], reh,
+              out: Path) -> Dict[str, Any]:
+    """``--check-sim``: ``sitl bench`` (a child process) of the initial and the fine-tuned model. The initial
+    model is the --init file when it is ONNX, else its weights are exported to ``out/sim_init.onnx``."""
+    from finetune import simcheck
+
+    old_vehicle = reh.manifest.get("vehicle", "") if reh is not None else ""
+    plan = simcheck.plan([r for r in new_runs if Path(r).is_dir()], old_vehicle, cfg.check_sim_vehicle,
+                         cfg.check_sim_weathers, cfg.check_sim_episodes)
+    before: Optional[Path] = None
+    if cfg.init and Path(cfg.init).suffix.lower() == ".onnx":
+        before = Path(cfg.init).expanduser()
+    elif init_state is not None:
+        from models.export import export_onnx
+
+        module.load_state_dict(init_state)
+        before = export_onnx(module.eval(), out / "sim_init.onnx", provenance={"tool": "finetune --check-sim",
+                                                                               "note": "the initial weights"})
+        module.load_state_dict(best_state)
+    return simcheck.check(before, out / "model.onnx", plan, out)
 
 
 # -- training --------------------------------------------------------------------------------------------------
@@ -612,10 +708,11 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
     """Run the whole job; returns the report dict (also written to ``cfg.out`` on rank 0)."""
     t_start = time.perf_counter()
     precision_why = resolve_precision(cfg.precision)[1]
-    cfg = cfg.resolved()
+    cfg_in, cfg = cfg, cfg.resolved()
     dist_ = init_distributed()
     for name, value, allowed in (("--perturbed", cfg.perturbed, PERTURBED_MODES),
-                                 ("--freeze", cfg.freeze, FREEZE_MODES), ("--precision", cfg.precision, PRECISIONS)):
+                                 ("--freeze", cfg.freeze, FREEZE_MODES), ("--precision", cfg.precision, PRECISIONS),
+                                 ("--loss", cfg.loss, LOSS_KINDS), ("--batching", cfg.batching, BATCHINGS)):
         if value not in allowed:
             raise UserError("unknown %s %r: use one of %s" % (name, value, ", ".join(allowed)))
     if not cfg.epochs >= 1 or not cfg.batch_size >= 1 or not cfg.lr > 0:
@@ -630,6 +727,8 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
 
     # ---- model
     module, init_desc, init_meta = load_init(cfg)
+    if not cfg_in.loss:  # the recipe's loss depends on the architecture (thesis: MSE for SuperCam)
+        cfg = replace(cfg, loss=cfg_in.resolved(getattr(module, "arch", "")).loss)
     # Frames are prepared the way the model on the truck declares (its own metadata when it is a file).
     meta = init_meta or model_metadata(module)
     frozen_names = apply_freeze(module, cfg.freeze)
@@ -685,6 +784,22 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
     val_summary = global_summary(val_set.summary, dist_, sharded)
     if cfg.perturbed == "drop":
         train_set = train_set.subset(np.flatnonzero(~train_set.perturbed))
+    # Rehearsal: the original data's frames follow the new ones in one FrameSet (positions >= n_new).
+    reh = None
+    reh_path = rehearsal.resolve(cfg.rehearse, cfg.init)
+    n_new = len(train_set)
+    new_runs = [g for g in train_set.groups]
+    if reh_path is not None and cfg.rehearse_ratio > 0:
+        per_batch = rehearsal.rehearsal_count(cfg.batch_size, cfg.rehearse_ratio)
+        reh = rehearsal.load(reh_path, meta, seed=cfg.seed, val_fraction=cfg.val_fraction, on_bad=cfg.on_bad,
+                            max_memory_mb=cfg.max_memory_mb)
+        if cfg.perturbed == "drop":
+            reh = replace(reh, train=reh.train.subset(np.flatnonzero(~reh.train.perturbed)))
+        train_set = rehearsal.concat([train_set, reh.train])
+        mixer = rehearsal.Mixer(reh.train.command, n_new, per_batch, np.random.default_rng(cfg.seed + 7))
+        log.info("rehearsing %s: %d of every %d frames per batch, %d frames (%s)%s", reh.source, per_batch,
+                 cfg.batch_size, len(reh.train), ", ".join("%s %d" % kv for kv in reh.train.summary.per_command.items()),
+                 "; held out %d" % len(reh.val) if reh.val is not None else "; no held-out original data")
     bias_init: Dict[str, float] = {}
     if cfg.arch:
         # Under torchrun each rank computes them from its shard; DistributedDataParallel then broadcasts rank
@@ -702,9 +817,13 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
 
     # ---- before
     t_eval = time.perf_counter()
-    before = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded)
+    before = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded, cfg.loss)
+    old_before = evaluate(module, reh.val, meta, weights, max(cfg.batch_size, 64), dist_, False, cfg.loss) \
+        if reh is not None and reh.val is not None else None
     timing["eval_s"] += time.perf_counter() - t_eval
-    log.info("validation loss before: %.4f", before["loss"])
+    log.info("validation loss before: %.4f%s", before["loss"],
+             "; on held-out original data %.4f" % old_before["loss"] if old_before else "")
+    init_state = copy.deepcopy(module.state_dict()) if cfg.check_sim else None
 
     # ---- loop
     net: nn.Module = module
@@ -725,12 +844,14 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
 
     for epoch in range(1, cfg.epochs + 1):
         t0 = time.perf_counter()
-        order = epoch_order(train_set.command, train_set.group, cfg.balance, rng)
+        order = epoch_order(train_set.command[:n_new], train_set.group[:n_new], cfg.balance, rng)
         if not sharded:
             order = shard(order, dist_.rank, dist_.world)
-        batches = [order[i:i + cfg.batch_size].tolist() for i in range(0, len(order), cfg.batch_size)]
-        if len(batches) > 1 and len(batches[-1]) < 2:
-            batches.pop()  # batch norm cannot train on a single sample
+        # batch norm cannot train on a single sample: make_batches drops a last batch of one
+        new_per_batch = cfg.batch_size - (mixer.per_batch if reh is not None else 0)
+        batches = make_batches(order, train_set.command, new_per_batch, cfg.batching)
+        if reh is not None:
+            batches = mixer.extend(batches, train_set.command if cfg.batching == "command" else None)
         # DDP needs the same number of steps on every rank (each step all-reduces the gradients).
         batches = batches[:dist_.all_min(len(batches))]
         loader = torch.utils.data.DataLoader(samples, batch_sampler=batches, num_workers=cfg.workers,
@@ -750,7 +871,7 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
                 _, branches, speed_pred = net(scaler(img), spd.view(-1, 1), cmd)  # (B,3) (B,4,3) (B,1)
             out_l = branch_masked_loss(branches.float(), speed_pred.float(), ctl, spd, cmd, weights,
-                                       meta.speed_norm_mps, smask)
+                                       meta.speed_norm_mps, smask, cfg.loss)
             opt.zero_grad(set_to_none=True)
             out_l["loss"].backward()
             opt.step()
@@ -767,15 +888,19 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
         trained_frames += int(sums[1])
         train_loss = float(sums[0] / max(float(sums[1]), 1.0))
         t_eval = time.perf_counter()
-        val = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded)
+        val = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded, cfg.loss)
+        old_val = evaluate(module, reh.val, meta, weights, max(cfg.batch_size, 64), dist_, False, cfg.loss) \
+            if old_before is not None else None
         timing["eval_s"] += time.perf_counter() - t_eval
-        improved = val["loss"] < best["loss"]
+        # Rehearsing with held-out original data, the kept epoch is the best on both (their mean loss).
+        score = val["loss"] if old_val is None else 0.5 * (val["loss"] + old_val["loss"])
+        improved = score < best["loss"]
         history.append({"epoch": epoch, "train_loss": train_loss, "val": val, "improved": improved,
-                        "epoch_s": time.perf_counter() - t0})
-        log.info("epoch %d: train %.4f, validation %.4f%s", epoch, train_loss, val["loss"],
-                 " (best)" if improved else "")
+                        "epoch_s": time.perf_counter() - t0, **({"val_original": old_val} if old_val else {})})
+        log.info("epoch %d: train %.4f, validation %.4f%s%s", epoch, train_loss, val["loss"],
+                 ", original %.4f" % old_val["loss"] if old_val else "", " (best)" if improved else "")
         if improved:
-            best = {"loss": val["loss"], "epoch": epoch, "state": copy.deepcopy(module.state_dict())}
+            best = {"loss": score, "epoch": epoch, "state": copy.deepcopy(module.state_dict())}
             bad_epochs = 0
             if dist_.main:
                 save_checkpoint(ckpt_path, module, {"epoch": epoch, "val_loss": val["loss"],
@@ -790,10 +915,18 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
     # ---- after (the best epoch's weights)
     module.load_state_dict(best["state"])
     t_eval = time.perf_counter()
-    after = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded)
+    after = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded, cfg.loss)
+    old_after = evaluate(module, reh.val, meta, weights, max(cfg.batch_size, 64), dist_, False, cfg.loss) \
+        if old_before is not None else None
     timing["eval_s"] += time.perf_counter() - t_eval
     module.to(memory_format=torch.contiguous_format)
     warnings = []
+    if cfg.finetuning:
+        warnings += rehearsal.worse_branches(before, after, "the new data")
+        if old_before is not None:
+            warnings += rehearsal.worse_branches(old_before, old_after, "held-out original data")
+        for w in warnings:
+            log.warning(w)
     if after["loss"] >= before["loss"]:
         warnings.append("validation loss did not improve on the initial model (%.4f -> %.4f): check the labels, "
                         "the learning rate and whether the validation runs are like the training runs"
@@ -808,11 +941,19 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             provenance = {"data_hash": data_hash, "init_model": init_desc, "epochs": best["epoch"],
                           "epochs_run": len(history), "frames": train_summary.frames, "val_frames": val_summary.frames,
                           "val_loss": after["loss"], "data": list(cfg.data), "tool": "finetune",
-                          "freeze": cfg.freeze, "seed": cfg.seed, "training_precision": cfg.precision}
+                          "freeze": cfg.freeze, "seed": cfg.seed, "training_precision": cfg.precision,
+                          "rehearsal": reh.source if reh is not None else "none", "recipe": cfg.recipe}
             t_export = time.perf_counter()
             export_onnx(module.eval(), out / "model.onnx", provenance=provenance, check_parity=True)
             timing["export_s"] = time.perf_counter() - t_export
             outputs.append("model.onnx")
+        sim = None
+        if cfg.check_sim and cfg.export:
+            sim = check_sim(cfg, module, init_state, best["state"], new_runs, reh, out)
+            from finetune import simcheck
+
+            warnings += simcheck.warnings(sim)
+            outputs += sorted(p.name for p in out.glob("sim_*"))
         plot_curves(history, before, out / "curves.png")
         outputs += ["curves.png", "report.md", "report.json"]
         report = {
@@ -829,6 +970,14 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             "outputs": outputs, "warnings": warnings, "output_bias_init": bias_init,
             "precision": {"used": cfg.precision, "why": precision_why}, "threads": tuner.summary(),
             "timing_s": {k: round(v, 2) for k, v in timing.items()},
+            "recipe": {"name": cfg.recipe, "loss": cfg.loss, "batching": cfg.batching, "augment": cfg.augment,
+                       "loss_weights": cfg.loss_weights},
+            "rehearsal": None if reh is None else {
+                "source": reh.source, "ratio": cfg.rehearse_ratio, "per_batch": mixer.per_batch,
+                "train_summary": asdict(reh.train.summary),
+                "val_summary": asdict(reh.val.summary) if reh.val is not None else None,
+                "before": old_before, "after": old_after, "vehicle": reh.manifest.get("vehicle", "")},
+            "sim_check": sim,
         }
         write_report(out, report)
         log.info("wrote %s", ", ".join(str(out / o) for o in outputs))
