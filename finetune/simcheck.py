@@ -21,6 +21,8 @@ from inference.errors import UserError
 log = logging.getLogger(__name__)
 
 DEFAULT_EPISODES = 1  # per task, town and weather: 4 tasks x weathers episodes, a few minutes
+# The child-process runner (subprocess.run); tests put a stand-in here.
+run_process = subprocess.run
 
 
 @dataclass(frozen=True)
@@ -72,7 +74,7 @@ def run_bench(model: Path, vehicle: str, p: SimPlan, out: Path, runner=None) -> 
     cmd = bench_command(model, vehicle, p, out)
     t0 = time.perf_counter()
     log.info("check-sim: %s", " ".join(cmd[1:]))
-    proc = (runner or subprocess.run)(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = (runner or run_process)(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         tail = (proc.stdout or "").strip().splitlines()[-1:] or ["no output"]
