@@ -108,9 +108,10 @@ def resolve(spec: str, init: str) -> Optional[Path]:
 
 # -- balanced sampling of original data -----------------------------------------------------------------------
 
-def _ref_commands(ref: GroupRef) -> List[int]:
-    """The command codes on file of one run / CARLA episode (cheap: labels only, no image decoded)."""
-    out: List[int] = []
+def _ref_commands(ref: GroupRef) -> List[Tuple[int, str]]:
+    """(command code, labels.csv line) of each labelled row of one run, or (code, "") per frame of a CARLA
+    episode: labels only, no image decoded. Unlabelled and unparsable rows are left out."""
+    out: List[Tuple[int, str]] = []
     if ref.kind == "carla":
         import h5py
 
@@ -119,19 +120,29 @@ def _ref_commands(ref: GroupRef) -> List[int]:
         for name in ref.files:
             try:
                 with h5py.File(name, "r") as f:
-                    out.extend(int(round(c)) for c in np.asarray(f["targets"][:, CARLA_COMMAND]))
+                    out.extend((int(round(c)), "") for c in np.asarray(f["targets"][:, CARLA_COMMAND]))
             except (OSError, KeyError):
                 continue
         return out
     try:
         with open(Path(ref.files[0]) / "labels.csv", newline="", encoding="utf-8", errors="replace") as f:
-            for rec in csv.DictReader(f):
-                try:
-                    out.append(int(float(rec.get("command") or "")))
-                except ValueError:
-                    continue
+            text = f.read()
     except OSError:
-        pass
+        return out
+    lines = text.splitlines()
+    if not lines:
+        return out
+    header = next(csv.reader([lines[0]]))
+    if "command" not in header:
+        return out
+    col = header.index("command")
+    body = lines[1:] if text.endswith("\n") else lines[1:-1]  # a row cut short by a crash is left out
+    for line in body:
+        cells = next(csv.reader([line]), [])
+        try:
+            out.append((int(float(cells[col])), line))
+        except (IndexError, ValueError):
+            continue
     return out
 
 
@@ -160,35 +171,65 @@ def quotas(counts: Dict[int, int], total: int) -> Dict[int, int]:
 
 def sample_balanced(refs: Sequence[GroupRef], meta: ModelMetadata, frames: int, seed: int,
                     on_bad: str = "skip", max_memory_mb: float = 4000.0) -> FrameSet:
-    """About ``frames`` frames of ``refs``, balanced by command (``quotas``), decoded one episode at a time so
-    memory holds only the sample. For sequence models each kept frame brings its T-1 predecessors."""
+    """About ``frames`` frames of ``refs``, balanced by command (``quotas``). Rows are chosen from the labels
+    before any image is decoded (a recorded run is read through a view that lists only the chosen rows), so
+    the cost and the memory are those of the sample. For sequence models each kept frame brings its T-1
+    predecessors."""
+    import tempfile
+
     counts: Counter = Counter()
     per_ref = []
     for ref in refs:
         cmds = _ref_commands(ref)
         per_ref.append(cmds)
-        counts.update(cmds)
+        counts.update(c for c, _ in cmds)
     want = quotas({c: counts.get(c, 0) for c in COMMAND_ORDER}, frames)
     prob = {c: (want[c] / counts[c] if counts.get(c) else 0.0) for c in COMMAND_ORDER}
     rng = np.random.default_rng(seed)
     T = int(meta.sequence_length)
+    common = dict(on_bad=on_bad, max_memory_mb=max_memory_mb, allow_empty=True)
     parts: List[FrameSet] = []
-    for ref in refs:
-        fs = load_groups([ref], meta, on_bad=on_bad, max_memory_mb=max_memory_mb, allow_empty=True)
-        if len(fs) == 0:
-            continue
-        p = np.array([prob.get(int(c), 0.0) for c in fs.command])
-        keep = rng.random(len(fs)) < p
-        if T > 1:
-            for lag in range(1, T):
-                keep[:-lag] |= keep[lag:]
-        idx = np.flatnonzero(keep)
-        if len(idx):
-            parts.append(fs.subset(idx))
+    with tempfile.TemporaryDirectory(prefix="rehearse_") as tmp:
+        for k, (ref, cmds) in enumerate(zip(refs, per_ref)):
+            keep = rng.random(len(cmds)) < np.array([prob.get(c, 0.0) for c, _ in cmds])
+            if T > 1:
+                for lag in range(1, T):
+                    keep[:-lag] |= keep[lag:]
+            if ref.kind == "carla":  # whole files are read anyway; the sample is taken after decoding
+                fs = load_groups([ref], meta, **common)
+                p = np.array([prob.get(int(c), 0.0) for c in fs.command])
+                sel = np.flatnonzero(rng.random(len(fs)) < p)
+                if len(sel):
+                    parts.append(fs.subset(sel))
+                continue
+            lines = [line for (_, line), kept in zip(cmds, keep) if kept]
+            if not lines:
+                continue
+            view = _run_view(Path(ref.files[0]), lines, Path(tmp) / ("%05d" % k))
+            fs = load_groups([GroupRef("run", str(view), (str(view),), len(lines), ref.source)], meta, **common)
+            if len(fs):
+                parts.append(replace_groups(fs, (ref.name,)))
     if not parts:
         raise UserError("no usable frames to rehearse in %s: check the path"
                         % ", ".join(dict.fromkeys(r.source for r in refs)))
     return concat(parts)
+
+
+def _run_view(run: Path, lines: Sequence[str], view: Path) -> Path:
+    """A recorded run listing only ``lines`` of ``run``'s labels.csv; frames and meta.json are links."""
+    view.mkdir(parents=True)
+    (view / "meta.json").symlink_to((run / "meta.json").resolve())
+    (view / "frames").symlink_to((run / "frames").resolve())
+    with open(run / "labels.csv", encoding="utf-8", errors="replace") as f:
+        header = f.readline()
+    (view / "labels.csv").write_text(header + "".join(line + "\n" for line in lines), encoding="utf-8")
+    return view
+
+
+def replace_groups(fs: FrameSet, groups: Tuple[str, ...]) -> FrameSet:
+    from dataclasses import replace
+
+    return replace(fs, groups=groups)
 
 
 def concat(parts: Sequence[FrameSet]) -> FrameSet:
@@ -391,13 +432,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="the model the data trained (its input size and crop)")
     p.add_argument("--data", nargs="+", required=True, help="the model's training data (runs / CARLA files)")
     p.add_argument("--out", required=True, help="new folder, e.g. models/zoo/cil_sim/rehearsal")
-    p.add_argument("--frames", type=int, default=3000, help="training-run frames to keep; default %(default)s")
-    p.add_argument("--val-frames", type=int, default=800, help="held-out frames to keep; default %(default)s")
+    p.add_argument("--frames", type=int, default=2400, help="training-run frames to keep; default %(default)s")
+    p.add_argument("--val-frames", type=int, default=600, help="held-out frames to keep; default %(default)s")
     p.add_argument("--val-fraction", type=float, default=0.2,
                    help="share held out as whole runs: the split the model's own training made with the same "
                         "--data order, --val-fraction and --seed; default %(default)s")
     p.add_argument("--seed", type=int, default=1, help="split and sampling seed; default %(default)s")
-    p.add_argument("--jpeg-quality", type=int, default=90)
+    p.add_argument("--jpeg-quality", type=int, default=75,
+                   help="75 (default): 2.9 kB a 200x88 sim frame, mean error 2/255 against the source; 90: 4.5 kB")
     p.add_argument("-v", "--verbose", action="count", default=1)
     return p
 

@@ -63,6 +63,11 @@ done
 $bin/finetune --data "${data[@]}" --init "$work/stage4/ckpt.pt" --batch-size 32 --lr 1e-4 --epochs 1 \
   --loss-weights steer=0.6,gas=0.35,brake=0.05 "${arch_sets[@]}" --threads auto --seed 1 --no-progress --out "$work/stage5"
 cp "$work/stage5/model.onnx" models/zoo/cil_sim.onnx
+# The rehearsal set shipped beside the model (finetune --rehearse auto): a command-balanced sample of the
+# stage-5 training runs and of the runs stage 5 held out (the same split: same --data order, fraction 0.2, seed 1).
+rm -rf models/zoo/cil_sim/rehearsal
+$bin/finetune rehearsal-set --model models/zoo/cil_sim.onnx --data "${data[@]}" --val-fraction 0.2 --seed 1 \
+  --out models/zoo/cil_sim/rehearsal
 $bin/sitl bench --model models/zoo/cil_sim.onnx --suite corl2017 --towns town1,town2 --weathers all \
   --episodes-per-task 3 --out "$work/bench"
 echo "new bundled model: models/zoo/cil_sim.onnx; update models/zoo/README.md from $work/stage*/report.md and $work/bench/bench.md"
