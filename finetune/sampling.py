@@ -164,8 +164,8 @@ def make_batches(order: np.ndarray, command: np.ndarray, batch_size: int, batchi
 
     ``mixed``: consecutive slices. ``command``: each batch holds one command (its positions in epoch order);
     the commands take turns LEFT, RIGHT, FOLLOW, STRAIGHT while each has batches left, so an epoch is not
-    biased towards one branch for long stretches. A command's last short batch is kept (a single frame is
-    dropped: batch norm cannot train on one sample, unless it is the only batch)."""
+    biased towards one branch for long stretches. A command's last short batch is kept, but not a batch of
+    one frame (batch norm cannot train on one sample)."""
     if batching not in BATCHINGS:
         raise UserError("unknown --batching %r: use one of %s" % (batching, ", ".join(BATCHINGS)))
     order = np.asarray(order, np.int64)
@@ -178,8 +178,8 @@ def make_batches(order: np.ndarray, command: np.ndarray, batch_size: int, batchi
     for code in THESIS_COMMAND_ORDER:
         pos = order[command[order] == code]
         chunks = [pos[i:i + batch_size].tolist() for i in range(0, len(pos), batch_size)]
-        per.append([c for c in chunks if len(c) >= 2] or chunks[:1])
+        per.append([c for c in chunks if len(c) >= 2])
     out = []
     for k in range(max((len(p) for p in per), default=0)):
         out.extend(p[k] for p in per if k < len(p))
-    return out
+    return out or ([order.tolist()] if len(order) else [])
