@@ -8,24 +8,27 @@
 #   models/zoo/finetune_highcam.sh [WORK_DIR]     (default data/highcam)
 #   BIN=.venv/bin THREADS=2 REHEARSE=none models/zoo/finetune_highcam.sh data/highcam_plain   (the failed recipe)
 #
-# Measured on the project's shared 2-core CPU (README): collect ~30 s, fine-tune ~10 min, each 24-episode
-# bench 10-20 min (4 benches on a first run, 2 on a rerun with the same model).
+# Measured on the project's shared 2-core CPU (README "Closed-loop results"): collect ~30 s; fine-tune and
+# benches take minutes on an idle machine and far longer when it is shared (see the README for the figures);
+# 4 benches of 24 episodes on a first run, 2 on a rerun with the same model.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 work=${1:-data/highcam}
 bin=${BIN:-.venv/bin}
 threads=${THREADS:-2}
 rehearse=${REHEARSE:-auto}
+epochs=${EPOCHS:-2}
 model=models/zoo/cil_sim.onnx
-bench_args=(--towns town1 --weathers clear_noon,wet_noon --episodes-per-task 3)
+weathers="clear_noon,wet_noon"
+bench_args=(--towns town1 --weathers "$weathers" --episodes-per-task 3)
 mkdir -p "$work"
 sha=$(sha256sum "$model" | cut -c1-12)
 stamp() { date -u +%H:%M:%S; }
 
 # 1. Data with the new camera: 4 episodes for training (1,216 frames, the first 700 used), 3 for validation.
-[ -d "$work/ft_data" ] || $bin/sitl collect --vehicle deploy/vehicles/sim_highcam.toml --town town1 \
+[ -d "$work/ft_data" ] || "$bin"/sitl collect --vehicle deploy/vehicles/sim_highcam.toml --town town1 \
   --weathers clear_noon,wet_noon --episodes 4 --fps 10 --seed 31 --out "$work/ft_data"
-[ -d "$work/val_data" ] || $bin/sitl collect --vehicle deploy/vehicles/sim_highcam.toml --town town1 \
+[ -d "$work/val_data" ] || "$bin"/sitl collect --vehicle deploy/vehicles/sim_highcam.toml --town town1 \
   --weathers clear_noon,wet_noon --episodes 3 --fps 10 --seed 32 --out "$work/val_data"
 
 # 2. The untuned model in closed loop, new camera and original camera (kept per model hash).
@@ -33,19 +36,23 @@ for vehicle in sim_highcam sim; do
   out="$work/bench_untuned_${sha}_$vehicle"
   if [ ! -f "$out/bench.json" ]; then
     echo "$(stamp) bench untuned on $vehicle"
-    $bin/sitl bench --model "$model" --vehicle "$vehicle" "${bench_args[@]}" --out "$out" > "$out.log"
+    "$bin"/sitl bench --model "$model" --vehicle "$vehicle" "${bench_args[@]}" --out "$out" > "$out.log"
   fi
 done
 
-# 3. Fine-tune: the fine-tuning defaults (lr 5e-5, batch 32, 10 epochs), steering-first loss, and (new)
-#    rehearsal: half of every batch from the bundled model's rehearsal set, balanced by command.
-ft="$work/ft_${sha}_rehearse_$rehearse"
+# 3. Fine-tune: the fine-tuning defaults (lr 5e-5, batch 32), steering-first loss, and (new) rehearsal: half
+#    of every batch from the bundled model's rehearsal set, balanced by command. 2 epochs, not the default 10:
+#    with rehearsal an epoch has twice the steps, and on the shared 2-core CPU one epoch took 10-18 min.
+#    EPOCHS=10 runs the default.
+ft="$work/ft_${sha}_rehearse_${rehearse}_e$epochs"
 if [ ! -f "$ft/model.onnx" ]; then
   rm -rf "$ft"
   echo "$(stamp) finetune -> $ft"
-  /usr/bin/time -f "finetune wall %e s" $bin/finetune --data "$work/ft_data" --init "$model" --max-frames 700 \
-    --val-data "$work/val_data" --loss-weights steer --rehearse "$rehearse" --threads "$threads" --seed 0 \
+  t0=$SECONDS
+  "$bin"/finetune --data "$work/ft_data" --init "$model" --max-frames 700 \
+    --val-data "$work/val_data" --loss-weights steer --rehearse "$rehearse" --epochs "$epochs" --threads "$threads" --seed 0 \
     --no-progress --out "$ft"
+  echo "finetune took $((SECONDS - t0)) s"
 fi
 
 # 4. The fine-tuned model in closed loop, same benches.
@@ -53,12 +60,12 @@ for vehicle in sim_highcam sim; do
   out="$ft/bench_$vehicle"
   if [ ! -f "$out/bench.json" ]; then
     echo "$(stamp) bench fine-tuned on $vehicle"
-    $bin/sitl bench --model "$ft/model.onnx" --vehicle "$vehicle" "${bench_args[@]}" --out "$out" > "$out.log"
+    "$bin"/sitl bench --model "$ft/model.onnx" --vehicle "$vehicle" "${bench_args[@]}" --out "$out" > "$out.log"
   fi
 done
 
 # 5. The table.
-$bin/python - "$work/bench_untuned_${sha}" "$ft/bench" <<'PY'
+"$bin"/python - "$work/bench_untuned_${sha}" "$ft/bench" <<'PY'
 import json, sys
 tasks = ("straight", "one_turn", "navigation", "navigation_dynamic")
 def cells(prefix, vehicle):
