@@ -55,12 +55,23 @@ def plan(run_dirs: Sequence[str], old_vehicle: str = "", vehicle: str = "", weat
          episodes: int = DEFAULT_EPISODES) -> SimPlan:
     cond = data_conditions(run_dirs)
     first = vehicle or (cond["vehicle"][0] if cond["vehicle"] else "sim")
-    vehicles = [first] + ([old_vehicle] if old_vehicle and old_vehicle != first else [])
+    vehicles = [first]
+    if old_vehicle and old_vehicle != first:
+        if known_vehicle(old_vehicle):
+            vehicles.append(old_vehicle)
+        else:
+            log.warning("check-sim: the original data's vehicle %r is no vehicle config here: not benched", old_vehicle)
     towns = cond["town"] or ["town1"]
     wx = [w.strip() for w in weathers.split(",") if w.strip()] if weathers else (cond["weather"] or ["clear_noon"])
     if episodes < 1:
         raise UserError("--check-sim-episodes %d: give at least 1" % episodes)
     return SimPlan(vehicles, towns, wx, int(episodes))
+
+
+def known_vehicle(name: str) -> bool:
+    from inference.config import resolve_vehicle
+
+    return resolve_vehicle(name).is_file()
 
 
 def bench_command(model: Path, vehicle: str, p: SimPlan, out: Path) -> List[str]:
@@ -106,15 +117,22 @@ def check(before_model: Optional[Path], after_model: Path, p: SimPlan, out: Path
         tag = Path(vehicle).stem
         row: Dict[str, Any] = {"vehicle": vehicle}
         for when, model in (("before", before_model), ("after", after_model)):
-            row[when] = None if model is None else run_bench(model, vehicle, p, out / ("sim_%s_%s" % (when, tag)),
-                                                             runner)
+            try:
+                row[when] = None if model is None else run_bench(model, vehicle, p,
+                                                                 out / ("sim_%s_%s" % (when, tag)), runner)
+            except UserError as exc:  # reported with the rest; train() exits non-zero after writing the report
+                row[when] = {"error": str(exc)}
         results["runs"].append(row)
     return results
 
 
 def report_lines(sim: Dict[str, Any]) -> List[str]:
     def cell(r: Optional[Dict[str, Any]]) -> str:
-        return "not run" if r is None else "%.0f%% (%d/%d)" % (100 * r["rate"], r["success"], r["episodes"])
+        if r is None:
+            return "not run"
+        if "error" in r:
+            return "failed"
+        return "%.0f%% (%d/%d)" % (100 * r["rate"], r["success"], r["episodes"])
 
     p = sim["plan"]
     lines = ["", "## Closed loop (--check-sim)", "",
@@ -126,7 +144,9 @@ def report_lines(sim: Dict[str, Any]) -> List[str]:
     lines.append("")
     for row in sim["runs"]:
         for when in ("before", "after"):
-            if row[when] is not None:
+            if row[when] is not None and "error" in row[when]:
+                lines.append("- %s, %s: %s" % (row["vehicle"], when, row[when]["error"]))
+            elif row[when] is not None:
                 lines.append("- %s, %s (%.0f s): `%s`" % (row["vehicle"], when, row[when]["wall_s"],
                                                          row[when]["command"]))
     return lines
@@ -137,7 +157,13 @@ def warnings(sim: Optional[Dict[str, Any]]) -> List[str]:
     out = []
     for row in (sim or {}).get("runs", []):
         b, a = row["before"], row["after"]
-        if b is not None and a is not None and a["success"] < b["success"]:
+        out += [r["error"] for r in (b, a) if r is not None and "error" in r]
+        if b is not None and a is not None and "error" not in b and "error" not in a and a["success"] < b["success"]:
             out.append("closed loop got worse on %s: %d/%d -> %d/%d episodes" % (
                 row["vehicle"], b["success"], b["episodes"], a["success"], a["episodes"]))
     return out
+
+
+def errors(sim: Optional[Dict[str, Any]]) -> List[str]:
+    return [r["error"] for row in (sim or {}).get("runs", []) for r in (row["before"], row["after"])
+            if r is not None and "error" in r]

@@ -981,5 +981,10 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
         }
         write_report(out, report)
         log.info("wrote %s", ", ".join(str(out / o) for o in outputs))
+        if sim is not None:
+            from finetune import simcheck
+
+            if simcheck.errors(sim):  # the model and the report are written; the check itself failed
+                raise UserError(simcheck.errors(sim)[0])
     dist_.barrier()
     return report

@@ -250,3 +250,26 @@ def test_finetune_does_not_import_sitl():
         mods = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)] + \
                [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
         assert not [m for m in mods if m and m.split(".")[0] == "sitl"], name
+
+
+def test_an_original_vehicle_that_is_no_config_here_is_not_benched(tmp_path):
+    d = tmp_path / "r0"
+    d.mkdir()
+    (d / "meta.json").write_text(json.dumps({"vehicle": "sim_highcam", "town": "town1", "weather": "wet_noon"}))
+    assert simcheck.plan([str(d)], old_vehicle="a_truck_nobody_has").vehicles == ["sim_highcam"]
+
+
+def test_a_failed_bench_still_leaves_the_model_and_the_report_then_exits_with_its_line(zoo, tmp_path):
+    def run(cmd, **kw):
+        return subprocess.CompletedProcess(cmd, 2, "sitl: error: no camera\n", None)
+
+    out = tmp_path / "ft"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(simcheck, "run_process", run)
+        with pytest.raises(UserError, match=r"^--check-sim: sitl bench of .* failed \(exit 2: sitl: error: no camera\)"):
+            train(TrainConfig(data=(str(zoo / "new"),), out=str(out), init=str(zoo / "zoo" / "m.onnx"), epochs=1,
+                              batch_size=16, progress=False, threads=1, augment="none", split_block=10,
+                              rehearse="none", check_sim=True))
+    assert (out / "model.onnx").is_file()
+    md = (out / "report.md").read_text()
+    assert "| test | failed | failed |" in md and "**Warning:** --check-sim: sitl bench of" in md
