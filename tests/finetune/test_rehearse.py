@@ -273,3 +273,17 @@ def test_a_failed_bench_still_leaves_the_model_and_the_report_then_exits_with_it
     assert (out / "model.onnx").is_file()
     md = (out / "report.md").read_text()
     assert "| test | failed | failed |" in md and "**Warning:** --check-sim: sitl bench of" in md
+
+
+@pytest.mark.slow
+def test_check_sim_runs_the_real_sitl_bench_before_and_after(zoo, tmp_path):
+    """The real child process (python -m sitl bench) on the tiny model: 4 short episodes each."""
+    out = tmp_path / "ft"
+    report = train(TrainConfig(data=(str(zoo / "new"),), out=str(out), init=str(zoo / "zoo" / "m.onnx"), epochs=1,
+                               batch_size=16, progress=False, threads=1, augment="none", split_block=10,
+                               check_sim=True, check_sim_vehicle="sim", check_sim_weathers="clear_noon"))
+    run = report["sim_check"]["runs"]
+    assert [r["vehicle"] for r in run] == ["sim"]  # the rehearsal set's vehicle "test" is no config: skipped
+    for when in ("before", "after"):
+        assert run[0][when]["episodes"] == 4 and (out / ("sim_%s_sim" % when) / "bench.json").is_file()
+    assert "| sim | " in (out / "report.md").read_text()
