@@ -8,7 +8,7 @@ is re-requested after ``item_timeout_s``; items arriving out of order or twice a
 """
 import logging
 import math
-from typing import Callable, Dict, List, Optional, Set
+from typing import Callable, Dict, List, Optional, Set, Tuple
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -55,6 +55,14 @@ def item_to_msg(item: MissionItem, seq: int, target_system: int, target_componen
         target_system, target_component, seq, item.frame, item.command, item.current, item.autocontinue,
         item.param1, item.param2, item.param3, item.param4, x, y, float(item.alt_m), MISSION_TYPE_MISSION,
     )
+
+
+def plan_key(items: List[MissionItem], skip: int) -> List[Tuple]:
+    """What makes two missions the same plan: every item from ``skip`` on, not the ``current`` flag (progress,
+    not plan) nor float noise below the 1e-7 deg of MISSION_ITEM_INT."""
+    return [(it.seq, it.command, it.frame, round(it.lat_deg, 7), round(it.lon_deg, 7), round(it.alt_m, 2),
+             round(it.param1, 4), round(it.param2, 4), round(it.param3, 4), round(it.param4, 4), it.autocontinue)
+            for it in items if it.seq >= skip]
 
 
 def navigation_items(items: List[MissionItem], skip_home: bool) -> List[MissionItem]:

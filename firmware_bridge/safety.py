@@ -1,14 +1,49 @@
-"""The actuator safety layer: one pure function between the policy and the MAVLink link.
+"""The safety layers owned by the bridge, as pure functions (no I/O, no clock, no state).
 
-Called once per drive-loop step (camera rate, 20-30 Hz). Whatever comes in, what goes out is finite,
-inside the configured limits, and neutral (``NEUTRAL``: engaged False, so the link releases the
-channels to the human's radio) whenever an input is invalid or stale or the link is down.
+Layer 2, the actuator limits (``safe_controls``): called once per drive-loop step (camera rate, 20-30 Hz).
+Whatever comes in, what goes out is finite, inside the configured limits, and neutral (``NEUTRAL``: engaged
+False, so the link releases the channels to the human's radio) whenever an input is invalid or stale or the
+link is down. Why it went neutral is a ``NeutralReason``; ``reason_text`` words it for logs and the GCS.
 The limits themselves and the origin of their numbers live in ``LimitsConfig``.
+
+Layer 3, the engagement gate (``engagement_gate``): whether the link may send controls at all (connected,
+link alive, armed, an allowed mode, RC input fresh and the autonomy switch on). ``VehicleLink`` feeds it
+its newest state on every ``send_controls``.
 """
+import enum
 import math
+from dataclasses import dataclass
+from typing import Optional, Sequence, Tuple
 
 from firmware_bridge.config import LimitsConfig
 from firmware_bridge.types import NEUTRAL, Controls
+
+
+class NeutralReason(enum.Enum):
+    """Why layer 2 returned neutral. The value is the text for humans (``reason_text`` adds the age)."""
+
+    NOT_ENGAGED = "not engaged"
+    LINK_LOST = "link lost"
+    NON_FINITE = "non-finite controls"
+    INVALID_TIMING = "invalid timing"
+    STALE_FRAME = "stale frame"
+    STALE_TELEMETRY = "stale telemetry"
+
+
+@dataclass(frozen=True)
+class SafetyInputs:
+    """What layer 2 judges a request against, besides the request itself and the previous output.
+
+    Ages in seconds (``math.inf`` = never received); ``dt_s`` = time since the previous step;
+    ``loop_period_s`` = the drive loop's nominal period (the stale-frame limit is a number of them).
+    """
+
+    frame_age_s: float
+    telemetry_age_s: float
+    link_alive: bool
+    limits: LimitsConfig
+    dt_s: float
+    loop_period_s: float
 
 
 def _finite(*xs: float) -> bool:
@@ -18,43 +53,41 @@ def _finite(*xs: float) -> bool:
         return False
 
 
-def neutral_reason(
-    requested: Controls,
-    *,
-    frame_age_s: float,
-    telemetry_age_s: float,
-    link_alive: bool,
-    limits: LimitsConfig,
-    dt_s: float,
-    loop_period_s: float,
-) -> str:
-    """Why :func:`apply_safety` would return neutral ("" when it would not). For logs and the GCS."""
+def frame_stale(frame_age_s: float, limits: LimitsConfig, loop_period_s: float) -> bool:
+    """The one stale-frame rule: older than ``stale_frame_periods`` loop periods (or from the future)."""
+    return frame_age_s < 0 or frame_age_s > limits.stale_frame_periods * loop_period_s
+
+
+def neutral_cause(requested: Controls, inputs: SafetyInputs) -> Optional[NeutralReason]:
+    """Why :func:`safe_controls` returns neutral for ``requested``, or None when it does not."""
     if not requested.engaged:
-        return "not engaged"
-    if not link_alive:
-        return "link lost"
+        return NeutralReason.NOT_ENGAGED
+    if not inputs.link_alive:
+        return NeutralReason.LINK_LOST
     if not _finite(requested.steer, requested.throttle):
-        return "non-finite controls"
-    if not _finite(frame_age_s, telemetry_age_s, dt_s, loop_period_s) or dt_s < 0 or loop_period_s <= 0:
-        return "invalid timing"
-    if frame_age_s < 0 or frame_age_s > limits.stale_frame_periods * loop_period_s:
-        return f"stale frame ({frame_age_s:.3f} s)"
-    if telemetry_age_s < 0 or telemetry_age_s > limits.telemetry_timeout_s:
-        return f"stale telemetry ({telemetry_age_s:.3f} s)"
-    return ""
+        return NeutralReason.NON_FINITE
+    dt_s, period_s = inputs.dt_s, inputs.loop_period_s
+    if not _finite(inputs.frame_age_s, inputs.telemetry_age_s, dt_s, period_s) or dt_s < 0 or period_s <= 0:
+        return NeutralReason.INVALID_TIMING
+    if frame_stale(inputs.frame_age_s, inputs.limits, period_s):
+        return NeutralReason.STALE_FRAME
+    if inputs.telemetry_age_s < 0 or inputs.telemetry_age_s > inputs.limits.telemetry_timeout_s:
+        return NeutralReason.STALE_TELEMETRY
+    return None
 
 
-def apply_safety(
-    requested: Controls,
-    previous: Controls,
-    *,
-    frame_age_s: float,
-    telemetry_age_s: float,
-    link_alive: bool,
-    limits: LimitsConfig,
-    dt_s: float,
-    loop_period_s: float,
-) -> Controls:
+def reason_text(reason: Optional[NeutralReason], inputs: SafetyInputs) -> str:
+    """``reason`` for humans ("" for None); the stale ones carry the age that made them stale."""
+    if reason is None:
+        return ""
+    if reason is NeutralReason.STALE_FRAME:
+        return f"{reason.value} ({inputs.frame_age_s:.3f} s)"
+    if reason is NeutralReason.STALE_TELEMETRY:
+        return f"{reason.value} ({inputs.telemetry_age_s:.3f} s)"
+    return reason.value
+
+
+def safe_controls(requested: Controls, previous: Controls, inputs: SafetyInputs) -> Controls:
     """Applied controls for this step.
 
     ``previous`` is what this function returned last step (the steer rate limit starts from it; from 0
@@ -62,25 +95,54 @@ def apply_safety(
     ``steer_rate_per_s * dt_s``; throttle magnitude at most ``throttle_cap``; no negative throttle unless
     ``reverse_allowed`` (the ESC would reverse from standstill, which the camera cannot see).
     """
-    why = neutral_reason(
-        requested,
-        frame_age_s=frame_age_s,
-        telemetry_age_s=telemetry_age_s,
-        link_alive=link_alive,
-        limits=limits,
-        dt_s=dt_s,
-        loop_period_s=loop_period_s,
-    )
-    if why:
+    if neutral_cause(requested, inputs) is not None:
         return NEUTRAL
-
+    limits = inputs.limits
     steer = max(-1.0, min(1.0, float(requested.steer)))
     prev_steer = float(previous.steer) if previous.engaged and _finite(previous.steer) else 0.0
     prev_steer = max(-1.0, min(1.0, prev_steer))
-    max_step = limits.steer_rate_per_s * dt_s
+    max_step = limits.steer_rate_per_s * inputs.dt_s
     steer = max(prev_steer - max_step, min(prev_steer + max_step, steer))
 
     cap = max(0.0, min(1.0, limits.throttle_cap))
     low = -cap if limits.reverse_allowed else 0.0
     throttle = max(low, min(cap, float(requested.throttle)))
     return Controls(steer=steer, throttle=throttle, engaged=True, t_mono_ns=requested.t_mono_ns)
+
+
+# The keyword forms (inference/drive.py calls these): each builds the SafetyInputs.
+
+def apply_safety(requested: Controls, previous: Controls, *, frame_age_s: float, telemetry_age_s: float,
+                 link_alive: bool, limits: LimitsConfig, dt_s: float, loop_period_s: float) -> Controls:
+    """:func:`safe_controls` with the inputs as keyword arguments."""
+    return safe_controls(requested, previous, SafetyInputs(frame_age_s, telemetry_age_s, link_alive, limits,
+                                                           dt_s, loop_period_s))
+
+
+def neutral_reason(requested: Controls, *, frame_age_s: float, telemetry_age_s: float, link_alive: bool,
+                   limits: LimitsConfig, dt_s: float, loop_period_s: float) -> str:
+    """Why :func:`apply_safety` would return neutral, as text ("" when it would not). For logs and the GCS."""
+    inputs = SafetyInputs(frame_age_s, telemetry_age_s, link_alive, limits, dt_s, loop_period_s)
+    return reason_text(neutral_cause(requested, inputs), inputs)
+
+
+def engagement_gate(*, connected: bool, link_alive: bool, armed: bool, mode: str, allowed_modes: Sequence[str],
+                    rc_t_ns: int, now_ns: int, rc_timeout_s: float, switch_channel: int,
+                    switch: Tuple[bool, str]) -> Tuple[bool, str]:
+    """(allowed, reason): controls may go out only when connected, the link alive, armed, in one of
+    ``allowed_modes`` (any case), with RC input younger than ``rc_timeout_s`` (``rc_t_ns`` 0 = never) and
+    the autonomy switch on. ``switch`` is ``SwitchFilter.state()``: range, off-at-once and on-only-when-held
+    are firmware_bridge/rc.py's."""
+    if not connected:
+        return False, "not connected"
+    if not link_alive:
+        return False, "link lost"
+    if not armed:
+        return False, "disarmed"
+    allowed = tuple(m.upper() for m in allowed_modes)
+    if mode.upper() not in allowed:
+        return False, f"mode {mode} not in {'/'.join(allowed)}"
+    # RC input older than the timeout is as good as none (receiver or stream lost).
+    if not (rc_t_ns and (now_ns - rc_t_ns) <= rc_timeout_s * 1e9):
+        return False, f"no RC input on autonomy switch ch{switch_channel}"
+    return switch

@@ -1,0 +1,109 @@
+"""The ground-station side of ``VehicleLink``: autopilot parameters (PARAM_REQUEST_READ with retries, the
+SYSID_MYGCS check of the handshake) and what the companion tells a ground station (NAMED_VALUE_*, STATUSTEXT).
+
+A mixin: its methods use the link's state (``_lock``, ``_send``, ``_params``, ``_wait``, ``cfg``), set up by
+``VehicleLink.__init__``.
+"""
+import logging
+import math
+from typing import Optional, Tuple
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from firmware_bridge import mavlink_helpers as mh
+from firmware_bridge.errors import UserError
+
+log = logging.getLogger("firmware_bridge.link")
+
+# Per-attempt wait for a PARAM_VALUE; same reasoning as the command ACK (firmware_bridge/commands.py).
+PARAM_TIMEOUT_S = 0.5
+PARAM_ATTEMPTS = 3
+MAVLINK_STATUSTEXT_LEN = 50
+# Sent every drive step (FramePacker: same bytes as pymavlink, a fifth of the time).
+_NAMED_FLOAT = mh.FramePacker(mavlink2.MAVLink_named_value_float_message)
+
+
+def _name10(name: str) -> bytes:
+    raw = name.encode("ascii")
+    if not raw or len(raw) > 10:
+        raise ValueError(f"NAMED_VALUE name must be 1-10 ASCII characters, got {name!r}")
+    return raw
+
+
+class GroundStationSide:
+    """Parameter and ground-station methods of ``VehicleLink`` (see the module docstring)."""
+
+    def read_param(self, name: str, timeout_s: float = 2.0) -> Optional[float]:
+        """Autopilot parameter ``name`` (PARAM_REQUEST_READ, retried), or None when it did not answer
+        within ``timeout_s`` (ArduPilot does not answer for a name it does not have)."""
+        self._require_target()
+        return self._read_params((name,), timeout_s)[1]
+
+    def _read_params(self, names: Tuple[str, ...], timeout_s: float) -> Tuple[str, Optional[float]]:
+        """(name, value) of the first of ``names`` the autopilot answers for, or ("", None)."""
+        since = self._clock()
+
+        def answered() -> Optional[str]:
+            with self._lock:
+                return next((p for p in names if p in self._params and self._params[p][1] >= since), None)
+
+        per_try = timeout_s / PARAM_ATTEMPTS
+        for _ in range(PARAM_ATTEMPTS):
+            for pid in names:
+                self._send(mavlink2.MAVLink_param_request_read_message(
+                    self._target[0], self._target[1], pid.encode("ascii"), -1))
+            if self._wait(lambda: answered() is not None, per_try):
+                pname = answered()
+                with self._lock:
+                    return pname, self._params[pname][0]
+        return "", None
+
+    def _check_gcs_sysid(self, name: str) -> None:
+        # SYSID_MYGCS until ArduPilot 4.6, MAV_GCS_SYSID from 4.7: ask for both, take whichever answers.
+        pname, raw = self._read_params(("SYSID_MYGCS", "MAV_GCS_SYSID"), PARAM_TIMEOUT_S * PARAM_ATTEMPTS)
+        if raw is None and self._peer_signs and not self.cfg.signing_key_file:
+            raise UserError(
+                f"autopilot on {name} signs its MAVLink (MAVLink 2 signing is on) and ignores the companion's "
+                "unsigned messages: set link.signing_key_file to the autopilot's signing key (or turn signing off "
+                "on the autopilot)"
+            )
+        if raw is None:
+            raise UserError(
+                f"autopilot on {name} did not answer a read of SYSID_MYGCS/MAV_GCS_SYSID: without it RC override "
+                "cannot be checked; check that the link carries parameters (not a one-way telemetry port)"
+            )
+        value = int(round(raw))
+        if value != self.cfg.source_system:
+            raise UserError(
+                f"autopilot {pname}={value} but the companion sends as system {self.cfg.source_system}: ArduPilot would "
+                f"silently drop its RC overrides; set link.source_system = {value} in the vehicle config or "
+                f"{pname}={self.cfg.source_system} on the autopilot"
+            )
+
+    def _on_param_value(self, msg, now: int) -> None:
+        pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
+        if not math.isfinite(msg.param_value):
+            self._implausible("parameter value", now)
+            return
+        self._params[pid.rstrip("\x00")] = (float(msg.param_value), now)
+
+    def _boot_ms(self) -> int:
+        return int((self._clock() - self._boot_ns) / 1e6) & 0xFFFFFFFF
+
+    def send_named_float(self, name: str, value: float) -> None:
+        """NAMED_VALUE_FLOAT (ground stations plot it); ``name`` at most 10 characters."""
+        self._send_packed(_NAMED_FLOAT, self._boot_ms(), _name10(name), float(value))
+
+    def send_named_int(self, name: str, value: int) -> None:
+        self._send(mavlink2.MAVLink_named_value_int_message(self._boot_ms(), _name10(name), int(value)))
+
+    def statustext(self, text: str, severity: int = 6) -> None:
+        """STATUSTEXT to the ground station; longer than 50 characters goes out in MAVLink 2 chunks."""
+        data = text.encode("utf-8", "replace")
+        chunks = [data[i:i + MAVLINK_STATUSTEXT_LEN] for i in range(0, max(1, len(data)), MAVLINK_STATUSTEXT_LEN)]
+        if len(chunks) == 1:
+            self._send(mavlink2.MAVLink_statustext_message(severity, chunks[0]))
+            return
+        msg_id = (self._boot_ms() % 65535) + 1  # non-zero id ties the chunks together
+        for seq, chunk in enumerate(chunks):
+            self._send(mavlink2.MAVLink_statustext_message(severity, chunk, msg_id, seq))
