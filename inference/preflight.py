@@ -23,32 +23,39 @@ import math
 import shutil
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Callable, Iterable, List, Optional, Tuple
+from typing import IO, Any, Callable, List, Optional, Tuple
 
 import numpy as np
 
 from firmware_bridge.errors import UserError
+from firmware_bridge.param_rules import (  # noqa: F401 - part of this module's API (the table's rows)
+    FAIL,
+    MAX_OVERRIDE_TIME_S,
+    MODE_SWITCH_POSITIONS,
+    PASS,
+    PWM_TOLERANCE_US,
+    RC_OPTIONS_IGNORE_OVERRIDES,
+    ROVER_HOLD,
+    SERVO_FUNCTION_STEERING,
+    SERVO_FUNCTION_THROTTLE,
+    SKIP,
+    WARN,
+    CheckResult,
+    ParamRule,
+    check_mode_switch,
+    check_params,
+    is_telem2_uart,
+    param_rules,
+    serial_baud_param,
+)
 from firmware_bridge.parm import companion_parm_path, load_parm  # noqa: F401 - part of this module's API
 from inference.config import VehicleConfig
 
 log = logging.getLogger(__name__)
 
-PASS, WARN, FAIL, SKIP = "PASS", "WARN", "FAIL", "SKIP"
-
 Clock = Callable[[], int]
-
-
-@dataclass(frozen=True)
-class CheckResult:
-    name: str
-    status: str  # PASS, WARN, FAIL or SKIP
-    detail: str = ""
-
-    @property
-    def failed(self) -> bool:
-        return self.status == FAIL
 
 
 @dataclass(frozen=True)
@@ -250,153 +257,6 @@ def check_heartbeat(link: Any, cfg: VehicleConfig) -> CheckResult:
     if "ARDUPILOT" not in t.autopilot.upper():
         return CheckResult("heartbeat", WARN, detail + ": parameters are checked by ArduPilot names")
     return CheckResult("heartbeat", PASS, detail)
-
-
-@dataclass(frozen=True)
-class ParamRule:
-    """One autopilot parameter the stack relies on."""
-
-    name: str
-    ok: Callable[[float], bool] = field(repr=False)
-    expect: str  # what is required, for the table: "= 255", "in (0, 1]"
-    fix: str  # what to do when it is not
-    alternatives: Tuple[str, ...] = ()  # other names of the same parameter (renames across versions)
-    severity: str = FAIL  # WARN for "works, but not as intended"
-
-
-# The longest RC_OVERRIDE_TIME accepted: a hung companion must hand the truck back within a second
-# (3 m at the 3 m/s speed limit); rover-companion.parm sets 0.5 s.
-MAX_OVERRIDE_TIME_S = 1.0
-# RC calibration ends may differ from the vehicle config by this much: the jitter of a radio
-# calibration's recorded extremes; more and "full lock" commanded is not full lock.
-PWM_TOLERANCE_US = 10
-SERVO_FUNCTION_STEERING = 26  # ArduPilot SERVOn_FUNCTION GroundSteering
-SERVO_FUNCTION_THROTTLE = 70  # ArduPilot SERVOn_FUNCTION Throttle
-RC_OPTIONS_IGNORE_OVERRIDES = 1 << 1  # RC_OPTIONS bit 1 "Ignore MAVLink Overrides"
-
-
-def _eq(v: float) -> Callable[[float], bool]:
-    return lambda x: abs(x - v) < 1e-3
-
-
-def serial_baud_param(baud: int) -> int:
-    """ArduPilot's SERIALn_BAUD encoding: baud / 1000 truncated (57600 -> 57, 921600 -> 921)."""
-    return int(baud // 1000)
-
-
-def is_telem2_uart(connection: str) -> bool:
-    """The companion is on the Pixhawk's TELEM2 only over the TX2's UART (ttyTHS*), not over USB or IP."""
-    return connection.startswith("/dev/ttyTHS") or connection.startswith("/dev/ttyS")
-
-
-def param_rules(cfg: VehicleConfig) -> List[ParamRule]:
-    """What the bridge needs from ArduPilot for this vehicle config (rover-companion.parm sets it)."""
-    ch = cfg.channels
-    steer, thr = ch.steering, ch.throttle
-    rules = []  # type: List[ParamRule]
-    if is_telem2_uart(cfg.link.connection):
-        rules += [
-            ParamRule("SERIAL2_PROTOCOL", _eq(2), "= 2 (MAVLink 2)", "set SERIAL2_PROTOCOL=2 and reboot"),
-            ParamRule("SERIAL2_BAUD", _eq(serial_baud_param(cfg.link.baud)),
-                      f"= {serial_baud_param(cfg.link.baud)} (link.baud {cfg.link.baud})",
-                      "set SERIAL2_BAUD to match link.baud and reboot"),
-        ]
-    rules += [
-        ParamRule("SYSID_MYGCS", _eq(cfg.link.source_system), f"= {cfg.link.source_system} (link.source_system)",
-                  "ArduPilot ignores overrides from other ids: set SYSID_MYGCS (MAV_GCS_SYSID on 4.7+)",
-                  alternatives=("MAV_GCS_SYSID",)),
-        ParamRule("RC_OVERRIDE_TIME", lambda v: 0.0 < v <= MAX_OVERRIDE_TIME_S,
-                  f"in (0, {MAX_OVERRIDE_TIME_S:.1f}] s", "set RC_OVERRIDE_TIME=0.5 so a hung companion stops the truck"),
-        ParamRule("RC_OPTIONS", lambda v: not (int(v) & RC_OPTIONS_IGNORE_OVERRIDES), "bit 1 (ignore overrides) clear",
-                  "clear RC_OPTIONS bit 1 or ArduPilot ignores the companion"),
-        ParamRule("FS_GCS_ENABLE", lambda v: v >= 1, ">= 1", "set FS_GCS_ENABLE=1: a dead companion must trigger HOLD"),
-        ParamRule("FS_ACTION", lambda v: v >= 1, "!= 0 (2 = Hold)", "set FS_ACTION=2 so failsafes stop the truck"),
-        ParamRule("FS_THR_ENABLE", lambda v: v >= 1, ">= 1", "set FS_THR_ENABLE=1 so losing the radio stops the truck"),
-        ParamRule("MODE_CH", _eq(ch.mode_channel), f"= {ch.mode_channel} (channels.mode_channel)",
-                  "set MODE_CH or channels.mode_channel so they agree"),
-        ParamRule(f"RC{ch.autonomy_switch_channel}_OPTION", _eq(0), "= 0 (autonomy switch has no autopilot function)",
-                  f"set RC{ch.autonomy_switch_channel}_OPTION=0: the autonomy switch is read by the companion only"),
-        ParamRule("RCMAP_ROLL", _eq(steer.channel), f"= {steer.channel} (channels.steering.channel)",
-                  f"the companion overrides RC{steer.channel}: map steering input to it"),
-        ParamRule("RCMAP_THROTTLE", _eq(thr.channel), f"= {thr.channel} (channels.throttle.channel)",
-                  f"the companion overrides RC{thr.channel}: map throttle input to it"),
-        ParamRule(f"SERVO{steer.channel}_FUNCTION", _eq(SERVO_FUNCTION_STEERING), "= 26 (GroundSteering)",
-                  f"steering servo on output {steer.channel}: set SERVO{steer.channel}_FUNCTION=26"),
-        ParamRule(f"SERVO{thr.channel}_FUNCTION", _eq(SERVO_FUNCTION_THROTTLE), "= 70 (Throttle)",
-                  f"ESC on output {thr.channel}: set SERVO{thr.channel}_FUNCTION=70"),
-    ]
-    for what, sc in (("steering", steer), ("throttle", thr)):
-        for end, pwm in (("MIN", sc.pwm_min), ("TRIM", sc.pwm_trim), ("MAX", sc.pwm_max)):
-            rules.append(ParamRule(
-                f"RC{sc.channel}_{end}", (lambda want: lambda v: abs(v - want) <= PWM_TOLERANCE_US)(pwm),
-                f"= {pwm} +-{PWM_TOLERANCE_US} us (channels.{what}.pwm_{end.lower()})",
-                f"copy the radio calibration into channels.{what} (docs/hardware.md Calibration)"))
-    cap_pct = cfg.limits.throttle_cap * 100.0
-    rules += [
-        ParamRule("MOT_THR_MAX", lambda v: v + 1e-6 >= cap_pct, f">= {cap_pct:.0f} % (limits.throttle_cap)",
-                  "the autopilot cuts the companion's throttle below its cap: raise MOT_THR_MAX or lower the cap",
-                  severity=WARN),
-        ParamRule("CRUISE_SPEED", lambda v: v <= cfg.limits.speed_limit_mps + 1e-6,
-                  f"<= {cfg.limits.speed_limit_mps:.1f} m/s (limits.speed_limit_mps)",
-                  "AUTO/RTL would drive faster than the companion may: lower CRUISE_SPEED", severity=WARN),
-    ]
-    return rules
-
-
-def check_params(read_param: Callable[[str], Optional[float]], rules: Iterable[ParamRule], *,
-                 max_misses: int = 3) -> List[CheckResult]:
-    """Read each rule's parameter (``read_param(name)`` -> value or None) and judge it; one row per rule."""
-    results = []
-    misses = 0
-    for rule in rules:
-        row = "param " + rule.name
-        if misses >= max_misses:
-            results.append(CheckResult(row, FAIL, f"not read: {misses} reads in a row went unanswered"))
-            continue
-        value, used = None, rule.name
-        for name in (rule.name,) + rule.alternatives:
-            value, used = read_param(name), name
-            if value is not None:
-                break
-        if value is None:
-            misses += 1
-            names = "/".join((rule.name,) + rule.alternatives)
-            results.append(CheckResult(row, FAIL, f"no answer for {names}: load deploy/ardupilot/rover-companion.parm"))
-            continue
-        misses = 0
-        shown = f"{value:g}" + ("" if used == rule.name else f" (as {used})")
-        if rule.ok(value):
-            results.append(CheckResult(row, PASS, f"{shown}, want {rule.expect}"))
-        else:
-            results.append(CheckResult(row, rule.severity, f"{shown}, want {rule.expect}: {rule.fix}"))
-    return results
-
-
-# ArduPilot Rover's mode switch positions (MODE_CH PWM bands, Rover Parameters.cpp MODE1..MODE6).
-MODE_SWITCH_POSITIONS = 6
-ROVER_HOLD = 4
-
-
-def check_mode_switch(read_param: Callable[[str], Optional[float]], cfg: VehicleConfig) -> CheckResult:
-    """The mode switch must be able to select a mode the companion may drive in (else it never can)
-    and HOLD (else the human cannot stop the truck from the switch: a WARN, the sticks still can)."""
-    from firmware_bridge.mavlink_helpers import ROVER_MODES
-
-    modes = []
-    for i in range(1, MODE_SWITCH_POSITIONS + 1):
-        value = read_param(f"MODE{i}")
-        if value is None:
-            return CheckResult("mode switch", FAIL, f"no answer for MODE{i}: load deploy/ardupilot/rover-companion.parm")
-        modes.append(int(round(value)))
-    names = [ROVER_MODES.get(m, str(m)) for m in modes]
-    shown = "positions 1-6: " + ", ".join(names)
-    allowed = set(cfg.link.allowed_modes)
-    if not allowed.intersection(names):
-        return CheckResult("mode switch", FAIL, f"{shown}: none is {'/'.join(sorted(allowed))} "
-                           "(link.allowed_modes), so the companion can never drive: set MODE1 to it")
-    if ROVER_HOLD not in modes:
-        return CheckResult("mode switch", WARN, f"{shown}: no HOLD position to stop the truck from the switch")
-    return CheckResult("mode switch", PASS, shown)
 
 
 def wait_telemetry(link: Any, ready: Callable[[Any], bool], *, clock: Clock = time.monotonic_ns,
