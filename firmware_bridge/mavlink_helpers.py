@@ -143,7 +143,7 @@ class FramePacker:
 
     The drive loop sends RC_CHANNELS_OVERRIDE (or MANUAL_CONTROL) and NAMED_VALUE_FLOATs every step.
     pymavlink builds a message object per frame (20 attributes for an override), re-derives the header
-    and copies the buffer three times: about 0.2 ms on the drive thread at 30 Hz here. This packs the
+    and copies the buffer three times, on the drive thread, every step. This packs the
     same bytes with the same struct layout, payload truncation, CRC and the codec's sequence number and
     ids (tests compare both for random values). Signing is left to pymavlink (it keeps the signature state).
     Values are in pymavlink's constructor order (``cls.fieldnames``); missing trailing ones are 0.
@@ -185,8 +185,4 @@ def to_deg_e7(deg: float) -> int:
 
 def cdeg_or_nan(value: int) -> float:
     """Centidegrees (0..35999, UINT16_MAX = unknown) -> degrees."""
-    return math.nan if value == UINT16_MAX else value / 100.0
-
-
-def cm_s_or_nan(value: int) -> float:
     return math.nan if value == UINT16_MAX else value / 100.0

@@ -7,7 +7,7 @@ last plausible value instead, and its age grows, so the stale-telemetry and stal
 import math
 
 # Far above any ground vehicle (a 1/5 truck tops out near 25 m/s; full-size rovers far below 60 m/s) and
-# far below what a broken frame holds (the fault-injection run sent 463 m/s).
+# far below what a corrupted or forged frame can hold (hundreds of m/s: tests/faults sends such frames).
 MAX_GROUND_SPEED_MPS = 60.0
 
 

@@ -96,7 +96,7 @@ class RouteConfig:
     off_route_warn_m: float = spec(5.0, min=0.1, max=1000.0)
     off_route_stop_m: float = spec(12.0, min=0.1, max=1000.0)
     min_course_speed_mps: float = spec(0.5, min=0.0, max=10.0, help="below this, GPS course is ignored")
-    # Added by the route issue. Typical u-blox M8/M9 GPS: ~2 m noise, 5-10 Hz position updates.
+    # Sized for a typical u-blox M8/M9 GPS: ~2 m noise, 5-10 Hz position updates.
     gps_stale_s: float = spec(1.0, min=0.05, max=60.0, help="a position older than this is no fix (5-10 missed updates)")
     off_route_confirm_s: float = spec(1.0, min=0.0, max=60.0, help="stop only after this long beyond off_route_stop_m")
     turn_merge_m: float = spec(5.0, min=0.0, max=100.0, help="bends closer than this along the route are one turn")

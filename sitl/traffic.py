@@ -20,6 +20,7 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
+from firmware_bridge.errors import UserError
 from sitl.world import LANE_WIDTH_M
 
 # Cruise speeds: a light town at the ego's pace (the expert cruises 1.2-2.5 m/s).
@@ -122,7 +123,7 @@ class Traffic:
             a, b = rng.sample(names, 2)
             try:
                 r = town.route(a, b)
-            except Exception:  # noqa: BLE001 - no U-turn-free route: try another pair
+            except UserError:  # Town.route: no U-turn-free route between them: try another pair
                 continue
             x, y, _ = r.pose_at(0.0)
             if math.hypot(x - avoid_xy[0], y - avoid_xy[1]) >= clear_m and all(
@@ -183,7 +184,7 @@ class Traffic:
             try:
                 car.route, car.s_m = self.town.route(goal, self.rng.choice(names)), 0.0
                 return
-            except Exception:  # noqa: BLE001 - try another destination
+            except UserError:  # Town.route: no U-turn-free route there: try another destination
                 continue
         car.s_m = car.route.length_m  # nowhere to go from here: park at the goal
 

@@ -33,11 +33,6 @@ def _model() -> Path:
 
 def _drive_ready(venv_bin) -> str:
     """Why drive cannot run the loop yet ("" when it can)."""
-    import importlib.util
-
-    for mod in ("inference.drive", "inference.camera", "inference.route", "firmware_bridge.link"):
-        if importlib.util.find_spec(mod) is None:
-            return "%s is not in this checkout yet" % mod
     if not (venv_bin / "drive").exists():
         return "the drive console script is not installed"
     return ""
