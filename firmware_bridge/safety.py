@@ -12,8 +12,7 @@ its newest state on every ``send_controls``.
 """
 import enum
 import math
-from dataclasses import dataclass
-from typing import Optional, Sequence, Tuple
+from typing import NamedTuple, Optional, Sequence, Tuple
 
 from firmware_bridge.config import LimitsConfig
 from firmware_bridge.types import NEUTRAL, Controls
@@ -30,9 +29,9 @@ class NeutralReason(enum.Enum):
     STALE_TELEMETRY = "stale telemetry"
 
 
-@dataclass(frozen=True)
-class SafetyInputs:
+class SafetyInputs(NamedTuple):
     """What layer 2 judges a request against, besides the request itself and the previous output.
+    Immutable (a NamedTuple: built every step, several times cheaper than a frozen dataclass).
 
     Ages in seconds (``math.inf`` = never received); ``dt_s`` = time since the previous step;
     ``loop_period_s`` = the drive loop's nominal period (the stale-frame limit is a number of them).
@@ -58,22 +57,40 @@ def frame_stale(frame_age_s: float, limits: LimitsConfig, loop_period_s: float) 
     return frame_age_s < 0 or frame_age_s > limits.stale_frame_periods * loop_period_s
 
 
-def neutral_cause(requested: Controls, inputs: SafetyInputs) -> Optional[NeutralReason]:
-    """Why :func:`safe_controls` returns neutral for ``requested``, or None when it does not."""
+def _cause(requested: Controls, frame_age_s: float, telemetry_age_s: float, link_alive: bool, limits: LimitsConfig,
+           dt_s: float, loop_period_s: float) -> Optional[NeutralReason]:
+    # Positional (SafetyInputs' field order): this runs every step, and building no object keeps it cheap.
     if not requested.engaged:
         return NeutralReason.NOT_ENGAGED
-    if not inputs.link_alive:
+    if not link_alive:
         return NeutralReason.LINK_LOST
     if not _finite(requested.steer, requested.throttle):
         return NeutralReason.NON_FINITE
-    dt_s, period_s = inputs.dt_s, inputs.loop_period_s
-    if not _finite(inputs.frame_age_s, inputs.telemetry_age_s, dt_s, period_s) or dt_s < 0 or period_s <= 0:
+    if not _finite(frame_age_s, telemetry_age_s, dt_s, loop_period_s) or dt_s < 0 or loop_period_s <= 0:
         return NeutralReason.INVALID_TIMING
-    if frame_stale(inputs.frame_age_s, inputs.limits, period_s):
+    if frame_stale(frame_age_s, limits, loop_period_s):
         return NeutralReason.STALE_FRAME
-    if inputs.telemetry_age_s < 0 or inputs.telemetry_age_s > inputs.limits.telemetry_timeout_s:
+    if telemetry_age_s < 0 or telemetry_age_s > limits.telemetry_timeout_s:
         return NeutralReason.STALE_TELEMETRY
     return None
+
+
+def _limited(requested: Controls, previous: Controls, limits: LimitsConfig, dt_s: float) -> Controls:
+    steer = max(-1.0, min(1.0, float(requested.steer)))
+    prev_steer = float(previous.steer) if previous.engaged and _finite(previous.steer) else 0.0
+    prev_steer = max(-1.0, min(1.0, prev_steer))
+    max_step = limits.steer_rate_per_s * dt_s
+    steer = max(prev_steer - max_step, min(prev_steer + max_step, steer))
+
+    cap = max(0.0, min(1.0, limits.throttle_cap))
+    low = -cap if limits.reverse_allowed else 0.0
+    throttle = max(low, min(cap, float(requested.throttle)))
+    return Controls(steer=steer, throttle=throttle, engaged=True, t_mono_ns=requested.t_mono_ns)
+
+
+def neutral_cause(requested: Controls, inputs: SafetyInputs) -> Optional[NeutralReason]:
+    """Why :func:`safe_controls` returns neutral for ``requested``, or None when it does not."""
+    return _cause(requested, *inputs)
 
 
 def reason_text(reason: Optional[NeutralReason], inputs: SafetyInputs) -> str:
@@ -95,35 +112,26 @@ def safe_controls(requested: Controls, previous: Controls, inputs: SafetyInputs)
     ``steer_rate_per_s * dt_s``; throttle magnitude at most ``throttle_cap``; no negative throttle unless
     ``reverse_allowed`` (the ESC would reverse from standstill, which the camera cannot see).
     """
-    if neutral_cause(requested, inputs) is not None:
+    if _cause(requested, *inputs) is not None:
         return NEUTRAL
-    limits = inputs.limits
-    steer = max(-1.0, min(1.0, float(requested.steer)))
-    prev_steer = float(previous.steer) if previous.engaged and _finite(previous.steer) else 0.0
-    prev_steer = max(-1.0, min(1.0, prev_steer))
-    max_step = limits.steer_rate_per_s * inputs.dt_s
-    steer = max(prev_steer - max_step, min(prev_steer + max_step, steer))
-
-    cap = max(0.0, min(1.0, limits.throttle_cap))
-    low = -cap if limits.reverse_allowed else 0.0
-    throttle = max(low, min(cap, float(requested.throttle)))
-    return Controls(steer=steer, throttle=throttle, engaged=True, t_mono_ns=requested.t_mono_ns)
+    return _limited(requested, previous, inputs.limits, inputs.dt_s)
 
 
-# The keyword forms (inference/drive.py calls these): each builds the SafetyInputs.
+# The keyword forms (inference/drive.py calls these); the same rules as the SafetyInputs forms.
 
 def apply_safety(requested: Controls, previous: Controls, *, frame_age_s: float, telemetry_age_s: float,
                  link_alive: bool, limits: LimitsConfig, dt_s: float, loop_period_s: float) -> Controls:
     """:func:`safe_controls` with the inputs as keyword arguments."""
-    return safe_controls(requested, previous, SafetyInputs(frame_age_s, telemetry_age_s, link_alive, limits,
-                                                           dt_s, loop_period_s))
+    if _cause(requested, frame_age_s, telemetry_age_s, link_alive, limits, dt_s, loop_period_s) is not None:
+        return NEUTRAL
+    return _limited(requested, previous, limits, dt_s)
 
 
 def neutral_reason(requested: Controls, *, frame_age_s: float, telemetry_age_s: float, link_alive: bool,
                    limits: LimitsConfig, dt_s: float, loop_period_s: float) -> str:
     """Why :func:`apply_safety` would return neutral, as text ("" when it would not). For logs and the GCS."""
     inputs = SafetyInputs(frame_age_s, telemetry_age_s, link_alive, limits, dt_s, loop_period_s)
-    return reason_text(neutral_cause(requested, inputs), inputs)
+    return reason_text(_cause(requested, *inputs), inputs)
 
 
 def engagement_gate(*, connected: bool, link_alive: bool, armed: bool, mode: str, allowed_modes: Sequence[str],
