@@ -28,6 +28,7 @@ def _engaged_link():
     from firmware_bridge.config import ChannelConfig, LinkConfig
     from firmware_bridge.link import VehicleLink
     from firmware_bridge.mavlink_helpers import new_codec
+    from firmware_bridge.rc import SWITCH_CONFIRM_FRAMES, SWITCH_CONFIRM_S
     from firmware_bridge.transport import memory_pair
 
     a, b = memory_pair()
@@ -35,8 +36,13 @@ def _engaged_link():
     peer = new_codec(b, 1, 1)
     peer.send(m.MAVLink_heartbeat_message(m.MAV_TYPE_GROUND_ROVER, m.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                           m.MAV_MODE_FLAG_SAFETY_ARMED | 1, 0, m.MAV_STATE_ACTIVE, 3))
-    peer.send(m.MAVLink_rc_channels_message(0, 18, *([1900] * 18), 200))
-    link.poll()
+    # The autonomy switch counts as on only once held (firmware_bridge/rc.py): frames over its confirm time.
+    frames = SWITCH_CONFIRM_FRAMES + 1
+    for i in range(frames):
+        peer.send(m.MAVLink_rc_channels_message(0, 18, *([1900] * 18), 200))
+        link.poll()
+        if i + 1 < frames:
+            time.sleep(SWITCH_CONFIRM_S / SWITCH_CONFIRM_FRAMES + 0.01)
     return link, peer, b
 
 
