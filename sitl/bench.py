@@ -8,6 +8,13 @@ the goal reached within the time limit without leaving the road (or hitting a ca
 physics a collision ends the episode). Per task / town / weather success table (markdown and JSON) with off-road and timeout counts,
 and the real-time factor (simulated seconds per wall second).
 
+Pace: before each episode the expert of data collection (``sitl.expert.drive_reference``: no noise, the
+middle of its cruise range, no camera) drives the same route from the same start with the same traffic
+seed. Per episode and per table cell the report gives the policy's *pace* = expert time to the goal /
+policy time to the goal (successful episodes), the mean route speed of both, and the episode's time
+limit is ``TIMEOUT_EXPERT_FACTOR`` x the expert's time + ``TIMEOUT_EXTRA_S`` (docs/sim_world.md, "Time
+limit and pace").
+
 Everything is the production code except the world: ``inference.drive.DriveLoop`` with
 ``inference.policy.Policy`` (ONNX Runtime), ``inference.route.RouteFollower`` (GPS waypoints from the
 planner, via the autopilot's telemetry), and ``firmware_bridge.link.VehicleLink`` over
@@ -34,6 +41,7 @@ from inference.drive import DriveLoop
 from inference.route import RouteFollower
 from inference.types import CommandCode
 from sitl.autopilot import SimAutopilot, SimClock
+from sitl.expert import ReferenceRun, drive_reference
 from sitl.params import default_parm_file
 from sitl.traffic import Traffic
 from sitl.vehicle import BicycleModel, VehicleParams
@@ -45,10 +53,15 @@ log = logging.getLogger(__name__)
 # model sub-steps at 100 Hz inside it (VehicleParams.max_substep_s).
 AUTOPILOT_DT_S = 0.02
 SUITES: Dict[str, Tuple[str, ...]] = {"corl2017": ("straight", "one_turn", "navigation", "navigation_dynamic")}
-# CARLA's benchmark gives each episode (route length / 5 km/h) + 10 s: 5 km/h is ~1/5 of its agents'
-# cruise. Scaled to the 2-3 m/s truck at the same ratio: 0.5 m/s.
-TIMEOUT_SPEED_MPS = 0.5
+# Time limit: TIMEOUT_EXPERT_FACTOR x the expert's time on the same episode + TIMEOUT_EXTRA_S. A policy
+# must keep at least about half the teacher's pace to succeed: CARLA's CoRL 2017 limit (route at 10 km/h
+# + 10 s) is likewise 2-3x what its autopilot needs at 20-30 km/h. The 10 s absorb the start (the expert
+# starts from standstill too, but a camera policy may wait a frame or two) on short routes.
+TIMEOUT_EXPERT_FACTOR = 2.0
 TIMEOUT_EXTRA_S = 10.0
+# Only where the expert itself fails an episode (it should not): route length / 0.5 m/s + 10 s, the old
+# fixed rule (the time the slowest cruise of the expert's range needs, 2.4x over).
+TIMEOUT_SPEED_MPS = 0.5
 # Goal reached within this distance: RouteConfig.acceptance_radius_m's default (2 m, CARLA uses 2 m too).
 GOAL_RADIUS_M = 2.0
 # Task shapes (route length between, in metres): a straight is a stretch of road without a turn, the CoRL
@@ -97,6 +110,25 @@ class EpisodeResult:
     cpu_s: float = 0.0  # process CPU seconds of the closed loop
     # mean wall milliseconds per drive step: autopilot, link, drive_step (render included), render, checks
     stage_ms: Dict[str, float] = field(default_factory=dict)
+    # The expert on the same episode (sitl.expert.drive_reference) and the pace against it.
+    expert_outcome: str = ""  # success | offroad | collision | timeout; "" = not run
+    expert_time_s: Optional[float] = None  # expert's simulated seconds to the goal
+    expert_mean_speed_mps: Optional[float] = None  # expert's route progress / time
+    mean_speed_mps: float = 0.0  # the policy's route progress / sim_s
+    pace: Optional[float] = None  # expert_time_s / sim_s, for a successful episode the expert also finished
+
+
+def time_limit_for(route_length_m: float, reference: Optional[ReferenceRun]) -> float:
+    """The episode's time limit: TIMEOUT_EXPERT_FACTOR x the expert's time + TIMEOUT_EXTRA_S; the fixed
+    length / TIMEOUT_SPEED_MPS + TIMEOUT_EXTRA_S only where the expert did not reach the goal."""
+    if reference is not None and reference.outcome == "success":
+        return TIMEOUT_EXPERT_FACTOR * reference.time_s + TIMEOUT_EXTRA_S
+    return route_length_m / TIMEOUT_SPEED_MPS + TIMEOUT_EXTRA_S
+
+
+def _mean(xs: Sequence[Optional[float]], nd: int = 3) -> Optional[float]:
+    v = [x for x in xs if x is not None]
+    return round(sum(v) / len(v), nd) if v else None
 
 
 def _turns(route) -> int:
@@ -164,7 +196,7 @@ class LockstepEpisode:
 
     def __init__(self, town, weather, task: Task, policy, cfg: VehicleConfig, *, renderer=None,
                  vehicle_params: Optional[VehicleParams] = None, time_limit_s: Optional[float] = None,
-                 params_file: Optional[str] = None, seed: int = 0) -> None:
+                 params_file: Optional[str] = None, seed: int = 0, expert: bool = True) -> None:
         from sitl.mjpeg import SimCamera
         from sitl.render import CameraParams, Renderer  # heavy (texture build): only when an episode is made
         from sitl.world import to_inference_route
@@ -193,10 +225,15 @@ class LockstepEpisode:
         self.follower = RouteFollower(to_inference_route(self.route), cfg.route)
         self.loop = DriveLoop(self.camera, policy, self.follower, self.link, clock=self.clock, config=cfg,
                               status=lambda line: log.debug("%s", line))
-        self.time_limit_s = time_limit_s if time_limit_s is not None else (
-            self.route.length_m / TIMEOUT_SPEED_MPS + TIMEOUT_EXTRA_S)
-        self.traffic = (Traffic(town, TRAFFIC_CARS, random.Random("traffic/%s/%s/%d" % (task.start, task.goal, seed)),
-                                (x, y), clear_m=TRAFFIC_CLEAR_M) if task.name == "navigation_dynamic" else None)
+        self.traffic = self._traffic(seed, (x, y))
+        # The expert first, on its own copy of the traffic (same seed: the same cars in the same places).
+        self.reference = (drive_reference(town, self.route, self.vehicle.params,
+                                          speed_limit_mps=cfg.limits.speed_limit_mps,
+                                          throttle_cap=cfg.limits.throttle_cap, traffic=self._traffic(seed, (x, y)),
+                                          control_dt_s=1.0 / cfg.loop_rate_hz, goal_radius_m=GOAL_RADIUS_M,
+                                          collision_m=COLLISION_M) if expert else None)
+        self.time_limit_s = time_limit_s if time_limit_s is not None else time_limit_for(self.route.length_m,
+                                                                                         self.reference)
         self.renderer.traffic = self.traffic
         self.sim_s = 0.0
         # One drive step is 1 / loop rate of simulated time (50 ms at 20 Hz = 2.5 autopilot steps): the
@@ -205,6 +242,13 @@ class LockstepEpisode:
         self._sim_due_s = 0.0
         # Wall time per stage of the closed loop (the drive step includes the camera's render).
         self.stage_s: Dict[str, float] = {"autopilot": 0.0, "link": 0.0, "drive_step": 0.0, "checks": 0.0}
+
+    def _traffic(self, seed: int, start_xy: Tuple[float, float]) -> Optional[Traffic]:
+        t = self.task
+        if t.name != "navigation_dynamic":
+            return None
+        return Traffic(self.town, TRAFFIC_CARS, random.Random("traffic/%s/%s/%d" % (t.start, t.goal, seed)),
+                       start_xy, clear_m=TRAFFIC_CLEAR_M)
 
     def _advance_one(self) -> None:
         """One autopilot step of simulated time (also what the link's blocking calls wait on)."""
@@ -276,19 +320,31 @@ class LockstepEpisode:
             tm["checks"] += pc() - t3
         self.loop.finish()
         t = self.task
+        sim_s = self.sim_s - sim_start
+        ref = self.reference
+        ref_ok = ref is not None and ref.outcome == "success"
         return EpisodeResult(task=t.name, town=t.town, weather=self.weather.name, start=t.start, goal=t.goal,
                              outcome=outcome, success=outcome == "success", sim_s=round(self.sim_s - sim_start, 3),
                              wall_s=round(time.perf_counter() - t_wall, 3),
                              cpu_s=round(time.process_time() - t_cpu, 3), time_limit_s=round(self.time_limit_s, 2),
                              route_length_m=round(self.route.length_m, 2), progress_m=round(s_hint, 2),
                              steps=self.loop.steps, engaged_steps=engaged, stop_reason=self.loop.stop_reason,
-                             stage_ms=self._stage_ms())
+                             stage_ms=self._stage_ms(), expert_outcome=ref.outcome if ref else "",
+                             expert_time_s=ref.time_s if ref else None,
+                             expert_mean_speed_mps=ref.mean_speed_mps if ref else None,
+                             mean_speed_mps=round(s_hint / sim_s, 3) if sim_s > 0 else 0.0,
+                             pace=round(ref.time_s / sim_s, 3) if ref_ok and outcome == "success" and sim_s > 0
+                             else None)
 
     def _stage_ms(self) -> Dict[str, float]:
         n = max(1, self.loop.steps)
         out = {k: round(1e3 * v / n, 3) for k, v in self.stage_s.items()}
         out["render"] = round(1e3 * self.renderer.render_s / n, 3)
         return out
+
+
+def _fmt(x: Optional[float], f: str) -> str:
+    return "-" if x is None else f % x
 
 
 @dataclass
@@ -299,7 +355,10 @@ class BenchReport:
     created: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%S%z"))
 
     def table(self) -> List[Dict[str, object]]:
-        """One row per (task, town, weather): episodes, successes, rate, off-road and timeout counts."""
+        """One row per (task, town, weather): episodes, successes, rate, off-road and timeout counts; the
+        pace: ``pace`` = mean of the successful episodes' paces (None if none), ``mean_speed_mps`` and
+        ``expert_mean_speed_mps`` = mean route speeds over all episodes, ``expert_success`` /
+        ``expert_collision`` = the expert's own outcomes on the same episodes."""
         keys: List[Tuple[str, str, str]] = []
         for e in self.episodes:
             k = (e.task, e.town, e.weather)
@@ -315,7 +374,12 @@ class BenchReport:
                          "offroad": sum(e.outcome == "offroad" for e in eps),
                          "timeout": sum(e.outcome == "timeout" for e in eps),
                          "collision": sum(e.outcome == "collision" for e in eps),
-                         "stopped": sum(e.outcome == "stopped" for e in eps)})
+                         "stopped": sum(e.outcome == "stopped" for e in eps),
+                         "pace": _mean([e.pace for e in eps]),
+                         "mean_speed_mps": _mean([e.mean_speed_mps for e in eps]),
+                         "expert_mean_speed_mps": _mean([e.expert_mean_speed_mps for e in eps]),
+                         "expert_success": sum(e.expert_outcome == "success" for e in eps),
+                         "expert_collision": sum(e.expert_outcome == "collision" for e in eps)})
         return rows
 
     def realtime_factor(self) -> float:
@@ -328,6 +392,10 @@ class BenchReport:
         cpu = sum(e.cpu_s for e in self.episodes)
         return sum(e.sim_s for e in self.episodes) / cpu if cpu > 0 else 0.0
 
+    def mean_pace(self) -> Optional[float]:
+        """Mean pace over all successful episodes (None if there is none)."""
+        return _mean([e.pace for e in self.episodes])
+
     def stage_ms(self) -> Dict[str, float]:
         """Mean wall ms per drive step of each stage, weighted by steps, over all episodes."""
         total = sum(e.steps for e in self.episodes)
@@ -339,6 +407,8 @@ class BenchReport:
         return {"model": self.model, "suite": self.suite, "created": self.created,
                 "realtime_factor": round(self.realtime_factor(), 2),
                 "cpu_realtime_factor": round(self.cpu_realtime_factor(), 2), "stage_ms_per_step": self.stage_ms(),
+                "mean_pace": self.mean_pace(),
+                "time_limit_rule": "%g x expert time + %g s" % (TIMEOUT_EXPERT_FACTOR, TIMEOUT_EXTRA_S),
                 "table": self.table(),
                 "episodes": [asdict(e) for e in self.episodes]}
 
@@ -348,12 +418,17 @@ class BenchReport:
                  % (self.model, self.created, len(self.episodes), self.realtime_factor(),
                     self.cpu_realtime_factor()), "",
                  "wall ms per drive step: " + ", ".join("%s %.2f" % kv for kv in self.stage_ms().items()), "",
-                 "| task | town | weather | episodes | success | rate | off-road | collision | timeout | stopped |",
-                 "|---|---|---|---|---|---|---|---|---|---|"]
+                 "pace = expert time to goal / policy time to goal (successful episodes); speeds are route "
+                 "progress / time; time limit %g x the expert's time + %g s; mean pace %s"
+                 % (TIMEOUT_EXPERT_FACTOR, TIMEOUT_EXTRA_S, _fmt(self.mean_pace(), "%.2f")), "",
+                 "| task | town | weather | episodes | success | rate | pace | speed m/s | expert m/s | off-road "
+                 "| collision | timeout | stopped | expert collision |",
+                 "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in self.table():
-            lines.append("| %s | %s | %s | %d | %d | %.0f%% | %d | %d | %d | %d |" % (
+            lines.append("| %s | %s | %s | %d | %d | %.0f%% | %s | %s | %s | %d | %d | %d | %d | %d |" % (
                 r["task"], r["town"], r["weather"], r["episodes"], r["success"], 100 * r["success_rate"],
-                r["offroad"], r["collision"], r["timeout"], r["stopped"]))
+                _fmt(r["pace"], "%.2f"), _fmt(r["mean_speed_mps"], "%.2f"), _fmt(r["expert_mean_speed_mps"], "%.2f"),
+                r["offroad"], r["collision"], r["timeout"], r["stopped"], r["expert_collision"]))
         return "\n".join(lines) + "\n"
 
     def write(self, out_dir: Path) -> Tuple[Path, Path]:

@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--weathers", default="train", help="comma list, or train / test / all; default %(default)s")
     b.add_argument("--tasks", default="", help="comma list of the suite's tasks to run; default all")
     b.add_argument("--episodes-per-task", type=int, default=5)
-    b.add_argument("--time-limit", type=float, help="seconds per episode (default: route length / 0.5 m/s + 10 s)")
+    b.add_argument("--time-limit", type=float, help="seconds per episode (default: 2 x the expert's time on the episode + 10 s)")
     b.add_argument("--out", required=True, help="folder for bench.json and bench.md")
     b.add_argument("--seed", type=int, default=0)
     add_config_args(b, default_vehicle="sim")
@@ -259,9 +259,11 @@ def main_bench(args: argparse.Namespace) -> int:
     weathers = [w.name for w in parse_weathers(args.weathers)]
 
     def progress(e) -> None:
-        print("%-10s %-6s %-18s %s -> %s: %-8s %.1f/%.1f m in %.1f s sim (%.1f s wall)" % (
-            e.task, e.town, e.weather, e.start, e.goal, e.outcome, e.progress_m, e.route_length_m, e.sim_s,
-            e.wall_s), flush=True)
+        pace = "pace %.2f" % e.pace if e.pace is not None else "pace -"
+        print("%-10s %-6s %-18s %s -> %s: %-8s %.1f/%.1f m in %.1f s sim (%.1f s wall), %s (%.2f m/s, expert "
+              "%s m/s in %s s)" % (
+                  e.task, e.town, e.weather, e.start, e.goal, e.outcome, e.progress_m, e.route_length_m, e.sim_s,
+                  e.wall_s, pace, e.mean_speed_mps, e.expert_mean_speed_mps, e.expert_time_s), flush=True)
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     report = run_bench(args.model, suite=args.suite, towns=towns, weathers=weathers, tasks=tasks,

@@ -20,7 +20,7 @@ import numpy as np
 
 from inference.types import CommandCode
 from sitl.traffic import speed_for_gap
-from sitl.vehicle import VehicleParams, VehicleState
+from sitl.vehicle import BicycleModel, VehicleParams, VehicleState
 from sitl.world import SAMPLE_STEP_M, Route
 
 CREEP_MPS = 0.4  # slowest commanded speed before the goal: above the ESC's stiction, stops in 2 cm
@@ -56,6 +56,16 @@ class ExpertConfig:
     # Stop a perturbation that has pushed the truck this far off the lane centre (the truck is 0.6 m
     # wide in a 1.2 m lane: 0.3 m more and a wheel is on the kerb).
     noise_abort_lateral_m: float = 0.35
+    # Speed noise (issue 18, off by default): the steering noise's idea for the throttle. Now and then the
+    # applied throttle is a brake of random strength for a random time, or until the truck is down to
+    # speed_noise_floor_mps; the label stays the expert's gas, so the data holds what to do when the truck
+    # is slower than it should be (a policy that copies its speed input never sees that otherwise).
+    speed_noise_fraction: float = 0.0
+    speed_noise_duration_min_s: float = 0.5
+    speed_noise_duration_max_s: float = 2.0
+    speed_noise_brake_min: float = 0.1
+    speed_noise_brake_max: float = 0.5
+    speed_noise_floor_mps: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -70,6 +80,7 @@ class ExpertAction:
     s_m: float  # progress along the route
     lateral_m: float  # + = left of the lane centre
     target_speed_mps: float
+    throttle_applied: float = float("nan")  # what goes to the vehicle: throttle_cmd, or the speed noise's brake
 
 
 class Expert:
@@ -94,6 +105,11 @@ class Expert:
         frac = min(max(cfg.noise_fraction, 0.0), 0.9)
         self._noise_rate_hz = frac / (mean_len * (1.0 - frac)) if frac > 0 else 0.0
         self.v_profile = self._speed_profile()
+        self._snoise_until: Optional[float] = None
+        self._snoise_brake = 0.0
+        smean = 0.5 * (cfg.speed_noise_duration_min_s + cfg.speed_noise_duration_max_s)
+        sfrac = min(max(cfg.speed_noise_fraction, 0.0), 0.9)
+        self._snoise_rate_hz = sfrac / (smean * (1.0 - sfrac)) if sfrac > 0 else 0.0
 
     def _draw_cruise(self) -> float:
         c = self.cfg
@@ -136,6 +152,22 @@ class Expert:
             return 0.0
         return self._noise_peak * (1.0 - abs(2.0 * u - 1.0))  # triangle: 0 -> peak -> 0
 
+    def _speed_noise(self, v_mps: float, dt_s: float) -> Optional[float]:
+        """The perturbing throttle (a brake, < 0) while a speed perturbation runs, else None."""
+        c = self.cfg
+        if not self.noise or self._snoise_rate_hz <= 0.0:
+            return None
+        if self._snoise_until is None:
+            if self.rng.random() >= self._snoise_rate_hz * dt_s:
+                return None
+            self._snoise_until = self._t_s + float(self.rng.uniform(c.speed_noise_duration_min_s,
+                                                                    c.speed_noise_duration_max_s))
+            self._snoise_brake = float(self.rng.uniform(c.speed_noise_brake_min, c.speed_noise_brake_max))
+        if self._t_s >= self._snoise_until or v_mps < c.speed_noise_floor_mps:
+            self._snoise_until = None
+            return None
+        return -self._snoise_brake
+
     def act(self, state: VehicleState, dt_s: float, gap_ahead_m: Optional[float] = None) -> ExpertAction:
         """The label and the applied action for this control step. ``gap_ahead_m``: distance to a car in
         the truck's lane ahead (``sitl.traffic``), which the expert slows down and stops for."""
@@ -174,7 +206,78 @@ class Expert:
             u = -0.5  # hold the truck at the goal
         noise = self._noise(lateral, dt_s)
         applied = float(np.clip(steer + noise, -1.0, 1.0))
+        # Speed noise only where the expert itself wants to go on (not when braking or stopped for the goal).
+        slow = self._speed_noise(v, dt_s) if target > CREEP_MPS and u > 0.0 else None
         self._t_s += dt_s
         return ExpertAction(steer=steer, throttle=max(u, 0.0), brake=max(-u, 0.0), steer_applied=applied,
-                            throttle_cmd=u, perturbed=noise != 0.0, command=route.command_at(self.s_m),
-                            s_m=self.s_m, lateral_m=lateral, target_speed_mps=target)
+                            throttle_cmd=u, perturbed=noise != 0.0 or slow is not None,
+                            command=route.command_at(self.s_m), s_m=self.s_m, lateral_m=lateral,
+                            target_speed_mps=target, throttle_applied=u if slow is None else slow)
+
+
+# --------------------------------------------------------------------------- the benchmark's reference
+
+
+@dataclass(frozen=True)
+class ReferenceRun:
+    """The expert's drive of a benchmark episode: what the policy's pace is measured against."""
+
+    outcome: str  # success | offroad | collision | timeout
+    time_s: float  # simulated seconds from the start to the goal (or to the end of the run)
+    progress_m: float  # along the route
+    mean_speed_mps: float  # progress_m / time_s
+    cruise_mps: float  # the fixed cruise speed it drove at
+
+
+def reference_cruise_mps(speed_limit_mps: float, cfg: Optional[ExpertConfig] = None) -> float:
+    """The reference expert's cruise: the middle of the cruise range the data was collected with (the
+    expected cruise of the training data, 2.0 m/s with the defaults), capped by the speed limit."""
+    c = cfg or ExpertConfig()
+    return float(min(0.5 * (c.cruise_min_mps + c.cruise_max_mps), speed_limit_mps))
+
+
+def drive_reference(town, route: Route, params: VehicleParams, *, speed_limit_mps: float,
+                    throttle_cap: float = 1.0, traffic=None, control_dt_s: float = 0.05,
+                    physics_dt_s: float = 0.02, goal_radius_m: float = 2.0, collision_m: float = 0.6,
+                    time_limit_s: Optional[float] = None) -> ReferenceRun:
+    """Drive ``route`` from standstill with the expert, no noise, at the fixed ``reference_cruise_mps``
+    (a drawn cruise would make the reference a lottery), on ``sitl.vehicle``'s model directly: no camera,
+    no MAVLink. The throttle is capped like the companion's (``throttle_cap``); the expert decides every
+    ``control_dt_s`` (the drive loop's period), the vehicle and ``traffic`` step at ``physics_dt_s``.
+    The run ends by the benchmark's rules: within ``goal_radius_m`` of the goal, off the road, a car
+    closer than ``collision_m``, or ``time_limit_s`` (default: route at 0.3 m/s + 60 s)."""
+    cruise = reference_cruise_mps(speed_limit_mps)
+    cfg = ExpertConfig(noise_fraction=0.0, cruise_min_mps=cruise, cruise_max_mps=cruise)
+    vehicle = BicycleModel(params)
+    x, y, yaw = route.pose_at(0.0)
+    vehicle.reset(x, y, yaw)
+    expert = Expert(route, params, cfg, rng=np.random.default_rng(0), speed_limit_mps=speed_limit_mps, noise=False)
+    limit = time_limit_s if time_limit_s is not None else route.length_m / 0.3 + 60.0
+    gx, gy = route.path[-1][0], route.path[-1][1]
+    substeps = max(1, int(round(control_dt_s / physics_dt_s)))
+    h = control_dt_s / substeps
+    cap = max(0.0, min(1.0, throttle_cap))
+    t, outcome = 0.0, "timeout"
+    while t < limit:
+        st = vehicle.state
+        if math.hypot(st.x_m - gx, st.y_m - gy) <= goal_radius_m:
+            outcome = "success"
+            break
+        if not town.on_road(st.x_m, st.y_m):
+            outcome = "offroad"
+            break
+        if traffic is not None and traffic.nearest_m(st.x_m, st.y_m) < collision_m:
+            outcome = "collision"
+            break
+        gap = traffic.gap_ahead_m((st.x_m, st.y_m, st.yaw_rad)) if traffic is not None else None
+        act = expert.act(st, control_dt_s, gap_ahead_m=gap)
+        u = max(-cap, min(cap, act.throttle_cmd))
+        for _ in range(substeps):
+            vehicle.step(act.steer_applied, u, h)
+            if traffic is not None:
+                s = vehicle.state
+                traffic.step(h, ego=(s.x_m, s.y_m, s.yaw_rad), ego_speed_mps=s.speed_mps)
+        t += control_dt_s
+    t = round(t, 3)
+    return ReferenceRun(outcome=outcome, time_s=t, progress_m=round(expert.s_m, 2),
+                        mean_speed_mps=round(expert.s_m / t, 3) if t > 0 else 0.0, cruise_mps=cruise)

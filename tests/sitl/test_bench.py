@@ -79,6 +79,10 @@ def test_oracle_reaches_the_goal_through_the_real_drive_stack(town, cfg, rendere
     ref.append(ep)
     res = ep.run()
     assert res.outcome == "success", res
+    # Pace against the expert on the same episode: the oracle cruises at 1.5 m/s, the expert at 2.0.
+    assert res.expert_outcome == "success" and res.pace == pytest.approx(res.expert_time_s / res.sim_s, abs=2e-3)
+    assert res.pace < 1.0 and res.mean_speed_mps < res.expert_mean_speed_mps
+    assert res.mean_speed_mps == pytest.approx(res.progress_m / res.sim_s, abs=2e-3)
     assert res.engaged_steps > 0.8 * res.steps  # the companion drove, through RC override
     assert ep.ap.armed and ep.ap.mode == "MANUAL"
     assert res.progress_m > 0.8 * res.route_length_m
@@ -105,14 +109,66 @@ def test_report_table_markdown_json(tmp_path):
                                 ep("straight", "success", "wet_sunset")])
     rows = rep.table()
     assert rows[0] == {"task": "straight", "town": "town1", "weather": "clear_noon", "episodes": 2, "success": 1,
-                       "success_rate": 0.5, "offroad": 1, "timeout": 0, "collision": 0, "stopped": 0}
+                       "success_rate": 0.5, "offroad": 1, "timeout": 0, "collision": 0, "stopped": 0,
+                       "pace": None, "mean_speed_mps": 0.0, "expert_mean_speed_mps": None, "expert_success": 0,
+                       "expert_collision": 0}
     assert rows[1]["timeout"] == 1 and rows[2]["weather"] == "wet_sunset"
     assert rep.realtime_factor() == pytest.approx(20.0)
     j, m = rep.write(tmp_path)
     data = json.loads(j.read_text())
     assert data["realtime_factor"] == 20.0 and len(data["episodes"]) == 4
     md = m.read_text()
-    assert "| straight | town1 | clear_noon | 2 | 1 | 50% | 1 | 0 | 0 | 0 |" in md
+    assert "| straight | town1 | clear_noon | 2 | 1 | 50% | - | 0.00 | - | 1 | 0 | 0 | 0 | 0 |" in md
+
+
+def test_cell_pace_is_the_mean_over_successful_episodes():
+    from dataclasses import replace
+
+    base = EpisodeResult("navigation", "town1", "clear_noon", "A", "B", "success", True, 40.0, 1.0, 70.0, 60.0,
+                         58.0, 800, 790, expert_outcome="success", expert_time_s=30.0, expert_mean_speed_mps=1.95,
+                         mean_speed_mps=1.45, pace=0.75)
+    eps = [base, replace(base, sim_s=60.0, mean_speed_mps=0.95, pace=0.5),
+           replace(base, outcome="timeout", success=False, sim_s=70.0, mean_speed_mps=0.3, pace=None,
+                   expert_outcome="collision")]
+    rep = BenchReport(model="m.onnx", suite="corl2017", episodes=eps)
+    row = rep.table()[0]
+    assert row["pace"] == pytest.approx(0.625)  # the timeout does not count
+    assert row["mean_speed_mps"] == pytest.approx((1.45 + 0.95 + 0.3) / 3, abs=1e-3)
+    assert row["expert_success"] == 2 and row["expert_collision"] == 1
+    assert rep.mean_pace() == pytest.approx(0.625)
+    assert "| 0.62 | 0.90 | 1.95 |" in rep.to_markdown()
+
+
+def test_expert_reference_drives_the_episode_without_the_camera_and_sets_the_time_limit(town, cfg, renderer):
+    from sitl.bench import GOAL_RADIUS_M, TIMEOUT_EXPERT_FACTOR, TIMEOUT_EXTRA_S, time_limit_for
+    from sitl.expert import reference_cruise_mps
+
+    task = [t for t in make_tasks(town, "corl2017", 1, seed=0) if t.name == "one_turn"][0]
+    timed = __import__("sitl.bench", fromlist=["_TimedRenderer"])._TimedRenderer(renderer)
+    ep = LockstepEpisode(town, get_weather("clear_noon"), task, Policy(TINY, cfg.policy), cfg, renderer=timed)
+    ref = ep.reference
+    assert timed.frames == 0  # the expert ran, and nothing was rendered for it
+    assert ref.outcome == "success"
+    # It drove the route at its cruise (less the start from standstill and the curve), to the goal radius.
+    cruise = reference_cruise_mps(cfg.limits.speed_limit_mps)
+    assert 0.85 * cruise < ref.mean_speed_mps <= cruise
+    assert ref.progress_m == pytest.approx(ep.route.length_m - GOAL_RADIUS_M, abs=0.5)
+    assert ep.time_limit_s == pytest.approx(TIMEOUT_EXPERT_FACTOR * ref.time_s + TIMEOUT_EXTRA_S)
+    assert time_limit_for(100.0, None) > time_limit_for(100.0, ref) or ref.time_s > 95.0
+    # An explicit limit wins; expert=False runs no reference (and then the fixed rule applies).
+    assert LockstepEpisode(town, get_weather("clear_noon"), task, Policy(TINY, cfg.policy), cfg, renderer=renderer,
+                           time_limit_s=5.0).time_limit_s == 5.0
+    no = LockstepEpisode(town, get_weather("clear_noon"), task, Policy(TINY, cfg.policy), cfg, renderer=renderer,
+                         expert=False)
+    assert no.reference is None and no.time_limit_s == pytest.approx(time_limit_for(no.route.length_m, None))
+
+
+def test_expert_reference_sees_the_same_traffic_as_the_policy(town, cfg, renderer):
+    task = [t for t in make_tasks(town, "corl2017", 1, seed=0) if t.name == "navigation_dynamic"][0]
+    ep = LockstepEpisode(town, get_weather("clear_noon"), task, Policy(TINY, cfg.policy), cfg, renderer=renderer)
+    again = ep._traffic(0, ep.route.pose_at(0.0)[:2])
+    assert again.poses() == ep.traffic.poses()  # the expert's copy starts exactly as the policy's cars do
+    assert ep.reference.outcome in ("success", "collision")
 
 
 def test_takeover_with_the_simulated_transmitter(town, cfg, renderer):
