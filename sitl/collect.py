@@ -60,6 +60,15 @@ def add_collect_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", default="sim", help="vehicle config for camera size, crop and speed limit; default %(default)s")
     p.add_argument("--noise-fraction", type=float, default=ExpertConfig.noise_fraction,
                    help="share of time with injected steering noise (0 = none); default %(default)s")
+    p.add_argument("--speed-noise-fraction", type=float, default=ExpertConfig.speed_noise_fraction,
+                   help="share of time the applied throttle is a random brake the expert's label does not follow "
+                        "(speed noise injection; 0 = none); default %(default)s")
+    p.add_argument("--end-radius", type=float, default=0.0,
+                   help="end each episode this close to the goal (m; sitl bench and drive stop at 2 m), so the "
+                        "final slow-down to the goal point is not in the data; default %(default)s = at the goal")
+    p.add_argument("--cruise", default="",
+                   help="the expert's cruise speed in m/s, one value or LO,HI to draw from per period; default "
+                        "%g,%g (capped by the speed limit)" % (ExpertConfig.cruise_min_mps, ExpertConfig.cruise_max_mps))
     p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of the frames; default %(default)s")
     p.add_argument("--traffic", type=int, default=0,
                    help="other cars in the town; the expert brakes for the one ahead (0 = none); default %(default)s")
@@ -71,6 +80,22 @@ def add_collect_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--through", default="",
                    help="comma list of intersections NODE or NODE:COMMAND (e.g. F,J or F:RIGHT); every route takes "
                         "one of them; default any")
+
+
+def parse_cruise(text: str, speed_limit_mps: float) -> Tuple[float, float]:
+    """``--cruise``: "" (the ExpertConfig range), "V" (always V) or "LO,HI"; capped by the speed limit."""
+    if not text.strip():
+        lo, hi = ExpertConfig.cruise_min_mps, ExpertConfig.cruise_max_mps
+    else:
+        try:
+            vals = [float(v) for v in text.split(",")]
+        except ValueError:
+            vals = []
+        if len(vals) not in (1, 2) or not all(0.3 <= v <= 10.0 for v in vals) or vals[0] > vals[-1]:
+            raise UserError("--cruise %s: give a speed in m/s (0.3 .. 10) or LO,HI with LO <= HI, e.g. 2.0 or 1.6,2.4"
+                            % text)
+        lo, hi = vals[0], vals[-1]
+    return min(lo, speed_limit_mps), min(hi, speed_limit_mps)
 
 
 def _wanted(node: str, command: str, through: Sequence[str]) -> bool:
@@ -156,7 +181,8 @@ class ManoeuvreCover:
 
 def drive_episode(town: Town, route: Route, renderer: Renderer, writer, rng: np.random.Generator, *,
                   fps: float, speed_limit_mps: float, max_frames: int, expert_cfg: ExpertConfig,
-                  params: VehicleParams = None, traffic: Optional[Traffic] = None) -> Dict[str, float]:
+                  params: VehicleParams = None, traffic: Optional[Traffic] = None,
+                  end_radius_m: float = 0.0) -> Dict[str, float]:
     """Drive one route with the expert, writing every frame through ``writer``; returns a summary. With
     ``traffic``, the cars move on the same clock, are drawn, and the expert brakes for the one ahead."""
     params = params or VehicleParams()
@@ -164,7 +190,7 @@ def drive_episode(town: Town, route: Route, renderer: Renderer, writer, rng: np.
     x, y, yaw = route.pose_at(0.0)
     vehicle.reset(x, y, yaw, speed_mps=float(rng.uniform(0.0, 1.5)))
     expert = Expert(route, params, expert_cfg, rng=rng, speed_limit_mps=speed_limit_mps,
-                    noise=expert_cfg.noise_fraction > 0)
+                    noise=expert_cfg.noise_fraction > 0 or expert_cfg.speed_noise_fraction > 0)
     dt = 1.0 / fps
     substeps = max(1, int(round(dt / PHYSICS_DT_S)))
     timeout_s = TIMEOUT_S_PER_M * route.length_m + 5.0
@@ -192,6 +218,8 @@ def drive_episode(town: Town, route: Route, renderer: Renderer, writer, rng: np.
         max_lat = max(max_lat, abs(act.lateral_m))
         if expert.done:
             break
+        if end_radius_m > 0.0 and math.hypot(st.x_m - route.path[-1][0], st.y_m - route.path[-1][1]) <= end_radius_m:
+            break
         if max_frames and frames >= max_frames:
             outcome = "frames"
             break
@@ -202,7 +230,7 @@ def drive_episode(town: Town, route: Route, renderer: Renderer, writer, rng: np.
             outcome = "off_road"
             break
         for _ in range(substeps):
-            vehicle.step(act.steer_applied, act.throttle_cmd, dt / substeps)
+            vehicle.step(act.steer_applied, act.throttle_applied, dt / substeps)
             if traffic is not None:
                 s = vehicle.state
                 traffic.step(dt / substeps, ego=(s.x_m, s.y_m, s.yaw_rad), ego_speed_mps=s.speed_mps)
@@ -251,8 +279,15 @@ def main_collect(args: argparse.Namespace) -> int:
     if not (0.5 <= fps <= 100.0):
         raise UserError("--fps %g: give 0.5 .. 100 frames per second" % fps)
     cam = CameraParams.from_config(cfg.camera)
-    expert_cfg = ExpertConfig(noise_fraction=float(args.noise_fraction),
-                              cruise_max_mps=min(ExpertConfig.cruise_max_mps, cfg.limits.speed_limit_mps))
+    lo, hi = parse_cruise(getattr(args, "cruise", ""), cfg.limits.speed_limit_mps)
+    snf = float(getattr(args, "speed_noise_fraction", 0.0))
+    if not (0.0 <= snf <= 0.5):
+        raise UserError("--speed-noise-fraction %g: give 0 (none) .. 0.5" % snf)
+    end_radius = float(getattr(args, "end_radius", 0.0))
+    if not (0.0 <= end_radius <= 10.0):
+        raise UserError("--end-radius %g: give 0 (drive to the goal) .. 10 m" % end_radius)
+    expert_cfg = ExpertConfig(noise_fraction=float(args.noise_fraction), cruise_min_mps=lo, cruise_max_mps=hi,
+                              speed_noise_fraction=snf)
     out = Path(args.out).expanduser()
     if out.exists() and not out.is_dir():
         raise UserError("%s: exists and is not a folder: give --out a folder" % out)
@@ -286,13 +321,15 @@ def main_collect(args: argparse.Namespace) -> int:
         meta = {"town": town.name, "weather": weather.name, "episode": ep, "seed": args.seed,
                 "route": {"start": route.start.name, "goal": route.goal.name, "length_m": round(route.length_m, 2),
                           "commands": [m.command.name for m in route.manoeuvres]},
-                "expert": {"noise_fraction": expert_cfg.noise_fraction, "fps": fps}, "traffic": args.traffic,
+                "expert": {"noise_fraction": expert_cfg.noise_fraction, "fps": fps,
+                           "speed_noise_fraction": expert_cfg.speed_noise_fraction, "end_radius_m": end_radius,
+                           "cruise_mps": [expert_cfg.cruise_min_mps, expert_cfg.cruise_max_mps]}, "traffic": args.traffic,
                 "lead_car": bool(traffic is not None and traffic.cars and traffic.cars[-1].route is route)}
         with RunWriter(_run_name(out, town.name, weather.name, args.seed, ep), camera=camera_meta,
                        vehicle=cfg.name, extra_meta=meta, jpeg_quality=args.jpeg_quality) as writer:
             summary = drive_episode(town, route, renderers[weather.name], writer, rng, fps=fps,
                                     speed_limit_mps=cfg.limits.speed_limit_mps, max_frames=args.frames_per_episode,
-                                    expert_cfg=expert_cfg, traffic=traffic)
+                                    expert_cfg=expert_cfg, traffic=traffic, end_radius_m=end_radius)
             path = writer.path
         totals.append((str(path), summary))
         log.info("episode %d %s %s -> %s: %s", ep, weather.name, route.start.name, route.goal.name, summary)

@@ -133,3 +133,26 @@ def test_cover_drives_every_manoeuvre_of_the_town():
     node = sorted(town.intersections)[0]
     assert restricted.counts and all(k[0] == node and k[2] == "RIGHT" for k in restricted.counts)
     assert all(keys for keys in restricted.keys_of.values())
+
+
+def test_pace_options_fixed_cruise_speed_noise_and_end_radius(tmp_path):
+    """Issue 18's collection: one cruise speed, speed noise, and episodes that end where sitl bench ends."""
+    out = tmp_path / "pace"
+    main_collect(args("--town", "town1", "--weathers", "clear_noon", "--episodes", "1", "--out", str(out),
+                      "--seed", "2", "--fps", "10", "--cruise", "2.0", "--speed-noise-fraction", "0.2",
+                      "--noise-fraction", "0", "--end-radius", "2"))
+    run = RunReader(find_runs([out])[0])
+    rows = run.rows
+    assert run.meta["expert"]["cruise_mps"] == [2.0, 2.0] and run.meta["expert"]["end_radius_m"] == 2.0
+    v = np.array([r.speed_mps for r in rows])
+    assert v.max() <= 2.0 + 0.1  # one cruise speed (the start speed is below it)
+    pert = [r for r in rows if r.perturbed]
+    assert pert and all(r.throttle > 0 and r.brake == 0 for r in pert)  # slowed by noise, labelled gas
+    town = load_town("town1")
+    route = town.route(run.meta["route"]["start"], run.meta["route"]["goal"])
+    x, y = town.frame.to_enu(rows[-1].lat_deg, rows[-1].lon_deg)
+    assert route.length_m - route.project(x, y)[0] == pytest.approx(2.0, abs=0.5)  # stopped 2 m short
+    for bad, msg in ((["--cruise", "fast"], "--cruise"), (["--cruise", "3,1"], "--cruise"),
+                     (["--speed-noise-fraction", "0.8"], "speed-noise"), (["--end-radius", "-1"], "end-radius")):
+        with pytest.raises(UserError, match=msg):
+            main_collect(args("--out", str(tmp_path / "x"), *bad))

@@ -99,3 +99,39 @@ def test_speed_varies_slows_for_turns_and_stops_at_the_goal():
     # creeps onto the goal, then brakes to a stop within a second, a few cm past it
     assert log[-21][1].speed_mps < 0.6 and log[-1][1].speed_mps < 0.01
     assert route.project(log[-1][1].x_m, log[-1][1].y_m)[0] == pytest.approx(route.length_m, abs=0.4)
+
+
+def test_speed_noise_brakes_the_truck_while_the_label_says_go():
+    """Issue 18: speed noise puts slow-truck frames with the expert's 'speed up' label into the data."""
+    town = load_town("town1")
+    route = town.route("EF_0", "GH_1")
+    p = VehicleParams()
+    veh = BicycleModel(p)
+    veh.reset(*route.pose_at(0.0), speed_mps=1.0)
+    cfg = ExpertConfig(noise_fraction=0.0, speed_noise_fraction=0.2, cruise_min_mps=2.0, cruise_max_mps=2.0)
+    ex = Expert(route, p, cfg, rng=np.random.default_rng(5), noise=True)
+    log = []
+    for _ in range(4000):
+        act = ex.act(veh.state, DT)
+        log.append((act, veh.state.speed_mps))
+        if ex.done:
+            break
+        for _ in range(5):
+            veh.step(act.steer_applied, act.throttle_applied, DT / 5)
+    assert ex.done
+    slowed = [(a, v) for a, v in log if a.perturbed]
+    assert 0.05 < len(slowed) / len(log) < 0.4
+    assert all(a.throttle_applied < 0.0 < a.throttle for a, _ in slowed)  # braked, labelled gas
+    assert all(a.steer_applied == a.steer for a, _ in log)  # no steering noise asked for
+    clean = [a for a, _ in log if not a.perturbed]
+    assert all(a.throttle_applied == a.throttle_cmd for a in clean)
+    # The slow frames' label is more gas than holding the cruise takes: the restoring action.
+    slow = [a.throttle for a, v in slowed if v < 1.2]
+    assert slow and min(slow) > 2.0 / p.max_speed_mps
+
+
+def test_without_speed_noise_the_applied_throttle_is_the_label():
+    town = load_town("town1")
+    route = town.route("EF_0", "GH_1")
+    ex, log = drive(town, route, np.random.default_rng(3), ExpertConfig(noise_fraction=0.3))
+    assert all(a.throttle_applied == a.throttle_cmd for a, _ in log)
