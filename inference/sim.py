@@ -244,6 +244,20 @@ def write_report(out: Path, steps: List[Dict[str, Any]], route_latlon: List[Tupl
     return summary
 
 
+def pace_against_expert(expert_json: Path, summary: Dict[str, Any]) -> Dict[str, Any]:
+    """``expert_time_s`` (the expert's time on the same route, from ``sitl route --expert-json``) and
+    ``pace`` = expert time / the drive's time, when both reached the goal; {} without the file."""
+    try:
+        ref = json.loads(expert_json.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    out: Dict[str, Any] = {"expert_time_s": ref.get("time_s"), "expert_mean_speed_mps": ref.get("mean_speed_mps")}
+    dur = summary.get("duration_s")
+    if ref.get("outcome") == "success" and summary.get("goal_reached") and dur:
+        out["pace"] = round(float(ref["time_s"]) / float(dur), 3)
+    return out
+
+
 # --------------------------------------------------------------------------- the run
 
 def main(args: Any, cfg: VehicleConfig) -> int:
@@ -267,7 +281,8 @@ def main(args: Any, cfg: VehicleConfig) -> int:
 
     out = new_report_dir(args.out, town, weather)
     wp = out / "route.waypoints"
-    _run_sitl_tool(["route", "--town", town, "--route", route_name, "--out", str(wp)], "route")
+    _run_sitl_tool(["route", "--town", town, "--route", route_name, "--out", str(wp), "--expert-json",
+                    str(out / "expert.json"), "--vehicle", args.vehicle or "sim"], "route")
     _run_sitl_tool(["map", "--town", town, "--out", str(out)], "map")
     mav_port, cam_port = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
     switch = "%d=%d" % (cfg.channels.autonomy_switch_channel, 1900)
@@ -318,10 +333,11 @@ def main(args: Any, cfg: VehicleConfig) -> int:
             camera.close()
         sitl.stop()
     summary_in["wall_s"] = round(time.monotonic() - t_start, 1)
+    summary_in.update(pace_against_expert(out / "expert.json", summary_in))
     route_latlon = [(it.lat_deg, it.lon_deg) for it in read_qgc_wpl(str(wp)) if it.is_navigation]
     report = write_report(out, _read_steps(out / "drive.jsonl"), route_latlon, summary_in)
     print(json.dumps({k: report[k] for k in ("goal_reached", "reason", "distance_driven_m", "duration_s",
-                                             "latency_ms") if k in report}, sort_keys=True))
+                                             "expert_time_s", "pace", "latency_ms") if k in report}, sort_keys=True))
     print("drive --sim: report in %s (trajectory.png, latency.png, summary.json)" % out, file=sys.stderr)
     return 0 if report.get("goal_reached") else 1
 

@@ -90,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--town", default="town1")
     r.add_argument("--route", default="default")
     r.add_argument("--out", required=True, help=".waypoints file to write")
+    r.add_argument("--expert-json", default="",
+                   help="also drive the route with the expert (as sitl bench does, no camera) and write its time "
+                        "to the goal here (drive --sim reports its pace against it)")
+    r.add_argument("--vehicle", default="sim", help="vehicle config for --expert-json's limits; default %(default)s")
     r.add_argument("-v", "--verbose", action="count", default=0)
 
     m = sub.add_parser("map", help="top-down town image + its georeference (map.png, map.json)")
@@ -285,6 +289,21 @@ def main_route(args: argparse.Namespace) -> int:
     write_qgc_wpl(out, to_inference_route(route))
     print("wrote %s: %d waypoints, %.0f m, commands %s" % (out, len(route.waypoints), route.length_m,
                                                            " ".join(c.name for c in route.commands) or "-"))
+    if args.expert_json:
+        import json
+        from dataclasses import asdict
+
+        from inference.config import load_vehicle_config
+        from sitl.expert import drive_reference
+        from sitl.vehicle import VehicleParams
+
+        cfg = load_vehicle_config(args.vehicle, [])
+        ref = drive_reference(town, route, VehicleParams(), speed_limit_mps=cfg.limits.speed_limit_mps,
+                              throttle_cap=cfg.limits.throttle_cap, control_dt_s=1.0 / cfg.loop_rate_hz,
+                              goal_radius_m=cfg.route.acceptance_radius_m)
+        Path(args.expert_json).expanduser().write_text(json.dumps(dict(asdict(ref), route_length_m=round(
+            route.length_m, 2)), indent=2) + "\n", encoding="utf-8")
+        print("expert: %s in %.1f s (%.2f m/s) -> %s" % (ref.outcome, ref.time_s, ref.mean_speed_mps, args.expert_json))
     return 0
 
 

@@ -21,7 +21,9 @@ def test_drive_sim_runs_and_reports(root, tmp_path):
     assert summary["goal_reached"] is False and summary["reason"] == "duration"
     assert summary["steps"] > 20 and summary["engaged_steps"] > 0
     assert summary["latency_ms"]["n"] > 0 and summary["latency_ms"]["p50"] > 0
-    for name in ("trajectory.png", "latency.png", "drive.jsonl", "route.waypoints", "sitl.log"):
+    # The expert drove the same route (sitl route --expert-json); no pace without the goal.
+    assert summary["expert_time_s"] > 0 and "pace" not in summary
+    for name in ("trajectory.png", "latency.png", "drive.jsonl", "route.waypoints", "sitl.log", "expert.json"):
         assert (out / name).stat().st_size > 0, name
     assert "uploaded" in r.stderr and "ENGAGED" in r.stderr
 
@@ -40,3 +42,14 @@ def test_new_report_dir_never_overwrites(tmp_path):
     (a / "summary.json").write_text("{}")
     b = new_report_dir(str(tmp_path / "r"), "town1", "clear_noon")
     assert a != b and b.name == "r_2" and (a / "summary.json").exists()
+
+
+def test_pace_against_the_expert(tmp_path):
+    from inference.sim import pace_against_expert
+
+    f = tmp_path / "expert.json"
+    assert pace_against_expert(f, {"goal_reached": True, "duration_s": 50.0}) == {}  # no file: no pace
+    f.write_text(json.dumps({"outcome": "success", "time_s": 40.0, "mean_speed_mps": 1.9}))
+    got = pace_against_expert(f, {"goal_reached": True, "duration_s": 50.0})
+    assert got == {"expert_time_s": 40.0, "expert_mean_speed_mps": 1.9, "pace": 0.8}
+    assert "pace" not in pace_against_expert(f, {"goal_reached": False, "duration_s": 50.0})
