@@ -78,6 +78,14 @@ class PostprocessConfig:
     stall_pred_speed_mps: float = spec(0.8, min=0.0, max=30.0)
     stall_gas: float = spec(0.3, min=0.0, max=1.0)
     steer_lowpass_alpha: float = spec(1.0, min=0.0, max=1.0, help="1 = no filter; y += alpha * (x - y)")
+    # Speed tracking (issue 18): the speed head predicts from the image the speed the expert drove there; the
+    # gas branch of a behaviour-cloned model follows its speed *input* instead (Codevilla 2019's inertia).
+    # When on and the model is not braking, gas is at least the expert's own speed law aimed at the speed
+    # head: gas_per_mps * pred + kp * (pred - measured). gas_per_mps is what holds 1 m/s (vehicle specific:
+    # the sim ESC reaches 8 m/s at full throttle, so 1/8); kp is the expert's (sitl.expert speed_kp).
+    speed_track: bool = spec(False, help="gas floor from the speed head's predicted speed (see models/zoo/README.md)")
+    speed_track_gas_per_mps: float = spec(0.125, min=0.0, max=1.0, help="gas that holds 1 m/s (sim: 1/8)")
+    speed_track_kp: float = spec(0.5, min=0.0, max=5.0, help="gas per m/s of speed below the speed head's")
     # Below this measured speed a negative throttle would put the ESC into reverse, not brake; 0.2 m/s is
     # above the GPS speed noise of a standing truck (u-blox M8: ~0.05-0.1 m/s).
     reverse_lockout_speed_mps: float = spec(0.2, min=0.0, max=5.0, help="no negative throttle below this speed")

@@ -35,6 +35,16 @@ CASES = [
     ("reverse allowed", 0.0, 0.0, 0.8, 0.0, 0.1, {}, {"reverse_allowed": True}, 0.0, -0.8, ()),
     ("clamped to range", 1.7, 1.4, -0.2, 2.0, 1.0, {}, {}, 1.0, 1.0, ()),
     ("negative steer kept", -0.9, 0.2, 0.0, 2.0, 1.0, {}, {}, -0.9, 0.2, ()),
+    # speed tracking: 0.125 x 2.0 + 0.5 x (2.0 - 1.0) = 0.75
+    ("speed track lifts gas to the expert's law", 0.0, 0.1, 0.0, 2.0, 1.0, {"speed_track": True}, {}, 0.0, 0.75,
+     ("speed_track",)),
+    ("speed track holds the predicted speed", 0.0, 0.1, 0.0, 2.0, 2.0, {"speed_track": True}, {}, 0.0, 0.25,
+     ("speed_track",)),
+    ("speed track never lowers gas", 0.0, 0.5, 0.0, 1.0, 2.0, {"speed_track": True}, {}, 0.0, 0.5, ()),
+    ("speed track yields to a brake", 0.0, 0.0, 0.5, 2.0, 1.0, {"speed_track": True}, {}, 0.0, -0.5, ()),
+    ("speed track off by default", 0.0, 0.1, 0.0, 2.0, 1.0, {}, {}, 0.0, 0.1, ()),
+    ("speed limit still wins", 0.0, 0.1, 0.0, 4.0, 3.2, {"speed_track": True}, {}, 0.0, 0.0,
+     ("speed_track", "speed_limit")),
 ]
 
 
