@@ -29,7 +29,8 @@ def probe(name):
 
 
 def cfg(**loop):
-    base = load_vehicle_config("sim")
+    # The probe models' speed head is not a driving speed: the sim config's speed tracking would lift their gas.
+    base = load_vehicle_config("sim", ["postprocess.speed_track=false"])
     return dataclasses.replace(base, loop=dataclasses.replace(base.loop, rate_hz=20.0, **loop))
 
 

@@ -32,7 +32,8 @@ def rig(model_name):
     p = DATA / (model_name + ".onnx")
     if not p.exists():
         pytest.skip(f"{p} missing")
-    cfg = load_vehicle_config("sim", [f"loop.rate_hz={RATE_HZ:g}"])
+    # speed tracking off: the probe models' speed head is not a driving speed (it would lift their gas)
+    cfg = load_vehicle_config("sim", [f"loop.rate_hz={RATE_HZ:g}", "postprocess.speed_track=false"])
     clock = Clock()
     a, b = memory_pair()
     ap = FakeAutopilot(b, clock=clock)
