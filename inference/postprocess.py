@@ -6,9 +6,10 @@ CIL reference agent), run once per drive-loop step. Each rule is switchable in `
 1. clamp steer to [-1, 1], gas and brake to [0, 1];
 2. brake below ``brake_threshold`` is zero ("fake braking", thesis 5.8.3);
 3. gas > brake -> brake = 0 (acceleration/brake conflict, thesis 5.8.1);
-4. speed tracking (off by default): not braking -> gas at least ``speed_track_gas_per_mps`` x the speed
-   head's prediction + ``speed_track_kp`` x (prediction - measured speed) (issue 18: the gas branch copies
-   the speed input, the speed head does not);
+4. speed tracking (off by default): not braking, and gas at least ``speed_track_min_gas_ratio`` of what
+   holds the measured speed (the model is not slowing down on purpose) -> gas at least
+   ``speed_track_gas_per_mps`` x the speed head's prediction + ``speed_track_kp`` x (prediction - measured
+   speed) (issue 18: the gas branch copies the speed input, the speed head does not);
 4b. anti-stall: measured speed below ``stall_speed_mps`` while the speed head predicts more than
    ``stall_pred_speed_mps`` -> add ``stall_gas`` and drop the brake (thesis 5.4 "fake stopping"; the CIL
    agent does this at < 2 m/s measured vs > 3 m/s predicted, scaled here for a 3 m/s truck);
@@ -67,7 +68,9 @@ class PostProcessor:
             brake = 0.0
             fired.append("gas_beats_brake")
         pred_speed = float(pred.speed_pred_mps)
-        if pp.speed_track and math.isfinite(pred_speed) and brake == 0.0:
+        holding_gas = pp.speed_track_gas_per_mps * max(speed_mps, 0.0)
+        if (pp.speed_track and math.isfinite(pred_speed) and brake == 0.0
+                and gas >= pp.speed_track_min_gas_ratio * holding_gas):
             floor = _clamp(pp.speed_track_gas_per_mps * pred_speed + pp.speed_track_kp * (pred_speed - speed_mps),
                            0.0, 1.0)
             if floor > gas:
