@@ -89,7 +89,7 @@ class PostprocessConfig:
     # The floor only lifts inertia, never a slow-down the model asks for: it applies while the model's gas is
     # at least this share of what holds the measured speed (gas_per_mps x speed). A behaviour-cloned model
     # asks for about the holding gas when it means "go on" and for much less before a car or a stop.
-    speed_track_min_gas_ratio: float = spec(0.8, min=0.0, max=1.0, help="no floor while gas < this x the holding gas")
+    speed_track_min_gas_ratio: float = spec(0.5, min=0.0, max=1.0, help="no floor while gas < this x the holding gas")
     # Below this measured speed a negative throttle would put the ESC into reverse, not brake; 0.2 m/s is
     # above the GPS speed noise of a standing truck (u-blox M8: ~0.05-0.1 m/s).
     reverse_lockout_speed_mps: float = spec(0.2, min=0.0, max=5.0, help="no negative throttle below this speed")

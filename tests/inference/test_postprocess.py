@@ -42,7 +42,7 @@ CASES = [
      ("speed_track",)),
     ("speed track never lowers gas", 0.0, 0.5, 0.0, 1.0, 2.0, {"speed_track": True}, {}, 0.0, 0.5, ()),
     ("speed track yields to a brake", 0.0, 0.0, 0.5, 2.0, 1.0, {"speed_track": True}, {}, 0.0, -0.5, ()),
-    ("speed track yields to a slow-down", 0.0, 0.15, 0.0, 2.0, 1.9, {"speed_track": True}, {}, 0.0, 0.15, ()),
+    ("speed track yields to a slow-down", 0.0, 0.1, 0.0, 2.0, 1.9, {"speed_track": True}, {}, 0.0, 0.1, ()),
     ("speed track lifts near-holding gas", 0.0, 0.2, 0.0, 2.0, 1.9, {"speed_track": True}, {}, 0.0, 0.3,
      ("speed_track",)),
     ("speed track starts from standstill", 0.0, 0.0, 0.0, 2.0, 0.0, {"speed_track": True, "anti_stall": False}, {},
