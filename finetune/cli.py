@@ -30,6 +30,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-data", nargs="+", default=[], help="validation runs (default: hold out whole runs of --data)")
     p.add_argument("--init", help="start from this model.onnx or ckpt.pt (fine-tuning)")
     p.add_argument("--arch", help="train this architecture from scratch instead of --init (cil, supercam3d, ...)")
+    p.add_argument("--init-weights", metavar="MODEL",
+                   help="with --arch: copy every weight whose name and shape match from this model.onnx/ckpt.pt "
+                        "(e.g. a cil's into a supercam_lstm_attn: only the LSTM and attention start fresh)")
+    p.add_argument("--frame-spacing", type=float, metavar="SECONDS",
+                   help="sequence models: seconds between history frames (default: the training data's frame "
+                        "interval, the longest of its runs'); exported as frame_spacing_s")
     p.add_argument("--width", type=float, default=1.0, help="conv width multiplier for --arch (default 1.0)")
     p.add_argument("--arch-set", action="append", default=[], metavar="KEY=VALUE",
                    help="architecture config override for --arch, e.g. image_fc=64,64; with --init only *_dropout (repeatable)")
@@ -115,6 +121,7 @@ def _train_main(argv: List[str]) -> int:
         crop = (int(args.crop_top or 0), int(args.crop_bottom or 0))
     cfg = TrainConfig(
         data=tuple(args.data), out=args.out, init=args.init or "", arch=args.arch or "", width=args.width,
+        init_weights=args.init_weights or "", frame_spacing_s=args.frame_spacing,
         arch_overrides=parse_arch_sets(args.arch_set),
         val_data=tuple(args.val_data), epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         patience=args.patience, loss_weights=args.loss_weights, freeze=args.freeze, balance=args.balance,

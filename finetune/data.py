@@ -96,6 +96,25 @@ class FrameSet:
     groups: Tuple[str, ...]  # run folder or "file.h5..file.h5" episode names
     group_hashes: Tuple[str, ...]  # per group: sha256 over its image bytes and label values, in order
     summary: DataSummary
+    # (N,) float64 seconds on each group's own clock (recorded runs: labels.csv t_s; CARLA: game time), NaN
+    # where unknown: sequence models take their history at the spacing in seconds from these.
+    t_s: Optional[np.ndarray] = field(default=None, repr=False)
+
+    def times(self) -> np.ndarray:
+        return self.t_s if self.t_s is not None else np.full(len(self), np.nan)
+
+    def frame_interval_s(self) -> float:
+        """The longest median frame interval of any group (s): the spacing every group's history can be
+        taken at (a 10 fps and a 20 fps run together give 0.1 s). NaN where no group has two timed frames."""
+        t, g = self.times(), self.group
+        out = float("nan")
+        for k in np.unique(g):
+            d = np.diff(t[g == k])
+            d = d[np.isfinite(d) & (d > 0)]
+            if d.size:
+                m = float(np.median(d))
+                out = m if not out >= m else out
+        return out
 
     @property
     def data_hash(self) -> str:
@@ -114,7 +133,8 @@ class FrameSet:
         return FrameSet(self.images[index], self.controls[index], self.speed_mps[index], self.command[index],
                         self.perturbed[index], remap[self.group[index]], groups, hashes,
                         summarize(self.command[index], self.perturbed[index], groups, self.summary.issues,
-                                  self.summary.skipped, self.summary.sources, self.summary.examples))
+                                  self.summary.skipped, self.summary.sources, self.summary.examples),
+                        self.times()[index])
 
 
 def combine_hashes(group_hashes: Iterable[str]) -> str:
@@ -171,7 +191,7 @@ class _Collector:
 
     def add(self, image_bgr: np.ndarray, crop_top: int, crop_bottom: int, raw: bytes,
             steer: float, gas: float, brake: float, speed_mps: float, command: int, perturbed: bool,
-            group: int) -> None:
+            group: int, t_s: float = float("nan")) -> None:
         if (len(self.images) + 1) * self.frame_bytes > self.max_bytes:
             raise UserError("the data needs more than --max-memory-mb %.0f MB of preloaded frames: raise it or "
                             "pass --max-frames" % (self.max_bytes / 1e6))
@@ -185,7 +205,7 @@ class _Collector:
                                    "frame store would change what the model sees" % err)
             self.checked_roundtrip = True
         self.images.append(np.ascontiguousarray(u8.transpose(1, 2, 0)))  # (H, W, 3)
-        self.labels.append((steer, gas, brake, speed_mps, int(command), bool(perturbed), group))
+        self.labels.append((steer, gas, brake, speed_mps, int(command), bool(perturbed), group, float(t_s)))
         self.hashes[group].update(raw)
         self.hashes[group].update(np.array([steer, gas, brake, speed_mps, command, perturbed], np.float64).tobytes())
 
@@ -201,6 +221,7 @@ class _Collector:
         command = np.array([r[4] for r in lab], np.int64)
         perturbed = np.array([r[5] for r in lab], bool)
         group = np.array([r[6] for r in lab], np.int32)
+        t_s = np.array([r[7] for r in lab], np.float64)
         # Groups that contributed no frame (all rows skipped) are dropped.
         used = np.unique(group)
         remap = np.full(len(self.groups), -1, np.int32)
@@ -212,7 +233,7 @@ class _Collector:
         summary = summarize(command, perturbed, groups, issues, skipped, sources,
                             tuple(str(i) for i in self.issues[:MAX_EXAMPLES]))
         hashes = tuple(self.hashes[g].hexdigest() for g in used)
-        return FrameSet(images, controls, speed, command, perturbed, remap[group], groups, hashes, summary)
+        return FrameSet(images, controls, speed, command, perturbed, remap[group], groups, hashes, summary, t_s)
 
     def _counts_text(self) -> List[str]:
         c = Counter(i.kind for i in self.issues)
@@ -307,7 +328,7 @@ def _load_run(ref: "GroupRef", col: _Collector, crop: Optional[Tuple[int, int]],
             col.issue("corrupt_image", csv_path, line, "%s does not decode as a colour image" % frame_path)
             continue
         col.add(image, crop_top, crop_bottom, raw, row.steer, row.throttle, row.brake, row.speed_mps,
-                int(row.command), row.perturbed, group)
+                int(row.command), row.perturbed, group, t_s=float(row.t_s))
 
 
 # -- CARLA CoRL2017 HDF5 -------------------------------------------------------------------------------------
@@ -407,7 +428,7 @@ def _load_carla(ref: "GroupRef", col: _Collector) -> None:
             gas, brake = float(np.clip(t[CARLA_GAS], 0.0, 1.0)), float(np.clip(t[CARLA_BRAKE], 0.0, 1.0))
             image = np.ascontiguousarray(rgb[i, :, :, ::-1])  # the file is RGB; preprocess takes camera BGR
             col.add(image, 0, 0, rgb[i].tobytes(), steer, gas, brake, float(t[CARLA_SPEED_KMH]) * KMH_TO_MPS,
-                    code, bool(t[CARLA_NOISE] > 0.5), group)
+                    code, bool(t[CARLA_NOISE] > 0.5), group, t_s=float(t[CARLA_GAME_TIME_MS]) / 1000.0)
 
 
 def _count_h5_rows(path: Path) -> int:

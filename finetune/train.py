@@ -38,12 +38,13 @@ from inference.types import CommandCode
 
 log = logging.getLogger(__name__)
 
-FREEZE_MODES = ("none", "perception", "perception+speed")
+FREEZE_MODES = ("none", "convs", "perception", "perception+speed")
 PERTURBED_MODES = ("keep", "drop-steer", "drop")
 PRECISIONS = ("auto", "fp32", "bf16")
 # Parameter-name prefixes of the image pathway of every architecture in models/ (cil: image, image_fc;
 # supercam: image, image_fc, lstm, attn_*) and of the speed pathway (input embedding and speed head).
 PERCEPTION_PREFIXES = ("image.", "image_fc.", "lstm.", "attn_")
+CONV_PREFIXES = ("image.",)  # --freeze convs: the conv stack only (a sequence model started from a cil's convs)
 SPEED_PREFIXES = ("speed_fc.", "speed_head.")
 
 # Defaults, scratch vs fine-tuning. coiltraine trains CIL with Adam at 2e-4, batch 120 (the thesis used
@@ -58,6 +59,8 @@ class TrainConfig:
     data: Tuple[str, ...]
     out: str
     init: str = ""  # model.onnx or ckpt.pt to start from
+    init_weights: str = ""  # with arch: copy every weight whose name and shape match from this model.onnx/ckpt.pt
+    frame_spacing_s: Optional[float] = None  # sequence models: history spacing (s); None = the data's interval
     arch: str = ""  # or an architecture to train from scratch
     width: float = 1.0  # width multiplier for --arch
     arch_overrides: Tuple[Tuple[str, Any], ...] = ()  # further config overrides for --arch (tests: tiny FCs)
@@ -203,7 +206,14 @@ def load_init(cfg: TrainConfig) -> Tuple[nn.Module, str, Optional[ModelMetadata]
 
         overrides = dict(cfg.arch_overrides)
         overrides.setdefault("width", cfg.width)
-        return build_model(cfg.arch, **overrides), "scratch:%s(width=%g)" % (cfg.arch, overrides["width"]), None
+        module = build_model(cfg.arch, **overrides)
+        desc = "scratch:%s(width=%g)" % (cfg.arch, overrides["width"])
+        if cfg.init_weights:
+            desc += "+" + copy_matching_weights(module, cfg.init_weights)
+        return module, desc, None
+    if cfg.init_weights:
+        raise UserError("--init-weights goes with --arch (a new model started from another's weights); "
+                        "with --init the model's own weights are used")
     path = Path(cfg.init).expanduser()
     if not path.is_file():
         raise UserError("--init %s: no such file: give a model.onnx or a ckpt.pt" % path)
@@ -218,6 +228,67 @@ def load_init(cfg: TrainConfig) -> Tuple[nn.Module, str, Optional[ModelMetadata]
         module, _ = load_checkpoint(path)
         return with_regularisation(module, cfg.arch_overrides), str(path), None
     raise UserError("--init %s: expected a .onnx or .pt file" % path)
+
+
+def copy_matching_weights(module: nn.Module, source: str) -> str:
+    """Copy into ``module`` every weight of ``source`` (model.onnx or ckpt.pt) with the same name and shape: a
+    supercam_lstm(_attn) takes all of a cil's (conv stack, image FCs, speed, join, branches, speed head: the LSTM
+    keeps the cil's 512-wide features) and starts only its LSTM and attention fresh. Returns a description."""
+    path = Path(source).expanduser()
+    if not path.is_file():
+        raise UserError("--init-weights %s: no such file: give a model.onnx or a ckpt.pt" % path)
+    if path.suffix.lower() == ".onnx":
+        from models.onnx_load import load_from_onnx
+
+        donor = load_from_onnx(path)[0]
+    elif path.suffix.lower() in (".pt", ".pth"):
+        from models.checkpoint import load_checkpoint
+
+        donor = load_checkpoint(path)[0]
+    else:
+        raise UserError("--init-weights %s: expected a .onnx or .pt file" % path)
+    theirs = donor.state_dict()
+    mine = module.state_dict()
+    # Whole layers only: a layer (weight, bias, batch-norm statistics) is copied when all its tensors fit.
+    layers: Dict[str, List[str]] = {}
+    for k in mine:
+        layers.setdefault(k.rsplit(".", 1)[0], []).append(k)
+    take = {k: theirs[k] for keys in layers.values()
+            if all(k in theirs and tuple(theirs[k].shape) == tuple(mine[k].shape) for k in keys) for k in keys}
+    if not [k for k in take if not k.endswith("num_batches_tracked")]:
+        raise UserError("--init-weights %s: no weight of its %s has a name and shape of this %s: give a model with "
+                        "the same width" % (path, donor.arch, module.arch))
+    mine.update(take)
+    module.load_state_dict(mine)
+    n_new = sum(1 for k in mine if k not in take and not k.endswith("num_batches_tracked"))
+    log.info("--init-weights %s: copied %d tensors, %d start fresh", path, len(take), n_new)
+    return "weights:%s(%d tensors copied, %d fresh)" % (path, len(take), n_new)
+
+
+def resolve_spacing(module: nn.Module, frames: FrameSet, requested: Optional[float], finetuning: bool) -> float:
+    """The history spacing (s) a sequence model trains at: --frame-spacing, else a fine-tuned model's own, else
+    the training data's frame interval (the longest of its runs', so every run can provide it). 0 for T = 1."""
+    if int(getattr(module, "sequence_length", 1)) == 1:
+        if requested:
+            raise UserError("--frame-spacing %g: %s takes one frame, it has no history to space" % (requested, module.arch))
+        return 0.0
+    own = float(getattr(module.config, "frame_spacing_s", 0.0))
+    if requested is not None:
+        if not 0 < requested < 10:
+            raise UserError("--frame-spacing %g: give seconds between history frames, e.g. 0.1" % requested)
+        if finetuning and own and abs(own - requested) > 1e-9:
+            log.warning("--frame-spacing %g: the model was trained at %g s; it now learns the new spacing", requested, own)
+        spacing = float(requested)
+    elif finetuning and own:
+        spacing = own
+    else:
+        spacing = frames.frame_interval_s()
+        if not spacing > 0:
+            raise UserError("the training data has no frame times (t_s) to take a sequence model's history spacing "
+                            "from: pass --frame-spacing SECONDS")
+        spacing = round(spacing, 4)
+    module.config = replace(module.config, frame_spacing_s=spacing)  # exported in the metadata
+    return spacing
 
 
 def with_regularisation(module: nn.Module, overrides: Tuple[Tuple[str, Any], ...]) -> nn.Module:
@@ -279,7 +350,10 @@ def apply_freeze(module: nn.Module, mode: str) -> List[str]:
     """Set requires_grad False on the frozen pathway; returns the frozen parameter names."""
     if mode not in FREEZE_MODES:
         raise UserError("unknown --freeze %r: use one of %s" % (mode, ", ".join(FREEZE_MODES)))
-    prefixes = () if mode == "none" else PERCEPTION_PREFIXES + (SPEED_PREFIXES if mode == "perception+speed" else ())
+    if mode == "convs":
+        prefixes: Tuple[str, ...] = CONV_PREFIXES
+    else:
+        prefixes = () if mode == "none" else PERCEPTION_PREFIXES + (SPEED_PREFIXES if mode == "perception+speed" else ())
     frozen = []
     for name, p in module.named_parameters():
         if name.startswith(prefixes):
@@ -323,7 +397,7 @@ class Samples(torch.utils.data.Dataset):
     """Position -> (uint8 image (H,W,3) or (T,H,W,3), controls, speed, command, steer mask), augmented."""
 
     def __init__(self, frames: FrameSet, sequence_length: int, augmenter=None, rgb: bool = True,
-                 steer_mask: Optional[np.ndarray] = None):
+                 steer_mask: Optional[np.ndarray] = None, spacing_s: float = 0.0):
         self.f = frames
         self.T = int(sequence_length)
         self.augmenter = augmenter
@@ -336,6 +410,28 @@ class Samples(torch.utils.data.Dataset):
         for i in range(1, len(g)):
             starts[i] = i if g[i] != g[i - 1] else starts[i - 1]
         self.starts = starts
+        self.history = self._history(float(spacing_s)) if self.T > 1 else None
+
+    def _history(self, spacing_s: float) -> np.ndarray:
+        """(N, T) frame indices, oldest first, newest = the frame itself. With a spacing, slot k holds the
+        group's frame nearest to t - (T-1-k) x spacing (what inference.preprocess.FrameBuffer picks on the
+        truck), else the previous frames; before a group's first frame its first is repeated."""
+        n, T = len(self.f), self.T
+        lags = np.arange(T - 1, -1, -1)
+        t = self.f.times()
+        if not spacing_s > 0 or n == 0 or not np.all(np.isfinite(t)):
+            return np.maximum(self.starts[:, None], np.arange(n)[:, None] - lags[None, :])
+        out = np.empty((n, T), np.int64)
+        bounds = np.unique(self.starts)  # each group's first index (groups are contiguous)
+        ends = np.r_[bounds[1:], n]
+        for a, b in zip(bounds, ends):
+            tg = t[a:b]
+            want = tg[:, None] - lags[None, :] * spacing_s  # (m, T)
+            hi = np.clip(np.searchsorted(tg, want), 0, len(tg) - 1)
+            lo = np.clip(hi - 1, 0, len(tg) - 1)
+            pick = np.where(np.abs(tg[lo] - want) <= np.abs(tg[hi] - want), lo, hi)
+            out[a:b] = a + np.minimum(pick, np.arange(len(tg))[:, None])  # never a frame after the newest
+        return out
 
     def __len__(self) -> int:
         return len(self.f)
@@ -346,8 +442,7 @@ class Samples(torch.utils.data.Dataset):
             if self.augmenter is None:
                 return img
             return augment(self.augmenter, img if self.rgb else img[:, :, ::-1])[:, :, ::(1 if self.rgb else -1)]
-        idx = np.maximum(self.starts[i], i - np.arange(self.T - 1, -1, -1))
-        seq = self.f.images[idx]  # (T, H, W, 3)
+        seq = self.f.images[self.history[i]]  # (T, H, W, 3)
         if self.augmenter is None:
             return seq
         seq = seq if self.rgb else seq[..., ::-1]
@@ -447,11 +542,11 @@ class Scaler:
 # -- evaluation ------------------------------------------------------------------------------------------------
 
 def evaluate(module: nn.Module, frames: FrameSet, meta: ModelMetadata, weights, batch_size: int,
-             dist_: Dist = Dist(), sharded: bool = False) -> Dict[str, Any]:
+             dist_: Dist = Dist(), sharded: bool = False, spacing_s: float = 0.0) -> Dict[str, Any]:
     """Validation loss and per-command MAE of steer/gas/brake (commanded branch), speed MAE; all ranks agree.
 
     ``sharded``: each rank holds its own validation frames; otherwise every rank holds all and takes a stride."""
-    samples = Samples(frames, meta.sequence_length)
+    samples = Samples(frames, meta.sequence_length, spacing_s=spacing_s)
     scaler = Scaler(meta)
     mine = np.arange(len(frames)) if sharded else np.arange(dist_.rank, len(frames), dist_.world)
     # per command: n, loss, |steer|, |gas|, |brake|, |speed m/s|
@@ -685,15 +780,19 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
     val_summary = global_summary(val_set.summary, dist_, sharded)
     if cfg.perturbed == "drop":
         train_set = train_set.subset(np.flatnonzero(~train_set.perturbed))
+    spacing = resolve_spacing(module, train_set, cfg.frame_spacing_s, cfg.finetuning)
+    if spacing:
+        log.info("sequence history: %d frames %.3f s apart (exported as frame_spacing_s)", meta.sequence_length,
+                 spacing)
     bias_init: Dict[str, float] = {}
-    if cfg.arch:
+    if cfg.arch and not cfg.init_weights:
         # Under torchrun each rank computes them from its shard; DistributedDataParallel then broadcasts rank
         # 0's weights, so every rank starts from the same model.
         bias_init = init_output_biases(module, train_set, meta.speed_norm_mps)
         log.info("output biases initialised to the training means %s", bias_init)
     steer_mask = np.where(train_set.perturbed & (cfg.perturbed == "drop-steer"), 0.0, 1.0).astype(np.float32)
     augmenter = build_augmenter(cfg.augment, seed=cfg.seed * 1000 + dist_.rank)
-    samples = Samples(train_set, meta.sequence_length, augmenter, meta.channel_order == "RGB", steer_mask)
+    samples = Samples(train_set, meta.sequence_length, augmenter, meta.channel_order == "RGB", steer_mask, spacing)
     scaler = Scaler(meta)
     if dist_.main:
         for line in train_summary.lines():
@@ -702,7 +801,7 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
 
     # ---- before
     t_eval = time.perf_counter()
-    before = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded)
+    before = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded, spacing)
     timing["eval_s"] += time.perf_counter() - t_eval
     log.info("validation loss before: %.4f", before["loss"])
 
@@ -767,7 +866,7 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
         trained_frames += int(sums[1])
         train_loss = float(sums[0] / max(float(sums[1]), 1.0))
         t_eval = time.perf_counter()
-        val = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded)
+        val = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded, spacing)
         timing["eval_s"] += time.perf_counter() - t_eval
         improved = val["loss"] < best["loss"]
         history.append({"epoch": epoch, "train_loss": train_loss, "val": val, "improved": improved,
@@ -790,7 +889,7 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
     # ---- after (the best epoch's weights)
     module.load_state_dict(best["state"])
     t_eval = time.perf_counter()
-    after = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded)
+    after = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded, spacing)
     timing["eval_s"] += time.perf_counter() - t_eval
     module.to(memory_format=torch.contiguous_format)
     warnings = []
@@ -808,7 +907,8 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             provenance = {"data_hash": data_hash, "init_model": init_desc, "epochs": best["epoch"],
                           "epochs_run": len(history), "frames": train_summary.frames, "val_frames": val_summary.frames,
                           "val_loss": after["loss"], "data": list(cfg.data), "tool": "finetune",
-                          "freeze": cfg.freeze, "seed": cfg.seed, "training_precision": cfg.precision}
+                          "freeze": cfg.freeze, "seed": cfg.seed, "training_precision": cfg.precision,
+                          "frame_spacing_s": spacing}
             t_export = time.perf_counter()
             export_onnx(module.eval(), out / "model.onnx", provenance=provenance, check_parity=True)
             timing["export_s"] = time.perf_counter() - t_export
@@ -818,7 +918,7 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
         report = {
             "init": init_desc, "data": list(cfg.data), "val_data": list(cfg.val_data), "data_hash": data_hash,
             "config": {k: v for k, v in asdict(cfg).items()}, "architecture": meta.architecture,
-            "frozen_parameters": len(frozen_names), "split": split_desc,
+            "frozen_parameters": len(frozen_names), "split": split_desc, "frame_spacing_s": spacing,
             "train_summary": asdict(train_summary), "val_summary": asdict(val_summary),
             "train_lines": train_summary.lines(), "val_lines": val_summary.lines(),
             "bad_data_examples": list(train_set.summary.examples + val_set.summary.examples),

@@ -174,7 +174,10 @@ class DriveLoop:
         self.period_s = 1.0 / cfg.loop_rate_hz
         self.post = PostProcessor(cfg.postprocess, cfg.limits)
         meta = policy.meta if policy is not None else None
-        self._seq = FrameBuffer(meta.sequence_length) if meta is not None and meta.layout == "NTCHW" else None
+        # Sequence models get their history at the spacing they were trained on (frame_spacing_s), whatever
+        # the camera's rate: every new frame is pushed with its capture time and the buffer picks from them.
+        self._seq = (FrameBuffer(meta.sequence_length, getattr(meta, "frame_spacing_s", 0.0))
+                     if meta is not None and meta.layout == "NTCHW" else None)
         self._run_log = run_log
         self._own_run_log = False
         if run_log is None and cfg.loop.run_log:
@@ -301,7 +304,7 @@ class DriveLoop:
                                out=self._x)
             if self._seq is not None:
                 if new_frame:
-                    self._seq.push(x)
+                    self._seq.push(x, (frame.t_source_ns or frame.t_mono_ns) / 1e9)
                 x = self._seq.stacked()
             # Where the capture thread prepared the input, its cost counts here too (it is on the latency path).
             timings["preprocess"] = time.perf_counter() - t + frame.prepare_s

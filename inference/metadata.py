@@ -40,6 +40,10 @@ class ModelMetadata:
     channel_order: str = "RGB"
     layout: str = "NCHW"  # "NCHW" single frame, "NTCHW" sequence
     sequence_length: int = 1
+    # Sequence models: seconds between the T input frames as trained (newest last, so the history spans
+    # (T-1) x this). The drive loop and the bench pick frames this far apart from the camera's stream, whatever
+    # its rate. 0 = consecutive frames at whatever rate (single-frame models; exports before this field).
+    frame_spacing_s: float = 0.0
     value_scale: float = 1.0 / 255.0  # pixel = uint8 * value_scale, then (pixel - mean) / std
     mean: Tuple[float, float, float] = (0.0, 0.0, 0.0)
     std: Tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -104,6 +108,10 @@ class ModelMetadata:
             raise bad("sequence_length %d with single-frame layout NCHW" % self.sequence_length)
         if self.sequence_length < 1:
             raise bad("sequence_length %d < 1" % self.sequence_length)
+        if not (isinstance(self.frame_spacing_s, (int, float)) and 0.0 <= self.frame_spacing_s < 10.0):
+            raise bad("frame_spacing_s %r, expected seconds in [0, 10)" % (self.frame_spacing_s,))
+        if self.layout == "NCHW" and self.frame_spacing_s != 0:
+            raise bad("frame_spacing_s %r with single-frame layout NCHW" % (self.frame_spacing_s,))
         if self.channel_order not in ("RGB", "BGR"):
             raise bad("channel_order %r, expected RGB or BGR" % self.channel_order)
         if self.channels != 3 or len(self.mean) != 3 or len(self.std) != 3:

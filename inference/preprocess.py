@@ -15,7 +15,9 @@ the maxx crop, 0.44 grey levels mean absolute difference (max 41, at single-pixe
 tests/inference/test_preprocess.py. Smaller shrinks (the simulator's 320x240 camera, 1.6 x 1.8, on
 which the bundled model was trained) take the single resample as before, bit for bit.
 """
-from typing import Optional, Tuple
+import math
+from collections import deque
+from typing import Deque, List, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -88,36 +90,95 @@ def preprocess(image_bgr: np.ndarray, meta: ModelMetadata, crop_top: int = 0, cr
 class FrameBuffer:
     """The last ``T`` preprocessed frames, oldest first, for sequence models (layout NTCHW).
 
-    Until ``T`` frames have arrived, ``stacked()`` repeats the oldest one (what a standing truck
-    sees). Call ``reset()`` after a camera stall so the model never mixes frames across the gap.
+    ``spacing_s`` > 0 (the model's ``frame_spacing_s``): the history is taken at the spacing the model was
+    trained on, whatever the camera's rate. Every frame is pushed with its capture time; ``stacked()`` gives,
+    for slot k, the kept frame nearest to ``t_newest - (T-1-k) x spacing_s`` (a 30 fps camera and a model
+    trained at 10 fps: every third frame). ``spacing_s`` = 0: the last T frames pushed, whatever their times.
+
+    Until the history spans that far, ``stacked()`` repeats the oldest frame (what a standing truck sees;
+    finetune's training samples do the same at a run's start). Call ``reset()`` after a camera stall so the
+    model never mixes frames across the gap.
     """
 
-    def __init__(self, T: int) -> None:
+    def __init__(self, T: int, spacing_s: float = 0.0) -> None:
         if T < 1:
-            raise ValueError(f"FrameBuffer needs T >= 1, got {T}")
+            raise ValueError("FrameBuffer needs T >= 1, got %r" % (T,))
+        if not (spacing_s >= 0.0):
+            raise ValueError("FrameBuffer spacing_s must be >= 0 s, got %r" % (spacing_s,))
         self.T = int(T)
+        self.spacing_s = float(spacing_s)
         self._ring: Optional[np.ndarray] = None
         self._count = 0  # frames pushed since the last reset
+        self._timed: Deque[Tuple[float, np.ndarray]] = deque()  # spacing mode: (t_s, frame), oldest first
+        self._spare: List[np.ndarray] = []  # dropped frames' arrays, reused by push
 
     def reset(self) -> None:
         self._count = 0
+        while self._timed:
+            self._spare.append(self._timed.popleft()[1])
 
     def __len__(self) -> int:
+        """Frames pushed since the last reset, at most T (spacing mode: distinct frames ``stacked`` would use)."""
+        if self.spacing_s > 0:
+            return len(set(id(f) for f in self._pick())) if self._timed else 0
         return min(self._count, self.T)
 
     @property
     def full(self) -> bool:
+        """The history spans the whole window: T frames (spacing mode: (T-1) x spacing_s of frames)."""
+        if self.spacing_s > 0:
+            if not self._timed:
+                return False
+            return self._timed[-1][0] - self._timed[0][0] >= (self.T - 1) * self.spacing_s - 0.5 * self._interval()
         return self._count >= self.T
 
-    def push(self, chw: np.ndarray) -> None:
-        if self._ring is None or self._ring.shape[1:] != chw.shape:
-            self._ring = np.empty((self.T,) + tuple(chw.shape), np.float32)
-            self._count = 0
-        self._ring[self._count % self.T] = chw
+    def push(self, chw: np.ndarray, t_s: Optional[float] = None) -> None:
+        """Add the newest frame; ``t_s``: its capture time in seconds (any clock), required with a spacing."""
         self._count += 1
+        if self.spacing_s <= 0:
+            if self._ring is None or self._ring.shape[1:] != chw.shape:
+                self._ring = np.empty((self.T,) + tuple(chw.shape), np.float32)
+                self._count = 1
+            self._ring[(self._count - 1) % self.T] = chw
+            return
+        if t_s is None or not math.isfinite(t_s):
+            raise ValueError("FrameBuffer with spacing %g s needs each frame's capture time" % self.spacing_s)
+        t_s = float(t_s)
+        if self._timed and (t_s < self._timed[-1][0] or self._timed[-1][1].shape != chw.shape):
+            self.reset()  # the clock went back or the input changed: a new history
+        buf = self._spare.pop() if self._spare and self._spare[-1].shape == chw.shape else np.empty(chw.shape, np.float32)
+        buf[...] = chw
+        self._timed.append((t_s, buf))
+        # Keep one frame older than the oldest slot's target time (the nearest may be on either side of it).
+        horizon = t_s - (self.T - 1) * self.spacing_s
+        while len(self._timed) > 1 and self._timed[1][0] <= horizon:
+            self._spare.append(self._timed.popleft()[1])
+        del self._spare[4:]
+
+    def _interval(self) -> float:
+        """Mean seconds between the kept frames (0 with fewer than two)."""
+        if len(self._timed) < 2:
+            return 0.0
+        return (self._timed[-1][0] - self._timed[0][0]) / (len(self._timed) - 1)
+
+    def _pick(self) -> List[np.ndarray]:
+        newest = self._timed[-1][0]
+        out = []
+        j = 0
+        frames = self._timed
+        for k in range(self.T):
+            want = newest - (self.T - 1 - k) * self.spacing_s
+            while j + 1 < len(frames) and abs(frames[j + 1][0] - want) < abs(frames[j][0] - want):
+                j += 1
+            out.append(frames[j][1])
+        return out
 
     def stacked(self) -> np.ndarray:
         """(T, C, H, W) float32, oldest first; a fresh array (safe to hand to the runtime)."""
+        if self.spacing_s > 0:
+            if not self._timed:
+                raise RuntimeError("FrameBuffer is empty: push a frame first")
+            return np.stack(self._pick())
         if self._ring is None or self._count == 0:
             raise RuntimeError("FrameBuffer is empty: push a frame first")
         n = len(self)

@@ -74,7 +74,8 @@ def build_metadata(module: nn.Module, precision: str = "fp32", provenance: Optio
     meta = ModelMetadata(
         architecture=arch_of(module), arch_config=config_of(module),
         input_height=cfg.input_height, input_width=cfg.input_width, channel_order="RGB",
-        layout="NCHW" if t == 1 else "NTCHW", sequence_length=t, value_scale=1.0 / 255.0,
+        layout="NCHW" if t == 1 else "NTCHW", sequence_length=t,
+        frame_spacing_s=float(getattr(cfg, "frame_spacing_s", 0.0)) if t > 1 else 0.0, value_scale=1.0 / 255.0,
         mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0), speed_norm_mps=float(cfg.speed_norm_mps),
         input_names=INPUT_NAMES, output_names=OUTPUT_NAMES, precision=precision, provenance=prov)
     meta.validate("export")

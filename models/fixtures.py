@@ -31,7 +31,9 @@ TINY: Dict[str, dict] = {
 # name -> (architecture, config overrides)
 FIXTURES: Dict[str, tuple] = {
     "tiny_cil": ("cil", TINY["cil"]),
-    "tiny_lstm": ("supercam_lstm", TINY["supercam_lstm"]),
+    # Trained-at-10-fps history (0.1 s between its 4 frames), like the bundled SuperCam: the vehicle tests see a
+    # sequence model whose metadata carries frame_spacing_s.
+    "tiny_lstm": ("supercam_lstm", dict(TINY["supercam_lstm"], frame_spacing_s=0.1)),
 }
 SEED = 0
 # Fixed provenance so that regenerating gives the same metadata (no clock, no commit).

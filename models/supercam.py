@@ -44,6 +44,10 @@ class SuperCamConfig:
     speed_norm_mps: float = 10.0  # as in cil: ModelMetadata's default
     input_height: int = 88
     input_width: int = 200
+    # Seconds between the frames of the input sequence as trained (finetune sets it from the training data's
+    # frame interval; the thesis's data ran at 10 fps = 0.1 s). The runtime feeds the history at this spacing
+    # whatever the camera's rate. 0 = consecutive frames at whatever rate they come (an untrained instance).
+    frame_spacing_s: float = 0.0
 
 
 class ConvStack3d(nn.Module):

@@ -366,3 +366,33 @@ def test_run_keeps_the_startup_heap_out_of_the_collector():
     loop.run(max_steps=3, sleep=clock.sleep)
     assert min(seen) > before  # frozen during the loop: a full collection scans only what the loop made
     assert gc.get_freeze_count() == before
+
+
+class _SpacedProbe:
+    """A sequence policy trained at 10 fps (T=3, frame_spacing_s 0.1): records the frames it is given."""
+
+    def __init__(self, policy, spacing_s):
+        self.meta = dataclasses.replace(policy.meta, frame_spacing_s=spacing_s)
+        self._p = policy
+        self.seen = []
+
+    def predict(self, x, speed, code):
+        self.seen.append(x[:, 0, 0, 0].copy())
+        return self._p.predict(x, speed, code)
+
+
+@pytest.mark.parametrize("spacing_s,back", [(0.1, 3), (0.0, 1)])
+def test_sequence_history_is_fed_at_the_trained_spacing_on_a_faster_camera(spacing_s, back):
+    """A 30 fps camera and loop: with frame_spacing_s 0.1 the model's three frames are 0.1 s (3 frames) apart,
+    as in training; a model without a spacing (older exports) gets consecutive frames, as before."""
+    config = cfg()
+    config = dataclasses.replace(config, loop=dataclasses.replace(config.loop, rate_hz=30.0))
+    pol = _SpacedProbe(probe("probe_seq3"), spacing_s)
+    loop, cam, link, clock = make(pol, level_fn=lambda i: (i % 40) / 50.0, config=config)
+    for _ in range(20):
+        clock.advance(1.0 / 30.0)
+        loop.step()
+    levels = np.round(np.array(cam.levels, np.float32) * 255).astype(int)
+    got = np.round(np.array(pol.seen[-1]) * 255).astype(int).tolist()
+    n = len(levels)
+    assert got == [levels[n - 1 - 2 * back], levels[n - 1 - back], levels[n - 1]]

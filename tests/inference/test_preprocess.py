@@ -150,3 +150,35 @@ def test_frame_buffer_order_padding_and_reset():
     assert fb.stacked()[:, 0, 0, 0].tolist() == [4, 4, 4]
     with pytest.raises(ValueError):
         FrameBuffer(0)
+
+
+def test_frame_buffer_takes_the_history_at_the_trained_spacing():
+    """A model trained at 10 fps (spacing 0.1 s, T=3) on a 30 fps camera: every third frame, newest last."""
+    fb = FrameBuffer(3, spacing_s=0.1)
+    with pytest.raises(ValueError, match="capture time"):
+        fb.push(np.zeros((3, 2, 2), np.float32))
+    for i in range(12):  # frame i at i/30 s, value i
+        fb.push(np.full((3, 2, 2), float(i), np.float32), t_s=100.0 + i / 30.0)
+        if i == 0:
+            assert fb.stacked()[:, 0, 0, 0].tolist() == [0, 0, 0] and not fb.full
+        if i == 4:  # 0.133 s of history: the slot 0.2 s back repeats the oldest
+            assert fb.stacked()[:, 0, 0, 0].tolist() == [0, 1, 4] and not fb.full
+    assert fb.full
+    assert fb.stacked()[:, 0, 0, 0].tolist() == [5, 8, 11]  # 0.2 s and 0.1 s before the newest
+    assert len(fb._timed) <= 8  # only the frames the window still needs are kept
+    # The same model on a 10 fps camera sees the same time span: consecutive frames.
+    fb10 = FrameBuffer(3, spacing_s=0.1)
+    for i in range(5):
+        fb10.push(np.full((3, 2, 2), float(i), np.float32), t_s=i * 0.1)
+    assert fb10.stacked()[:, 0, 0, 0].tolist() == [2, 3, 4]
+    # A 20 fps camera with 1 ms of jitter: every second frame.
+    fb20 = FrameBuffer(3, spacing_s=0.1)
+    jitter = [0.0, 0.001, -0.001, 0.0005, 0.0, -0.0008, 0.001, 0.0, 0.0]
+    for i in range(9):
+        fb20.push(np.full((3, 2, 2), float(i), np.float32), t_s=i * 0.05 + jitter[i])
+    assert fb20.stacked()[:, 0, 0, 0].tolist() == [4, 6, 8]
+    fb.reset()  # a stall: nothing from before the gap
+    fb.push(np.full((3, 2, 2), 50.0, np.float32), t_s=200.0)
+    assert fb.stacked()[:, 0, 0, 0].tolist() == [50, 50, 50]
+    with pytest.raises(ValueError):
+        FrameBuffer(3, spacing_s=-0.1)
