@@ -37,7 +37,6 @@ from sitl.autopilot import SimAutopilot, SimClock
 from sitl.params import default_parm_file
 from sitl.traffic import Traffic
 from sitl.vehicle import BicycleModel, VehicleParams
-from sitl.world import LANE_WIDTH_M
 
 log = logging.getLogger(__name__)
 
@@ -264,7 +263,7 @@ class LockstepEpisode:
                 break
             # Within half a lane of the lane centre is on the asphalt for sure; only then is the town's
             # (all-roads) test needed.
-            if abs(lateral) > LANE_WIDTH_M / 2.0 and not self.town.on_road(st.x_m, st.y_m):
+            if abs(lateral) > self.town.lane_width_m / 2.0 and not self.town.on_road(st.x_m, st.y_m):
                 outcome = "offroad"
                 break
             if self.traffic is not None and self.traffic.nearest_m(st.x_m, st.y_m) < COLLISION_M:

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from sitl.weather import Weather
-from sitl.world import INTERSECTION_RADIUS_M, INTERSECTION_TRIM_M, KERB_WIDTH_M, ROAD_WIDTH_M, Town
+from sitl.world import Town
 
 # Ground texture resolution: 4 cm texels keep the 8 cm centre line 2 texels wide; town1 is then
 # 3200 x 2300 texels (22 MB per weather).
@@ -82,8 +82,27 @@ class CameraParams:
 
 # --------------------------------------------------------------------------- ground texture
 
-# Class labels of the ground raster.
-GRASS, KERB, ASPHALT, MARKING = 0, 1, 2, 3
+# Class labels of the ground raster (a town's style picks which it uses: town3 has yellow lines, striped kerbs).
+GRASS, KERB, ASPHALT, MARKING, MARKING_YELLOW, KERB_RED = 0, 1, 2, 3, 4, 5
+KERB_STRIPE_M = 0.3  # red-and-white kerb blocks (1/5 of a 1.5 m block)
+DOUBLE_LINE_GAP_M = 0.05  # between the two lines of a double solid centre line
+
+STYLE_KEYS = {"centre_line": ("dashed", "double_solid"), "centre_colour": ("white", "yellow"),
+              "edge_lines": (True, False), "kerb": ("plain", "striped"), "objects": ("avenue", "industrial")}
+
+
+def town_style(town: Town) -> Dict:
+    """The town's looks (``style`` in its JSON) with town1's defaults; a bad value fails by name."""
+    style = {"centre_line": "dashed", "centre_colour": "white", "edge_lines": True, "kerb": "plain",
+             "objects": "avenue", "asphalt_scale": (1.0, 1.0, 1.0), "grass_scale": (1.0, 1.0, 1.0),
+             "asphalt_noise_scale": 1.0}
+    for k, v in dict(getattr(town, "style", {}) or {}).items():
+        if k not in style:
+            raise ValueError("%s: style key %r: use %s" % (town.where, k, ", ".join(sorted(style))))
+        if k in STYLE_KEYS and v not in STYLE_KEYS[k]:
+            raise ValueError("%s: style %s=%r: use one of %s" % (town.where, k, v, STYLE_KEYS[k]))
+        style[k] = tuple(float(x) for x in v) if k.endswith("_scale") and k != "asphalt_noise_scale" else v
+    return style
 
 
 def _seed(*parts) -> int:
@@ -114,15 +133,17 @@ class Prism:
 
 
 def roadside_objects(town: Town) -> List[Prism]:
-    """Trees, street-light poles and buildings beside the roads, placed deterministically per town."""
+    """Objects beside the roads, placed deterministically per town: trees, street-light poles and houses
+    (style ``avenue``, town1/town2) or hedges, bollards and warehouses (``industrial``, town3)."""
     rng = np.random.default_rng(_seed("objects", town.name))
     out: List[Prism] = []
-    clear = ROAD_WIDTH_M / 2.0 + KERB_WIDTH_M + 0.5
+    half_road = town.road_width_m / 2.0 + town.kerb_width_m  # centreline to the kerb's outer edge
+    clear = half_road + 0.5
 
     def free(x, y, r) -> bool:
         if town.road_distance(x, y)[0] < clear + r:
             return False
-        return all(math.hypot(x - p[0], y - p[1]) > INTERSECTION_RADIUS_M + 2.0 + r for p in town.nodes.values())
+        return all(math.hypot(x - p[0], y - p[1]) > town.intersection_radius_m + 2.0 + r for p in town.nodes.values())
 
     placed: List[Tuple[float, float, float]] = []
 
@@ -132,6 +153,8 @@ def roadside_objects(town: Town) -> List[Prism]:
         placed.append((x, y, r))
         return True
 
+    if town_style(town)["objects"] == "industrial":
+        return _industrial_objects(town, rng, half_road, add_if_free)
     for road in town.roads:
         pts = road.centre
         h = np.arctan2(*np.gradient(pts, axis=0).T[::-1])
@@ -141,7 +164,7 @@ def roadside_objects(town: Town) -> List[Prism]:
             u = float(rng.uniform(2.0, 8.0))
             while u < road.length_m - 2.0:
                 i = int(np.searchsorted(s, u))
-                off = side * (ROAD_WIDTH_M / 2.0 + KERB_WIDTH_M + rng.uniform(1.2, 3.5))
+                off = side * (half_road + rng.uniform(1.2, 3.5))
                 x, y = pts[i, 0] - off * math.sin(h[i]), pts[i, 1] + off * math.cos(h[i])
                 crown = float(rng.uniform(0.35, 0.7))
                 if add_if_free(x, y, crown):
@@ -156,7 +179,7 @@ def roadside_objects(town: Town) -> List[Prism]:
                 u = 7.5
                 while u < road.length_m - 4.0:
                     i = int(np.searchsorted(s, u))
-                    off = ROAD_WIDTH_M / 2.0 + KERB_WIDTH_M + 0.5
+                    off = half_road + 0.5
                     x, y = pts[i, 0] - off * math.sin(h[i]), pts[i, 1] + off * math.cos(h[i])
                     if add_if_free(x, y, 0.0):
                         out.append(Prism(x, y, 0.03, 0.03, float(h[i]), 0.0, 1.4, (120, 120, 125)))
@@ -166,13 +189,57 @@ def roadside_objects(town: Town) -> List[Prism]:
             while u < road.length_m - 4.0:
                 i = int(np.searchsorted(s, u))
                 hl, hw = float(rng.uniform(1.2, 2.5)), float(rng.uniform(1.0, 2.0))
-                off = side * (ROAD_WIDTH_M / 2.0 + KERB_WIDTH_M + rng.uniform(5.0, 9.0) + hw)
+                off = side * (half_road + rng.uniform(5.0, 9.0) + hw)
                 x, y = pts[i, 0] - off * math.sin(h[i]), pts[i, 1] + off * math.cos(h[i])
                 if add_if_free(x, y, math.hypot(hl, hw)):
                     shade = rng.integers(110, 200, size=3)
                     out.append(Prism(x, y, hl, hw, float(h[i]), 0.0, float(rng.uniform(1.2, 2.6)),
                                      (int(shade[0]), int(shade[1]), int(shade[2]))))
                 u += float(rng.uniform(6.0, 12.0))
+    return out
+
+
+def _industrial_objects(town: Town, rng, half_road: float, add_if_free) -> List[Prism]:
+    """town3's roadside: clipped hedges 0.8-2 m behind the kerb (long low boxes), white bollards with a red
+    top every 4-6 m at the kerb, and warehouses / container stacks (long, flat-roofed, blue, grey, orange)."""
+    out: List[Prism] = []
+    for road in town.roads:
+        pts = road.centre
+        h = np.arctan2(*np.gradient(pts, axis=0).T[::-1])
+        s = road.s
+        for side in (1.0, -1.0):
+            def at(u: float, off: float):
+                i = int(np.searchsorted(s, u))
+                return pts[i, 0] - side * off * math.sin(h[i]), pts[i, 1] + side * off * math.cos(h[i]), float(h[i])
+
+            u = float(rng.uniform(1.0, 5.0))
+            while u < road.length_m - 3.0:  # hedges: 0.6-1.6 m long pieces, gaps between rows
+                run = float(rng.uniform(3.0, 9.0))
+                off = half_road + float(rng.uniform(1.0, 2.2))
+                g = int(rng.integers(55, 95))
+                v = u
+                while v < min(u + run, road.length_m - 3.0):
+                    x, y, hh = at(v, off)
+                    if add_if_free(x, y, 0.35):
+                        out.append(Prism(x, y, 0.4, 0.22, hh, 0.0, 0.35, (30, g, 35)))
+                    v += 0.8
+                u += run + float(rng.uniform(3.0, 8.0))
+            if side < 0:
+                u = 2.5
+                while u < road.length_m - 2.5:  # bollards at the kerb
+                    x, y, hh = at(u, half_road + 0.5)
+                    if add_if_free(x, y, 0.0):
+                        out.append(Prism(x, y, 0.025, 0.025, hh, 0.0, 0.16, (235, 235, 235)))
+                        out.append(Prism(x, y, 0.026, 0.026, hh, 0.16, 0.2, (40, 40, 200)))
+                    u += float(rng.uniform(4.0, 6.0))
+            u = float(rng.uniform(3.0, 8.0))
+            while u < road.length_m - 4.0:  # warehouses and container stacks, set back 4-7 m
+                hl, hw = float(rng.uniform(2.5, 5.0)), float(rng.uniform(1.2, 2.2))
+                x, y, hh = at(u, half_road + float(rng.uniform(4.0, 7.0)) + hw)
+                if add_if_free(x, y, math.hypot(hl, hw)):
+                    colour = [(150, 90, 40), (130, 130, 135), (40, 110, 210), (60, 60, 150)][int(rng.integers(0, 4))]
+                    out.append(Prism(x, y, hl, hw, hh, 0.0, float(rng.uniform(0.6, 1.4)), colour))
+                u += float(rng.uniform(8.0, 14.0))
     return out
 
 
@@ -188,6 +255,9 @@ class GroundTexture:
     """The top-down raster of a town in one weather: BGR pyramid plus the class labels."""
 
     def __init__(self, town: Town, weather: Weather, objects: List[Prism]) -> None:
+        style = town_style(town)
+        road_w, kerb_w = town.road_width_m, town.kerb_width_m
+        disc_r, trim = town.intersection_radius_m, town.intersection_trim_m
         x0, y0, x1, y1 = town.bounds_m
         self.x0, self.y1 = x0, y1
         w = int(math.ceil((x1 - x0) / TEXEL_M))
@@ -202,47 +272,69 @@ class GroundTexture:
         def width_px(m: float) -> int:
             return max(1, int(round(m / TEXEL_M)))
 
-        for cls, extra in ((KERB, KERB_WIDTH_M), (ASPHALT, 0.0)):
+        def dashes(pts: np.ndarray, s: np.ndarray, on_m: float, off_m: float, cls: int, w_px: int) -> None:
+            on = ((s - s[0]) % (on_m + off_m)) < on_m
+            starts = np.flatnonzero(np.diff(np.concatenate([[0], on.astype(np.int8)])) == 1)
+            ends = np.flatnonzero(np.diff(np.concatenate([on.astype(np.int8), [0]])) == -1)
+            for a, b in zip(starts, ends):
+                if b > a:
+                    cv2.polylines(self.labels, [px(pts[a:b + 1])], False, cls, w_px, cv2.LINE_8, shift)
+
+        for cls, extra in ((KERB, kerb_w), (ASPHALT, 0.0)):
             for road in town.roads:
-                cv2.polylines(self.labels, [px(road.centre)], False, cls, width_px(ROAD_WIDTH_M + 2 * extra),
+                cv2.polylines(self.labels, [px(road.centre)], False, cls, width_px(road_w + 2 * extra),
                               cv2.LINE_8, shift)
+                if cls == KERB and style["kerb"] == "striped":  # red blocks between the white ones, each side
+                    hd = np.arctan2(*np.gradient(road.centre, axis=0).T[::-1])
+                    normal = np.stack([-np.sin(hd), np.cos(hd)], axis=1)
+                    for side in (1.0, -1.0):  # along the kerb's middle; the round caps add a kerb width
+                        line = road.centre + side * (road_w + kerb_w) / 2.0 * normal
+                        dashes(line, road.s, KERB_STRIPE_M - kerb_w, KERB_STRIPE_M + kerb_w, KERB_RED,
+                               width_px(kerb_w))
             for p in town.nodes.values():
                 c = px(np.asarray([p]))[0]
-                cv2.circle(self.labels, (int(c[0]), int(c[1])), int((INTERSECTION_RADIUS_M + extra) / TEXEL_M
+                cv2.circle(self.labels, (int(c[0]), int(c[1])), int((disc_r + extra) / TEXEL_M
                                                                     * (1 << shift)), cls, -1, cv2.LINE_8, shift)
         # Lane markings, stopped short of the intersections.
+        line_cls = MARKING_YELLOW if style["centre_colour"] == "yellow" else MARKING
         for road in town.roads:
-            keep = (road.s > INTERSECTION_TRIM_M + 0.3) & (road.s < road.length_m - INTERSECTION_TRIM_M - 0.3)
+            keep = (road.s > trim + 0.3) & (road.s < road.length_m - trim - 0.3)
             centre = road.centre[keep]
             s = road.s[keep]
             if len(centre) < 2:
                 continue
-            dash = ((s - s[0]) % (DASH_M + GAP_M)) < DASH_M
-            starts = np.flatnonzero(np.diff(np.concatenate([[0], dash.astype(np.int8)])) == 1)
-            ends = np.flatnonzero(np.diff(np.concatenate([dash.astype(np.int8), [0]])) == -1)
-            for a, b in zip(starts, ends):
-                if b > a:
-                    cv2.polylines(self.labels, [px(centre[a:b + 1])], False, MARKING, width_px(CENTRE_LINE_M),
-                                  cv2.LINE_8, shift)
             hd = np.arctan2(*np.gradient(centre, axis=0).T[::-1])
             normal = np.stack([-np.sin(hd), np.cos(hd)], axis=1)
-            for side in (1.0, -1.0):
-                edge = centre + side * (ROAD_WIDTH_M / 2.0 - 0.1) * normal
-                cv2.polylines(self.labels, [px(edge)], False, MARKING, width_px(EDGE_LINE_M), cv2.LINE_8, shift)
+            if style["centre_line"] == "double_solid":
+                for side in (1.0, -1.0):
+                    line = centre + side * (DOUBLE_LINE_GAP_M + EDGE_LINE_M) / 2.0 * normal
+                    cv2.polylines(self.labels, [px(line)], False, line_cls, width_px(EDGE_LINE_M), cv2.LINE_8, shift)
+            else:
+                dashes(centre, s, DASH_M, GAP_M, line_cls, width_px(CENTRE_LINE_M))
+            if style["edge_lines"]:
+                for side in (1.0, -1.0):
+                    edge = centre + side * (road_w / 2.0 - 0.1) * normal
+                    cv2.polylines(self.labels, [px(edge)], False, MARKING, width_px(EDGE_LINE_M), cv2.LINE_8, shift)
 
         rng = np.random.default_rng(_seed("texture", town.name, weather.name))
         # Colour per class from look-up tables; grain = per-texel noise plus low-frequency blotches
         # (upscaled coarse noise), the same on the three channels (brightness, not hue, varies).
-        base = np.array([weather.grass_bgr, weather.kerb_bgr, weather.asphalt_bgr, weather.marking_bgr], np.float32)
-        fine_amp = np.array([weather.grass_noise, 4.0, weather.asphalt_noise, 3.0], np.float32)
-        coarse_amp = fine_amp * np.array([1.5, 0.8, 0.8, 0.8], np.float32)
+        marking = np.asarray(weather.marking_bgr, np.float32)
+        kerb = np.asarray(weather.kerb_bgr, np.float32)
+        base = np.array([np.asarray(weather.grass_bgr, np.float32) * np.asarray(style["grass_scale"], np.float32),
+                         kerb, np.asarray(weather.asphalt_bgr, np.float32) * np.asarray(style["asphalt_scale"], np.float32),
+                         marking, marking * np.array([0.2, 0.75, 0.95], np.float32),  # yellow paint
+                         np.array([0.25, 0.25, 0.95], np.float32) * float(kerb.mean())], np.float32)  # red kerb block
+        fine_amp = np.array([weather.grass_noise, 4.0, weather.asphalt_noise * float(style["asphalt_noise_scale"]),
+                             3.0, 3.0, 4.0], np.float32)
+        coarse_amp = fine_amp * np.array([1.5, 0.8, 0.8, 0.8, 0.8, 0.8], np.float32)
         grain = rng.standard_normal((h, w), dtype=np.float32)
         grain *= fine_amp[self.labels]
         coarse = cv2.resize(rng.standard_normal((h // 25 + 2, w // 25 + 2), dtype=np.float32), (w, h),
                             interpolation=cv2.INTER_CUBIC)
         grain += coarse * coarse_amp[self.labels]
         lut = np.zeros((1, 256, 3), np.uint8)
-        lut[0, :4] = np.clip(base, 0, 255).astype(np.uint8)
+        lut[0, :len(base)] = np.clip(base, 0, 255).astype(np.uint8)
         img = cv2.LUT(cv2.merge([self.labels] * 3), lut).astype(np.float32)  # 10x faster than base[labels]
         img += grain[..., None]
         if weather.wetness > 0:
@@ -255,12 +347,12 @@ class GroundTexture:
         self.levels = [img.astype(np.uint8)]
         for _ in range(PYRAMID_LEVELS - 1):
             self.levels.append(cv2.pyrDown(self.levels[-1]))
-        self.grass_bgr = tuple(int(v) for v in np.clip(np.asarray(weather.grass_bgr) * tint, 0, 255))
+        self.grass_bgr = tuple(int(v) for v in np.clip(base[GRASS] * tint, 0, 255))
 
     def _puddles(self, img: np.ndarray, rng, weather: Weather) -> None:
         """Wet tarmac: darker, with puddles that mirror the sky's horizon colour; markings fade."""
         h, w = self.labels.shape
-        road = (self.labels == ASPHALT) | (self.labels == MARKING)
+        road = (self.labels == ASPHALT) | (self.labels == MARKING) | (self.labels == MARKING_YELLOW)
         mask = np.zeros((h, w), np.uint8)
         n = int(weather.wetness * h * w / 1500)
         cx = rng.integers(0, w, n)

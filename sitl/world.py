@@ -89,16 +89,18 @@ def resample(pts: np.ndarray, step_m: float) -> np.ndarray:
     return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)
 
 
-def fillet_polyline(corners: np.ndarray, radius_m: float, step_m: float = SAMPLE_STEP_M,
+def fillet_polyline(corners: np.ndarray, radius_m, step_m: float = SAMPLE_STEP_M,
                     keep_straight_m: float = 0.0) -> np.ndarray:
     """Dense polyline through ``corners`` with each interior corner replaced by a circular arc.
 
-    The radius shrinks where the segments are too short for it; the first and last ``keep_straight_m``
-    of the polyline stay straight (the approach to an intersection).
+    ``radius_m``: one radius, or one per corner (``radius_m[i]`` for ``corners[i]``). The radius shrinks where the segments are too short for it; the first and last
+    ``keep_straight_m`` of the polyline stay straight (the approach to an intersection).
     """
     out = [corners[0]]
     n = len(corners)
+    radii = [float(radius_m)] * n if np.isscalar(radius_m) else [float(r) for r in radius_m]
     for i in range(1, n - 1):
+        radius_i = radii[i]
         p0, p1, p2 = corners[i - 1], corners[i], corners[i + 1]
         d_in, d_out = _unit(p1 - p0), _unit(p2 - p1)
         turn = math.atan2(d_in[0] * d_out[1] - d_in[1] * d_out[0], float(np.dot(d_in, d_out)))
@@ -109,7 +111,7 @@ def fillet_polyline(corners: np.ndarray, radius_m: float, step_m: float = SAMPLE
         len_out = np.linalg.norm(p2 - p1) - (keep_straight_m if i == n - 2 else 0.0)
         avail_in = len_in if i == 1 else 0.5 * np.linalg.norm(p1 - p0)
         avail_out = len_out if i == n - 2 else 0.5 * np.linalg.norm(p2 - p1)
-        t = min(radius_m * math.tan(abs(turn) / 2.0), max(0.0, avail_in), max(0.0, avail_out))
+        t = min(radius_i * math.tan(abs(turn) / 2.0), max(0.0, avail_in), max(0.0, avail_out))
         r = t / math.tan(abs(turn) / 2.0)
         a = p1 - d_in * t
         left = np.array([-d_in[1], d_in[0]])
@@ -184,6 +186,7 @@ class Road:
     b: str
     centre: np.ndarray = field(repr=False)  # (N, 2) dense centreline, a -> b
     s: np.ndarray = field(repr=False)  # (N,) arclength
+    lane_width_m: float = LANE_WIDTH_M  # the town's (``Town.lane_width_m``)
 
     @property
     def length_m(self) -> float:
@@ -192,7 +195,7 @@ class Road:
     def lane(self, forward: bool) -> np.ndarray:
         """Centre of the lane driven in this direction (forward = a -> b), ordered along travel."""
         pts = self.centre if forward else self.centre[::-1]
-        return offset_right(pts, LANE_WIDTH_M / 2.0)
+        return offset_right(pts, self.lane_width_m / 2.0)
 
 
 @dataclass(frozen=True)
@@ -243,6 +246,25 @@ class Town:
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise UserError("%s: malformed town file (%s): see sitl/towns/town1.json for the format"
                             % (self.where, exc)) from None
+        # Road geometry (town1/town2 use the module defaults; town3 its own): lane width, kerb, curve radius.
+        geo = dict(spec.get("geometry", {}))
+        try:
+            self.lane_width_m = float(geo.get("lane_width_m", LANE_WIDTH_M))
+            self.kerb_width_m = float(geo.get("kerb_width_m", KERB_WIDTH_M))
+            self.curve_radius_m = float(geo.get("curve_radius_m", CURVE_RADIUS_M))
+        except (TypeError, ValueError) as exc:
+            raise UserError("%s: geometry %r (%s): give numbers in metres" % (self.where, geo, exc)) from None
+        if not (0.8 <= self.lane_width_m <= 2.0 and 0.0 < self.kerb_width_m <= 0.5 and self.curve_radius_m >= 2.0):
+            raise UserError("%s: geometry lane_width_m %g (0.8..2), kerb_width_m %g (0..0.5), curve_radius_m %g "
+                            "(>= 2): the truck is 0.6 m wide and turns 0.85 m at full lock"
+                            % (self.where, self.lane_width_m, self.kerb_width_m, self.curve_radius_m))
+        self.road_width_m = 2.0 * self.lane_width_m
+        # Scaled from town1's: the lane starts one road width from the node; the asphalt disc keeps the same
+        # margin around a right turn.
+        self.intersection_trim_m = self.road_width_m
+        self.intersection_radius_m = INTERSECTION_RADIUS_M * self.road_width_m / ROAD_WIDTH_M
+        # Looks (sitl/render.py): markings, kerb, surface colours, roadside objects; {} = town1's.
+        self.style: Dict = dict(spec.get("style", {}))
         self.frame = LocalFrame(self.home_lat_deg, self.home_lon_deg)
         self.nodes, self.roads = self._build(raw_nodes, raw_edges)
         self._adj: Dict[str, List[Tuple[int, bool]]] = {n: [] for n in self.nodes}
@@ -271,7 +293,14 @@ class Town:
                 if n not in nodes:
                     raise UserError("%s: edge %s-%s names unknown node %s: add it to nodes" % (self.where, a, b, n))
         # Fold bends (degree-2 nodes) into their roads as rounded corners.
-        chains = [[a] + [("via", p) for p in via] + [b] for a, b, via in edges]
+        # A via point is [x, y] or [x, y, radius_m] (that curve's own radius, tighter or wider than the town's).
+        for a, b, via in edges:
+            for p in via:
+                if p.shape not in ((2,), (3,)) or (p.shape == (3,) and not p[2] >= 1.0):
+                    raise UserError("%s: edge %s-%s via point %s: use [x, y] or [x, y, radius_m >= 1]"
+                                    % (self.where, a, b, p.tolist()))
+        chains = [[a] + [("via", p[:2], float(p[2]) if len(p) == 3 else self.curve_radius_m) for p in via] + [b]
+                  for a, b, via in edges]
         while True:
             degree: Dict[str, int] = {}
             for c in chains:
@@ -289,7 +318,7 @@ class Town:
                 c1 = c1[::-1]
             if c2[0] != bend:
                 c2 = c2[::-1]
-            merged = c1[:-1] + [("via", nodes[bend])] + c2[1:]
+            merged = c1[:-1] + [("via", nodes[bend], self.curve_radius_m)] + c2[1:]
             chains = [c for i, c in enumerate(chains) if i not in pair] + [merged]
         degree = {}
         for c in chains:
@@ -302,9 +331,10 @@ class Town:
         keep = {n: p for n, p in nodes.items() if n in degree}
         roads = []
         for c in sorted(chains, key=lambda c: (c[0], c[-1])):
-            corners = np.array([keep[c[0]]] + [p for _, p in c[1:-1]] + [keep[c[-1]]])
-            centre = fillet_polyline(corners, CURVE_RADIUS_M, keep_straight_m=INTERSECTION_TRIM_M + 0.5)
-            roads.append(Road(len(roads), c[0], c[-1], centre, cumulative_length(centre)))
+            corners = np.array([keep[c[0]]] + [v[1] for v in c[1:-1]] + [keep[c[-1]]])
+            radii = [self.curve_radius_m] + [v[2] for v in c[1:-1]] + [self.curve_radius_m]
+            centre = fillet_polyline(corners, radii, keep_straight_m=self.intersection_trim_m + 0.5)
+            roads.append(Road(len(roads), c[0], c[-1], centre, cumulative_length(centre), self.lane_width_m))
         return keep, roads
 
     def _make_places(self) -> Dict[str, Place]:
@@ -346,7 +376,7 @@ class Town:
         (offset from the centre of the lane of its direction of travel, + = left; in the opposite lane;
         inside an intersection, where lanes are not defined and the offset is NaN)."""
         for p in self.nodes.values():
-            if math.hypot(x_m - p[0], y_m - p[1]) <= INTERSECTION_RADIUS_M:
+            if math.hypot(x_m - p[0], y_m - p[1]) <= self.intersection_radius_m:
                 return float("nan"), False, True
         _, ri, lateral = self.road_distance(x_m, y_m)
         road = self.roads[ri]
@@ -356,7 +386,7 @@ class Town:
         forward = math.cos(yaw_rad) * t[0] + math.sin(yaw_rad) * t[1] >= 0.0  # driving a -> b
         # lateral is + left of a -> b; the lane of a -> b is centred half a lane to its right.
         across = lateral if forward else -lateral
-        offset = across + LANE_WIDTH_M / 2.0
+        offset = across + self.lane_width_m / 2.0
         return float(offset), bool(across > 0.0), False
 
     def on_road(self, x_m: float, y_m: float) -> bool:
@@ -376,9 +406,9 @@ class Town:
 
     def on_road_exact(self, x_m: float, y_m: float) -> bool:
         for p in self.nodes.values():
-            if math.hypot(x_m - p[0], y_m - p[1]) <= INTERSECTION_RADIUS_M:
+            if math.hypot(x_m - p[0], y_m - p[1]) <= self.intersection_radius_m:
                 return True
-        return self.road_distance(x_m, y_m)[0] <= ROAD_WIDTH_M / 2.0
+        return self.road_distance(x_m, y_m)[0] <= self.road_width_m / 2.0
 
     def _rasterise(self) -> np.ndarray:
         import cv2
@@ -394,11 +424,11 @@ class Town:
             return np.round((uv - 0.5) * (1 << shift)).astype(np.int32)  # cell centres
 
         for r in self.roads:
-            cv2.polylines(mask, [px(r.centre)], False, 1, max(1, int(round(ROAD_WIDTH_M / ROAD_MASK_M))),
+            cv2.polylines(mask, [px(r.centre)], False, 1, max(1, int(round(self.road_width_m / ROAD_MASK_M))),
                           cv2.LINE_8, shift)
         for p in self.nodes.values():
             c = px(np.asarray([p]))[0]
-            cv2.circle(mask, (int(c[0]), int(c[1])), int(INTERSECTION_RADIUS_M / ROAD_MASK_M * (1 << shift)), 1, -1,
+            cv2.circle(mask, (int(c[0]), int(c[1])), int(self.intersection_radius_m / ROAD_MASK_M * (1 << shift)), 1, -1,
                        cv2.LINE_8, shift)
         return mask
 
@@ -496,8 +526,8 @@ class Route:
             road = town.roads[ri]
             lane = self._lane_piece(road, fwd, s0, s1)
             su = cumulative_length(lane)
-            lo = INTERSECTION_TRIM_M if i > 0 else 0.0
-            hi = su[-1] - (INTERSECTION_TRIM_M if i < len(self.legs) - 1 else 0.0)
+            lo = town.intersection_trim_m if i > 0 else 0.0
+            hi = su[-1] - (town.intersection_trim_m if i < len(self.legs) - 1 else 0.0)
             pieces.append(lane[(su >= lo) & (su <= hi)])
             wp_pieces.append(lane)
         path = [pieces[0]]
@@ -530,8 +560,8 @@ class Route:
         is_corner: List[Optional[CommandCode]] = []
         for i, lane in enumerate(wp_pieces):
             su = cumulative_length(lane)
-            lo = INTERSECTION_TRIM_M if i > 0 else 0.0
-            hi = su[-1] - (INTERSECTION_TRIM_M if i < len(self.legs) - 1 else 0.0)
+            lo = town.intersection_trim_m if i > 0 else 0.0
+            hi = su[-1] - (town.intersection_trim_m if i < len(self.legs) - 1 else 0.0)
             part = lane[(su >= lo) & (su <= hi)]
             if len(part) < 2:
                 part = lane[[0, -1]]
