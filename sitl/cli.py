@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--weathers", default="train", help="comma list, or train / test / all; default %(default)s")
     b.add_argument("--tasks", default="", help="comma list of the suite's tasks to run; default all")
     b.add_argument("--episodes-per-task", type=int, default=5)
-    b.add_argument("--time-limit", type=float, help="seconds per episode (default: route length / 0.5 m/s + 10 s)")
+    b.add_argument("--time-limit", type=float, help="seconds per episode (default: 2 x the expert's time on the episode + 10 s)")
     b.add_argument("--out", required=True, help="folder for bench.json and bench.md")
     b.add_argument("--seed", type=int, default=0)
     add_config_args(b, default_vehicle="sim")
@@ -90,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--town", default="town1")
     r.add_argument("--route", default="default")
     r.add_argument("--out", required=True, help=".waypoints file to write")
+    r.add_argument("--expert-json", default="",
+                   help="also drive the route with the expert (as sitl bench does, no camera) and write its time "
+                        "to the goal here (drive --sim reports its pace against it)")
+    r.add_argument("--vehicle", default="sim", help="vehicle config for --expert-json's limits; default %(default)s")
     r.add_argument("-v", "--verbose", action="count", default=0)
 
     m = sub.add_parser("map", help="top-down town image + its georeference (map.png, map.json)")
@@ -259,9 +263,11 @@ def main_bench(args: argparse.Namespace) -> int:
     weathers = [w.name for w in parse_weathers(args.weathers)]
 
     def progress(e) -> None:
-        print("%-10s %-6s %-18s %s -> %s: %-8s %.1f/%.1f m in %.1f s sim (%.1f s wall)" % (
-            e.task, e.town, e.weather, e.start, e.goal, e.outcome, e.progress_m, e.route_length_m, e.sim_s,
-            e.wall_s), flush=True)
+        pace = "pace %.2f" % e.pace if e.pace is not None else "pace -"
+        print("%-10s %-6s %-18s %s -> %s: %-8s %.1f/%.1f m in %.1f s sim (%.1f s wall), %s (%.2f m/s, expert "
+              "%s m/s in %s s)" % (
+                  e.task, e.town, e.weather, e.start, e.goal, e.outcome, e.progress_m, e.route_length_m, e.sim_s,
+                  e.wall_s, pace, e.mean_speed_mps, e.expert_mean_speed_mps, e.expert_time_s), flush=True)
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     report = run_bench(args.model, suite=args.suite, towns=towns, weathers=weathers, tasks=tasks,
@@ -283,6 +289,21 @@ def main_route(args: argparse.Namespace) -> int:
     write_qgc_wpl(out, to_inference_route(route))
     print("wrote %s: %d waypoints, %.0f m, commands %s" % (out, len(route.waypoints), route.length_m,
                                                            " ".join(c.name for c in route.commands) or "-"))
+    if args.expert_json:
+        import json
+        from dataclasses import asdict
+
+        from inference.config import load_vehicle_config
+        from sitl.expert import drive_reference
+        from sitl.vehicle import VehicleParams
+
+        cfg = load_vehicle_config(args.vehicle, [])
+        ref = drive_reference(town, route, VehicleParams(), speed_limit_mps=cfg.limits.speed_limit_mps,
+                              throttle_cap=cfg.limits.throttle_cap, control_dt_s=1.0 / cfg.loop_rate_hz,
+                              goal_radius_m=cfg.route.acceptance_radius_m)
+        Path(args.expert_json).expanduser().write_text(json.dumps(dict(asdict(ref), route_length_m=round(
+            route.length_m, 2)), indent=2) + "\n", encoding="utf-8")
+        print("expert: %s in %.1f s (%.2f m/s) -> %s" % (ref.outcome, ref.time_s, ref.mean_speed_mps, args.expert_json))
     return 0
 
 
