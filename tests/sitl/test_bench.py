@@ -339,3 +339,28 @@ def test_a_drive_step_is_one_loop_period_of_simulated_time(town, cfg, renderer):
     for _ in range(40):
         ep.drive_step()
     assert ep.sim_s - t0 == pytest.approx(40 / cfg.loop_rate_hz, abs=0.021)
+
+
+def test_lockstep_feeds_a_sequence_model_its_history_at_the_trained_spacing(town, cfg, renderer):
+    """tiny_lstm.onnx was exported with frame_spacing_s 0.1 (T=4); the sim camera runs at 20 fps, so in the
+    lockstep bench each step's input is every second camera frame: 0.1 s of simulated time apart."""
+    import numpy as np
+
+    task = make_tasks(town, "corl2017", 1, seed=0)[0]
+    policy = Policy(ROOT / "tests" / "data" / "tiny_lstm.onnx", cfg.policy)
+    assert policy.meta.frame_spacing_s == pytest.approx(0.1) and cfg.camera.fps == pytest.approx(20.0)
+    seen = []
+    predict = policy.predict
+
+    def spy(x, speed, code):
+        buf = ep.loop._seq
+        newest = buf._timed[-1][0]
+        picked = [next(t for t, f in buf._timed if f is a) for a in buf._pick()]
+        seen.append(np.round(np.array(picked) - newest, 3).tolist())
+        return predict(x, speed, code)
+
+    policy.predict = spy
+    ep = LockstepEpisode(town, get_weather("clear_noon"), task, policy, cfg, renderer=renderer, time_limit_s=2.0)
+    ep.run()
+    assert len(seen) > 20
+    assert seen[-1] == [-0.3, -0.2, -0.1, 0.0]  # not the last four frames (-0.15, -0.1, -0.05, 0)
