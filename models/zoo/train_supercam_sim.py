@@ -193,8 +193,10 @@ def main(argv: List[str] = None) -> int:
             opt.zero_grad(set_to_none=True)
             lo["loss"].backward()
             opt.step()
-            total += float(lo["loss"]) * len(k)
+            total += float(lo["loss"].detach()) * len(k)
             count += len(k)
+            if (s // args.batch_size) % 50 == 0:
+                log.info("epoch %d: %d/%d frames, train loss %.4f", epoch, count, len(order), total / count)
         val = evaluate()
         history.append({"epoch": epoch, "train_loss": total / max(count, 1), "val": val,
                         "epoch_s": time.perf_counter() - t0, "frames": count})
