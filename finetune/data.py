@@ -97,6 +97,25 @@ class FrameSet:
     groups: Tuple[str, ...]  # run folder or "file.h5..file.h5" episode names
     group_hashes: Tuple[str, ...]  # per group: sha256 over its image bytes and label values, in order
     summary: DataSummary
+    # (N,) float64 seconds on each group's own clock (recorded runs: labels.csv t_s; CARLA: game time), NaN
+    # where unknown: sequence models take their history at the spacing in seconds from these.
+    t_s: Optional[np.ndarray] = field(default=None, repr=False)
+
+    def times(self) -> np.ndarray:
+        return self.t_s if self.t_s is not None else np.full(len(self), np.nan)
+
+    def frame_interval_s(self) -> float:
+        """The longest median frame interval of any group (s): the spacing every group's history can be
+        taken at (a 10 fps and a 20 fps run together give 0.1 s). NaN where no group has two timed frames."""
+        t, g = self.times(), self.group
+        out = float("nan")
+        for k in np.unique(g):
+            d = np.diff(t[g == k])
+            d = d[np.isfinite(d) & (d > 0)]
+            if d.size:
+                m = float(np.median(d))
+                out = m if not out >= m else out
+        return out
 
     @property
     def data_hash(self) -> str:
@@ -116,7 +135,8 @@ class FrameSet:
         return FrameSet(images, self.controls[index], self.speed_mps[index], self.command[index],
                         self.perturbed[index], remap[self.group[index]], groups, hashes,
                         summarize(self.command[index], self.perturbed[index], groups, self.summary.issues,
-                                  self.summary.skipped, self.summary.sources, self.summary.examples))
+                                  self.summary.skipped, self.summary.sources, self.summary.examples),
+                        self.times()[index])
 
 
 def combine_hashes(group_hashes: Iterable[str]) -> str:
@@ -175,7 +195,7 @@ class _Collector:
 
     def add(self, image_bgr: np.ndarray, crop_top: int, crop_bottom: int, raw: bytes,
             steer: float, gas: float, brake: float, speed_mps: float, command: int, perturbed: bool,
-            group: int) -> None:
+            group: int, t_s: float = float("nan")) -> None:
         if (len(self.images) + 1) * self.frame_bytes > self.max_bytes:
             raise UserError("the data needs more than --max-memory-mb %.0f MB of preloaded frames: raise it, "
                             "pass --loader stream (frames read from disk) or --max-frames" % (self.max_bytes / 1e6))
@@ -189,7 +209,7 @@ class _Collector:
                                    "frame store would change what the model sees" % err)
             self.checked_roundtrip = True
         self.images.append(np.ascontiguousarray(u8.transpose(1, 2, 0)))  # (H, W, 3)
-        self.labels.append((steer, gas, brake, speed_mps, int(command), bool(perturbed), group))
+        self.labels.append((steer, gas, brake, speed_mps, int(command), bool(perturbed), group, float(t_s)))
         self.hashes[group].update(raw)
         self.hashes[group].update(np.array([steer, gas, brake, speed_mps, command, perturbed], np.float64).tobytes())
 
@@ -206,6 +226,7 @@ class _Collector:
         command = np.array([r[4] for r in lab], np.int64)
         perturbed = np.array([r[5] for r in lab], bool)
         group = np.array([r[6] for r in lab], np.int32)
+        t_s = np.array([r[7] for r in lab], np.float64)
         # Groups that contributed no frame (all rows skipped) are dropped.
         used = np.unique(group)
         remap = np.full(len(self.groups), -1, np.int32)
@@ -218,7 +239,7 @@ class _Collector:
                             tuple(str(i) for i in self.issues[:MAX_EXAMPLES]))
         hashes = tuple(self.hashes[g].hexdigest() for g in used)
         return FrameSet(self.image_store(), controls, speed, command, perturbed, remap[group], groups, hashes,
-                        summary)
+                        summary, t_s)
 
     def image_store(self):
         h, w = int(self.meta.input_height), int(self.meta.input_width)
@@ -246,13 +267,13 @@ class _StreamCollector(_Collector):
         self.refs: List[Tuple[int, int]] = []
 
     def add_ref(self, kind, file, key, crop, row, stamp, steer, gas, brake, speed_mps, command, perturbed,
-                group) -> None:
+                group, t_s: float = float("nan")) -> None:
         f = self.files.get((file, key))
         if f is None:
             f = self.files[(file, key)] = len(self.file_info)
             self.file_info.append((file, int(kind), key, (int(crop[0]), int(crop[1]))))
         self.refs.append((f, int(row)))
-        self.labels.append((steer, gas, brake, speed_mps, int(command), bool(perturbed), group))
+        self.labels.append((steer, gas, brake, speed_mps, int(command), bool(perturbed), group, float(t_s)))
         self.hashes[group].update(stamp)
         self.hashes[group].update(np.array([steer, gas, brake, speed_mps, command, perturbed], np.float64).tobytes())
 
@@ -350,7 +371,8 @@ def _load_run(ref: "GroupRef", col: _Collector, crop: Optional[Tuple[int, int]],
                 col.issue("missing_image", csv_path, line, "%s not found or empty" % frame_path)
                 continue
             col.add_ref(0, str(reader.path), "", (crop_top, crop_bottom), row.frame, np.int64(size).tobytes(),
-                        row.steer, row.throttle, row.brake, row.speed_mps, int(row.command), row.perturbed, group)
+                        row.steer, row.throttle, row.brake, row.speed_mps, int(row.command), row.perturbed, group,
+                        t_s=float(row.t_s))
             continue
         try:
             raw = frame_path.read_bytes()
@@ -362,7 +384,7 @@ def _load_run(ref: "GroupRef", col: _Collector, crop: Optional[Tuple[int, int]],
             col.issue("corrupt_image", csv_path, line, "%s does not decode as a colour image" % frame_path)
             continue
         col.add(image, crop_top, crop_bottom, raw, row.steer, row.throttle, row.brake, row.speed_mps,
-                int(row.command), row.perturbed, group)
+                int(row.command), row.perturbed, group, t_s=float(row.t_s))
 
 
 # -- CARLA CoRL2017 HDF5 -------------------------------------------------------------------------------------
@@ -490,11 +512,12 @@ def _load_carla(ref: "GroupRef", col: _Collector) -> None:
             gas, brake = float(np.clip(t[CARLA_GAS], 0.0, 1.0)), float(np.clip(t[CARLA_BRAKE], 0.0, 1.0))
             if col.lazy:
                 col.add_ref(1, str(path), rgb, (0, 0), i, np.array([n_rows, i], np.int64).tobytes(), steer, gas,
-                            brake, float(t[CARLA_SPEED_KMH]) * KMH_TO_MPS, code, bool(t[CARLA_NOISE] > 0.5), group)
+                            brake, float(t[CARLA_SPEED_KMH]) * KMH_TO_MPS, code, bool(t[CARLA_NOISE] > 0.5), group,
+                            t_s=float(t[CARLA_GAME_TIME_MS]) / 1000.0)
                 continue
             image = np.ascontiguousarray(rgb[i, :, :, ::-1])  # the file is RGB; preprocess takes camera BGR
             col.add(image, 0, 0, rgb[i].tobytes(), steer, gas, brake, float(t[CARLA_SPEED_KMH]) * KMH_TO_MPS,
-                    code, bool(t[CARLA_NOISE] > 0.5), group)
+                    code, bool(t[CARLA_NOISE] > 0.5), group, t_s=float(t[CARLA_GAME_TIME_MS]) / 1000.0)
 
 
 def _count_h5_rows(path: Path) -> int:

@@ -250,7 +250,8 @@ def concat(parts: Sequence[FrameSet]) -> FrameSet:
     return FrameSet(np.concatenate([p.images for p in parts]), np.concatenate([p.controls for p in parts]),
                     np.concatenate([p.speed_mps for p in parts]), command, perturbed,
                     np.concatenate([p.group + o for p, o in zip(parts, offsets)]).astype(np.int32), groups, hashes,
-                    summarize(command, perturbed, groups, dict(issues), dict(skipped), sources, examples))
+                    summarize(command, perturbed, groups, dict(issues), dict(skipped), sources, examples),
+                    np.concatenate([p.times() for p in parts]))
 
 
 def split_raw(path: Path, val_fraction: float, seed: int) -> Tuple[List[GroupRef], List[GroupRef]]:
