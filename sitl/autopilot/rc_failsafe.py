@@ -94,9 +94,9 @@ class RcFailsafeSide:
             return 0.0
         cal = self._rc_cal(ch)
         dz = self._cached(("dz", ch), lambda: self.params.int("RC%d_DZ" % ch, 0))
-        if abs(pwm - cal.pwm_trim) <= dz:
-            return 0.0
-        return pwm_to_value(pwm, cal)
+        if dz <= 0:
+            return pwm_to_value(pwm, cal)
+        return dead_zone_value(pwm, cal, dz)
 
     def rc_update(self, now: int) -> None:
         timeout = self.params.get("RC_OVERRIDE_TIME", 3.0)
@@ -172,3 +172,19 @@ class RcFailsafeSide:
         if self.mode_number != target:
             self.set_mode(target, reason="failsafe")
             self.statustext("Failsafe: %s -> %s" % (kinds, MODES[self.mode_number]), 2)
+
+
+def dead_zone_value(pwm: int, cal: ServoChannel, dz: int) -> float:
+    """RC input with a dead zone as ArduPilot reads it (RC_Channel::pwm_to_angle_dz_trim): zero within
+    trim +- dz, and outside it the distance from the dead zone's edge scaled to the rest of the travel, so
+    full stick is still 1 and a small input past the edge is small (not cut to trim +- dz's value)."""
+    hi, lo = cal.pwm_trim + dz, cal.pwm_trim - dz
+    if pwm > hi and cal.pwm_max > hi:
+        v = (pwm - hi) / float(cal.pwm_max - hi)
+    elif pwm < lo and lo > cal.pwm_min:
+        v = (pwm - lo) / float(lo - cal.pwm_min)
+    else:
+        return 0.0
+    v = max(-1.0, min(1.0, v))
+    return -v if cal.reversed else v
+

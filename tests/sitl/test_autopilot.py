@@ -244,7 +244,8 @@ def test_rc_override_from_mygcs_drives_the_truck(sim):
     for _ in range(100):  # 1 s of 1900 us throttle (= +1 -> full ESC), straight
         _override(g, 1500, 1700)
         g.pump(DT)
-    assert ap.servo_pwm[2] == 1700 and ap.servo_pwm[0] == 1500
+    # RC3_DZ 30 (the sim's default, as ArduPilot's): 1700 is 170 us past the dead zone's edge of 370 -> 0.459.
+    assert ap.servo_pwm[2] == 1684 and ap.servo_pwm[0] == 1500
     assert ap.state.speed_mps > 1.0 and ap.state.x_m > 0.3
     rc = g.fresh("RC_CHANNELS")
     assert rc.chan3_raw == 1700
