@@ -14,7 +14,7 @@ STAMP38 := $(VENV38)/.installed
 TORCH := torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: help setup setup38 browser demo test test-fast test38 bench lint clean
+.PHONY: help setup setup38 browser demo test test-slow test-fast test38 bench lint clean
 
 help:
 	@echo "make demo   - set up .venv and drive the bundled model through the simulated town"
@@ -55,13 +55,19 @@ browser:
 demo: $(STAMP)
 	$(VENV)/bin/drive --sim
 
+# Tests marked slow (each has a faster test of the same behaviour) stay out of make test to keep CI under
+# 30 minutes; make test-slow runs them.
 test: $(STAMP) $(STAMP38) browser
-	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
+	$(VENV)/bin/python -m pytest -m "not slow" $(PYTEST_ARGS)
 	$(MAKE) --no-print-directory test38
+
+test-slow: $(STAMP) $(STAMP38)
+	$(VENV)/bin/python -m pytest -m slow $(PYTEST_ARGS)
+	$(VENV38)/bin/python -m pytest -p no:cacheprovider tests/deploy -m "slow and not needs_torch" $(PYTEST_ARGS)
 
 # The on-vehicle runtime on the TX2's Python (3.8) with only the core dependencies.
 test38: $(STAMP38)
-	$(VENV38)/bin/python -m pytest -p no:cacheprovider tests/firmware_bridge tests/inference tests/deploy -m "not needs_torch" $(PYTEST_ARGS)
+	$(VENV38)/bin/python -m pytest -p no:cacheprovider tests/firmware_bridge tests/inference tests/deploy -m "not needs_torch and not slow" $(PYTEST_ARGS)
 
 test-fast: $(STAMP)
 	$(VENV)/bin/python -m pytest -x -m "not slow and not e2e" $(PYTEST_ARGS)
