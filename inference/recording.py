@@ -145,14 +145,7 @@ class RunWriter:
 
     def write(self, image_bgr: np.ndarray, row: LabelRow) -> LabelRow:
         """Store one frame and its row (frame index assigned when ``row.frame`` is -1); returns the row written."""
-        if self._csv_file.closed:
-            raise RuntimeError("RunWriter.write after close")
-        if row.frame == -1:
-            row = dataclasses.replace(row, frame=self._next)
-        elif row.frame < self._next:
-            raise ValueError(f"frame index {row.frame} already used (next free is {self._next})")
-        if row.source not in SOURCES:
-            raise ValueError(f"source {row.source!r} is not one of {SOURCES}")
+        row = self._checked_row(row, "write")
         ok, buf = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, self._quality])
         if not ok:
             raise ValueError(f"could not JPEG-encode an image of shape {image_bgr.shape!r}")
@@ -161,15 +154,20 @@ class RunWriter:
     def write_jpeg(self, jpeg: bytes, row: LabelRow) -> LabelRow:
         """Like ``write`` for a frame that already is a JPEG (an import): its bytes are kept as they are,
         without a second lossy encode. The caller checks that they decode."""
+        row = self._checked_row(row, "write_jpeg")
+        return self._store(bytes(jpeg), row)
+
+    def _checked_row(self, row: LabelRow, what: str) -> LabelRow:
+        """The row with its frame index assigned (-1 = next free); refuses a used index or an unknown source."""
         if self._csv_file.closed:
-            raise RuntimeError("RunWriter.write_jpeg after close")
+            raise RuntimeError("RunWriter.%s after close" % what)
         if row.frame == -1:
             row = dataclasses.replace(row, frame=self._next)
         elif row.frame < self._next:
             raise ValueError(f"frame index {row.frame} already used (next free is {self._next})")
         if row.source not in SOURCES:
             raise ValueError(f"source {row.source!r} is not one of {SOURCES}")
-        return self._store(bytes(jpeg), row)
+        return row
 
     def _store(self, jpeg: bytes, row: LabelRow) -> LabelRow:
         final = self._frames / (FRAME_NAME % row.frame)
