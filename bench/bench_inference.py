@@ -94,7 +94,7 @@ def _export_cil(out_dir: Path) -> Path:
     return export_onnx(module, out_dir / "cil_full.onnx", provenance={"created": "bench_inference"})
 
 
-def _synthetic_camera(cfg):
+def _synthetic_camera(cfg, prepare=None):
     from inference.camera import CameraSource
 
     class Synthetic(CameraSource):
@@ -122,7 +122,7 @@ def _synthetic_camera(cfg):
         def _release(self):
             pass
 
-    return Synthetic(f"synthetic:640x480@{cfg.fps:g}", cfg)
+    return Synthetic(f"synthetic:640x480@{cfg.fps:g}", cfg, prepare=prepare)
 
 
 def run(duration_s: float = None) -> List[dict]:
@@ -152,7 +152,7 @@ def run(duration_s: float = None) -> List[dict]:
 
 def _measure(cfg, model_path: Path, port: int, duration_s: float, realtime: bool) -> List[dict]:
     from firmware_bridge.link import VehicleLink
-    from inference.drive import DriveLoop, FixedCommand
+    from inference.drive import DriveLoop, FixedCommand, capture_preprocessor
     from inference.policy import Policy
     from inference.preprocess import preprocess
     from inference.types import CommandCode
@@ -187,7 +187,7 @@ def _measure(cfg, model_path: Path, port: int, duration_s: float, realtime: bool
                            str(duration_s + 30.0)], env=env, stdout=subprocess.DEVNULL,
                           stderr=subprocess.DEVNULL)
     link = VehicleLink(cfg.link, cfg.channels)
-    camera = _synthetic_camera(cfg.camera)
+    camera = _synthetic_camera(cfg.camera, capture_preprocessor(policy, cfg))
     try:
         link.connect(15.0)
         link.start()

@@ -55,7 +55,7 @@ def run(segment_s: float = None) -> List[dict]:
     from bench.bench_inference import _AUTOPILOT, _free_udp_port, _pcts, _synthetic_camera
     from firmware_bridge.link import VehicleLink
     from inference.config import load_vehicle_config
-    from inference.drive import DriveLoop, FixedCommand
+    from inference.drive import DriveLoop, FixedCommand, capture_preprocessor
     from inference.policy import Policy
     from inference.web import LiveView
 
@@ -73,7 +73,7 @@ def run(segment_s: float = None) -> List[dict]:
         ap = subprocess.Popen([sys.executable, "-c", _AUTOPILOT, f"udpout:127.0.0.1:{port}", str(total)], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         link = VehicleLink(cfg.link, cfg.channels)
-        camera = _synthetic_camera(cfg.camera)
+        camera = _synthetic_camera(cfg.camera, capture_preprocessor(policy, cfg))
         view = None
         arms = {"A": [], "B": []}
         per_segment: Dict[int, List[float]] = {}

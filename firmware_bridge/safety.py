@@ -104,6 +104,15 @@ def reason_text(reason: Optional[NeutralReason], inputs: SafetyInputs) -> str:
     return reason.value
 
 
+def judge(requested: Controls, previous: Controls, inputs: SafetyInputs) -> Tuple[Controls, Optional[NeutralReason]]:
+    """:func:`safe_controls` and :func:`neutral_cause` from one evaluation of the rules: (applied controls,
+    why they are neutral or None). The drive loop calls this once per step."""
+    cause = _cause(requested, *inputs)
+    if cause is not None:
+        return NEUTRAL, cause
+    return _limited(requested, previous, inputs.limits, inputs.dt_s), None
+
+
 def safe_controls(requested: Controls, previous: Controls, inputs: SafetyInputs) -> Controls:
     """Applied controls for this step.
 
@@ -117,7 +126,7 @@ def safe_controls(requested: Controls, previous: Controls, inputs: SafetyInputs)
     return _limited(requested, previous, inputs.limits, inputs.dt_s)
 
 
-# The keyword forms (inference/drive.py calls these); the same rules as the SafetyInputs forms.
+# The keyword forms (the benchmarks and older callers); the same rules as the SafetyInputs forms.
 
 def apply_safety(requested: Controls, previous: Controls, *, frame_age_s: float, telemetry_age_s: float,
                  link_alive: bool, limits: LimitsConfig, dt_s: float, loop_period_s: float) -> Controls:

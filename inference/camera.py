@@ -14,11 +14,12 @@ raises ``http.client`` errors, a driver may raise anything), is closed and reope
 ``close()``. A finite source (file, folder) that ends without one readable frame sets ``error``; the
 drive loop turns that, and a live source dead for ``camera.dead_timeout_s``, into a one-line error.
 
-``prepare`` (set by the drive loop to the model's preprocess) runs in the capture thread on every
-new frame, after its capture time is stamped, and its result rides along as ``Frame.prepared``: the
-work is done once per frame, while the drive thread waits for the frame, on an image still in cache.
-If it raises, the frame goes out with ``prepared=None`` and the consumer's own preprocess meets the
-error on its thread (where the drive loop's fail-safe is).
+``prepare`` (given when the source is built: the model's ``Preprocessor``, see
+``inference.drive.capture_preprocessor``) runs in the capture thread on every new frame, after its
+capture time is stamped, and the frame goes out as a ``PreparedFrame`` carrying its result: the work is
+done once per frame, while the drive thread waits for the frame, on an image still in cache. If it
+raises, the frame goes out as a plain ``Frame`` and the consumer's own preprocess meets the error on its
+thread (where the drive loop's fail-safe is).
 """
 import logging
 import os
@@ -35,7 +36,8 @@ import numpy as np
 
 from firmware_bridge.errors import UserError
 from inference.config import CameraConfig
-from inference.types import Frame
+from inference.interfaces import PrepareHook
+from inference.types import Frame, PreparedFrame
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +63,8 @@ class CameraSource:
 
     finite = False  # a file or folder: its end is final, not a failure to recover from
 
-    def __init__(self, uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns) -> None:
+    def __init__(self, uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns,
+                 prepare: Optional[PrepareHook] = None) -> None:
         self.uri = uri
         self.cfg = cfg
         self._clock = clock
@@ -77,7 +80,7 @@ class CameraSource:
         self.dropped = 0  # frames overwritten before anyone took them
         self.reopens = 0
         self.failures = 0
-        self.prepare: Optional[Callable[[np.ndarray], np.ndarray]] = None
+        self.prepare = prepare
         self.error = ""  # set when the source can never deliver a frame (see the module docstring)
 
     # ------------------------------------------------------------------ subclass hooks
@@ -156,20 +159,23 @@ class CameraSource:
     # ------------------------------------------------------------------ thread
     def _publish(self, image: np.ndarray, t_source_ns: int) -> None:
         now = self._clock()  # capture time: before ``prepare``, so frame age and latency include it
-        prepared, took = None, 0.0
-        prepare = self.prepare
-        if prepare is not None:
+        prepared = None
+        if self.prepare is not None:
             t = time.perf_counter()
             try:
-                prepared = prepare(image)
-                took = time.perf_counter() - t
+                prepared = self.prepare(image)
             except Exception:  # noqa: BLE001 - the consumer's preprocess raises it on the drive thread
                 log.debug("camera %s: prepare failed", self.uri, exc_info=True)
+            took = time.perf_counter() - t
         with self._cond:
             if self._frame is not None and self._frame.frame_id != self._taken_id:
                 self.dropped += 1
-            self._frame = Frame(image=image, t_mono_ns=now, frame_id=self._next_id, t_source_ns=t_source_ns,
-                                prepared=prepared, prepare_s=took)
+            frame_id = self._next_id
+            if prepared is None:
+                self._frame = Frame(image=image, t_mono_ns=now, frame_id=frame_id, t_source_ns=t_source_ns)
+            else:
+                self._frame = PreparedFrame(image=image, t_mono_ns=now, frame_id=frame_id, t_source_ns=t_source_ns,
+                                            model_input=prepared, prepare_s=took)
             self._next_id += 1
             self.frames += 1
             self._cond.notify_all()
@@ -252,8 +258,8 @@ class OpenCVSource(CameraSource):
     """cv2.VideoCapture: V4L2 device, GStreamer pipeline, or video file."""
 
     def __init__(self, uri: str, target, api: int, cfg: CameraConfig, clock: Clock = time.monotonic_ns,
-                 finite: bool = False) -> None:
-        super().__init__(uri, cfg, clock)
+                 finite: bool = False, prepare: Optional[PrepareHook] = None) -> None:
+        super().__init__(uri, cfg, clock, prepare)
         self._target = target
         self._api = api
         self.finite = finite
@@ -296,8 +302,9 @@ class FolderSource(CameraSource):
 
     finite = True
 
-    def __init__(self, uri: str, folder: Path, cfg: CameraConfig, clock: Clock = time.monotonic_ns) -> None:
-        super().__init__(uri, cfg, clock)
+    def __init__(self, uri: str, folder: Path, cfg: CameraConfig, clock: Clock = time.monotonic_ns,
+                 prepare: Optional[PrepareHook] = None) -> None:
+        super().__init__(uri, cfg, clock, prepare)
         self._folder = folder
         self._files: List[Path] = []
         self._index = 0
@@ -335,8 +342,9 @@ class MjpegSource(CameraSource):
     """An HTTP MJPEG stream (multipart/x-mixed-replace of JPEG parts), parsed here so that the part
     headers are visible: ``X-Timestamp`` (wall-clock seconds), when present, becomes ``Frame.t_source_ns``."""
 
-    def __init__(self, uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns) -> None:
-        super().__init__(uri, cfg, clock)
+    def __init__(self, uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns,
+                 prepare: Optional[PrepareHook] = None) -> None:
+        super().__init__(uri, cfg, clock, prepare)
         self._resp = None
         self._marker = b""
         self._at_part = False  # the boundary line of the next part was already consumed
@@ -452,8 +460,10 @@ def has_gstreamer() -> bool:
     return False
 
 
-def open_camera(uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns) -> CameraSource:
-    """A (not yet started) source for ``uri``; UserError for a URI that cannot work on this machine."""
+def open_camera(uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns,
+                prepare: Optional[PrepareHook] = None) -> CameraSource:
+    """A (not yet started) source for ``uri``; UserError for a URI that cannot work on this machine.
+    ``prepare``: the capture thread's preprocessing (module docstring), None for plain frames."""
     text = str(uri).strip()
     if not text:
         raise UserError("camera source is empty: give --camera (0, /dev/video0, file.mp4, DIR, gst:..., http://...)")
@@ -465,24 +475,24 @@ def open_camera(uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns) -
         if "appsink" not in pipeline:
             # Newest frame only: the appsink drops instead of queueing behind a slow consumer.
             pipeline += " ! videoconvert ! video/x-raw,format=BGR ! appsink drop=true max-buffers=1 sync=false"
-        return OpenCVSource(text, pipeline, cv2.CAP_GSTREAMER, cfg, clock)
+        return OpenCVSource(text, pipeline, cv2.CAP_GSTREAMER, cfg, clock, prepare=prepare)
     if text.startswith(("http://", "https://")):
-        return MjpegSource(text, cfg, clock)
+        return MjpegSource(text, cfg, clock, prepare)
     if text.isdigit():
-        return OpenCVSource(text, int(text), cv2.CAP_V4L2, cfg, clock)
+        return OpenCVSource(text, int(text), cv2.CAP_V4L2, cfg, clock, prepare=prepare)
     p = Path(text).expanduser()
     if text.startswith("/dev/"):
         if not p.exists():
             raise UserError(f"camera {text}: no such device: check the cable and `ls /dev/video*`")
         if not os.access(str(p), os.R_OK):
             raise UserError(f"camera {text}: permission denied: add the user to the video group")
-        return OpenCVSource(text, str(p), cv2.CAP_V4L2, cfg, clock)
+        return OpenCVSource(text, str(p), cv2.CAP_V4L2, cfg, clock, prepare=prepare)
     if p.is_dir():
-        return FolderSource(text, p, cfg, clock)
+        return FolderSource(text, p, cfg, clock, prepare)
     if p.is_file():
         if p.suffix.lower() in IMAGE_SUFFIXES:
             raise UserError(f"camera {text}: a single image is not a camera: give the folder that holds it")
         return OpenCVSource(text, str(p), cv2.CAP_FFMPEG if p.suffix.lower() in VIDEO_SUFFIXES else cv2.CAP_ANY,
-                            cfg, clock, finite=True)
+                            cfg, clock, finite=True, prepare=prepare)
     raise UserError(f"camera {text}: no such file, folder or device: give 0, /dev/video0, file.mp4, DIR, gst:... "
                     "or http://...")

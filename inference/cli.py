@@ -129,7 +129,7 @@ def _drive(args: argparse.Namespace, cfg: VehicleConfig) -> int:
 
 def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int:
     from inference.camera import open_camera
-    from inference.drive import DriveLoop, DryRunLink
+    from inference.drive import DriveLoop, DryRunLink, capture_preprocessor
     from inference.policy import Policy
     from inference.realtime import report as report_scheduling
     from inference.recording import RunWriter
@@ -138,7 +138,7 @@ def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int
     if args.model:
         policy = Policy(args.model, cfg.policy)
         policy.warmup()  # before anything moves: a broken model never reaches the loop
-    camera = open_camera(cfg.camera.source, cfg.camera)
+    camera = open_camera(cfg.camera.source, cfg.camera, prepare=capture_preprocessor(policy, cfg))
 
     link: Any
     if args.dry_run:

@@ -1,16 +1,18 @@
 """The drive loop: newest frame -> policy -> post-processing -> safety -> MAVLink, at the camera rate.
 
-``DriveLoop.step()`` runs the named stages in order::
+``DriveLoop.step()`` runs the named stages in order, each a method of its own::
 
-    sense      newest frame and telemetry, now
-    freshness  frame age, camera stall, telemetry age (stale -> no policy, neutral)
-    command    the route's Command for now (stop -> brake and hold; goal reached -> brake, then the loop ends)
-    policy     preprocess (+ FrameBuffer for sequence models) and one ONNX run
-    post       PostProcessor: thesis 5.4/5.8 rules -> requested Controls
-    safety     firmware_bridge.safety.apply_safety -> applied Controls
-    send       link.send_controls -> what was actually sent (released unless engaged)
-    log        rolling per-stage timings, JSONL run log, ground-station values, recording
+    _sense        newest frame and telemetry, now, time since the last step
+    _freshness    frame age, camera stall, telemetry age -> the step's SafetyInputs
+    _hold_reason  camera stalled, or the safety layer's stale-frame rule (frame_stale): no policy, neutral
+    command       the route's Command for now (stop -> _brake and hold; goal reached -> _brake, then the end)
+    _drive        model input (_model_input: the camera's PreparedFrame or the same Preprocessor here,
+                  + FrameBuffer for sequence models), one ONNX run, PostProcessor (thesis 5.4/5.8 rules)
+    _safety       firmware_bridge.safety.judge, once: applied Controls and the NeutralReason
+    _send         link.send_controls -> what was actually sent (released unless engaged)
+    _log          rolling per-stage timings, JSONL run log, ground-station values, recording, live view
 
+The parts (camera, policy, route, link) are the typed interfaces of inference/interfaces.py.
 ``run()`` only repeats ``step()`` at ``config.loop_rate_hz`` (paced on new camera frames when the rate
 is the camera's) and counts overruns. Any exception inside ``step()`` sends neutral and releases the
 channels first, then logs, then re-raises (the CLI exits non-zero so systemd restarts it).
@@ -29,21 +31,21 @@ import numpy as np
 
 from firmware_bridge.errors import UserError
 from firmware_bridge.pwm import pwm_to_value
-from firmware_bridge.safety import apply_safety, neutral_reason
+from firmware_bridge.safety import NeutralReason, SafetyInputs, frame_stale, judge, reason_text
 from firmware_bridge.types import NEUTRAL, Controls, Telemetry, age_s
 from inference.config import VehicleConfig
+from inference.interfaces import CommandSource, ControlLink, DrivePolicy, FrameSource
 from inference.postprocess import PostProcessor
-from inference.preprocess import FrameBuffer, preprocess
+from inference.preprocess import FrameBuffer, Preprocessor
 from inference.recording import LabelRow, RunWriter
 from inference.route import FixedCommand  # noqa: F401 - re-exported: drive --command, tests, bench
 from inference.route import describe as describe_command
 from inference.route import gcs_values as command_gcs_values
-from inference.types import Command, Frame, Prediction
+from inference.timing import Rolling
+from inference.types import Command, Frame, Prediction, PreparedFrame
 
 log = logging.getLogger(__name__)
 
-# Rolling window for the per-stage percentiles: 10 s at 30 Hz, long enough for a stable p99.
-TIMING_WINDOW = 300
 # Ground-station values (NAMED_VALUE_FLOAT) at 5 Hz: enough to watch, a few hundred bytes/s on a 57600-baud radio.
 GCS_PERIOD_S = 0.2
 # Each snapshot of those values goes out over the next steps, at most this many messages per step: one
@@ -51,39 +53,6 @@ GCS_PERIOD_S = 0.2
 # the loop's slowest step every 0.2 s (the overhead's p99).
 GCS_SENDS_PER_STEP = 2
 STAGES = ("frame_age", "preprocess", "inference", "post", "send", "step", "latency")
-
-
-def _percentile(ordered: List[float], q: float) -> float:
-    """``numpy.percentile``'s default (linear) method on an already sorted list: no array round trip."""
-    pos = (len(ordered) - 1) * q / 100.0
-    lo = int(pos)
-    hi = min(lo + 1, len(ordered) - 1)
-    return ordered[lo] + (ordered[hi] - ordered[lo]) * (pos - lo)
-
-
-class Rolling:
-    """The last ``n`` samples of one timing, in seconds; percentiles on demand (status period, not per step)."""
-
-    def __init__(self, n: int = TIMING_WINDOW) -> None:
-        self._d: Deque[float] = deque(maxlen=n)
-        self.count = 0
-        self.max = 0.0
-
-    def add(self, x: float) -> None:
-        if math.isfinite(x):
-            self._d.append(x)
-            self.count += 1
-            self.max = max(self.max, x)
-
-    def pct(self, q: float) -> float:
-        return self.pcts(q)[0]
-
-    def pcts(self, *qs: float) -> Tuple[float, ...]:
-        """Several percentiles from one sort (a few microseconds for the 300-sample window)."""
-        if not self._d:
-            return tuple(float("nan") for _ in qs)
-        ordered = sorted(self._d)
-        return tuple(_percentile(ordered, q) for q in qs)
 
 
 @dataclass(frozen=True)
@@ -98,7 +67,10 @@ class StepResult:
     requested: Controls
     applied: Controls  # after the safety layer
     sent: Controls  # what the link actually sent (engaged False = released)
-    reason: str  # why the applied controls are neutral ("" when driving)
+    reason: str  # why the applied controls are neutral, for humans ("" when driving)
+    # The safety rule that made them neutral (a stale frame or a stalled camera: STALE_FRAME); None when
+    # driving or when the loop itself chose neutral (route stop, goal, no model, no valid command).
+    cause: Optional[NeutralReason] = None
     fired: Tuple[str, ...] = ()
     stop: bool = False
     timings_s: Dict[str, float] = field(default_factory=dict)
@@ -144,6 +116,22 @@ class DryRunLink:
             self._out.write("release\n")
             self._out.flush()
 
+    def send_named_float(self, name: str, value: float) -> None:
+        """No ground station without MAVLink: nothing to send."""
+
+
+def model_preprocessor(policy: DrivePolicy, config: VehicleConfig) -> Preprocessor:
+    """The one preprocessing of this model on this vehicle (its metadata, the vehicle's crop rows)."""
+    return Preprocessor(policy.meta, config.camera.crop_top, config.camera.crop_bottom)
+
+
+def capture_preprocessor(policy: Optional[DrivePolicy], config: VehicleConfig) -> Optional[Preprocessor]:
+    """The camera's ``prepare`` hook (``open_camera(..., prepare=...)``): the model's preprocessing, run in the
+    capture thread, where there is a model and ``loop.preprocess_in_capture`` is on (the default); else None."""
+    if policy is None or not config.loop.preprocess_in_capture:
+        return None
+    return model_preprocessor(policy, config)
+
 
 def _controls_json(c: Controls) -> Dict[str, Any]:
     return {"steer": _num(c.steer), "throttle": _num(c.throttle), "engaged": bool(c.engaged)}
@@ -159,7 +147,8 @@ class DriveLoop:
     ``policy`` may be None (record-only: the human drives, nothing is overridden).
     """
 
-    def __init__(self, camera, policy, route, link, clock: Callable[[], int] = time.monotonic_ns,
+    def __init__(self, camera: FrameSource, policy: Optional[DrivePolicy], route: Optional[CommandSource],
+                 link: ControlLink, clock: Callable[[], int] = time.monotonic_ns,
                  config: Optional[VehicleConfig] = None, recorder: Optional[RunWriter] = None,
                  run_log: Optional[TextIO] = None, status: Optional[Callable[[str], None]] = None) -> None:
         self.camera = camera
@@ -173,11 +162,20 @@ class DriveLoop:
         cfg = self.config
         self.period_s = 1.0 / cfg.loop_rate_hz
         self.post = PostProcessor(cfg.postprocess, cfg.limits)
-        meta = policy.meta if policy is not None else None
-        # Sequence models get their history at the spacing they were trained on (frame_spacing_s), whatever
-        # the camera's rate: every new frame is pushed with its capture time and the buffer picks from them.
-        self._seq = (FrameBuffer(meta.sequence_length, getattr(meta, "frame_spacing_s", 0.0))
-                     if meta is not None and meta.layout == "NTCHW" else None)
+        # Frames that come without a model input (no capture hook, or it failed) are prepared here, by the
+        # same Preprocessor, into one buffer reused every step (the ONNX run is synchronous; the FrameBuffer
+        # copies it).
+        self._preprocess: Optional[Preprocessor] = None
+        self._x: Optional[np.ndarray] = None
+        self._seq: Optional[FrameBuffer] = None
+        if policy is not None:
+            self._preprocess = model_preprocessor(policy, cfg)
+            self._x = np.empty(self._preprocess.shape, np.float32)
+            meta = policy.meta
+            # Sequence models get their history at the spacing they were trained on (frame_spacing_s), whatever
+            # the camera's rate: every new frame is pushed with its capture time and the buffer picks from them.
+            if meta.layout == "NTCHW":
+                self._seq = FrameBuffer(meta.sequence_length, meta.frame_spacing_s)
         self._run_log = run_log
         self._own_run_log = False
         if run_log is None and cfg.loop.run_log:
@@ -198,15 +196,12 @@ class DriveLoop:
         self._next_status_ns = 0
         self._next_gcs_ns = 0
         self._gcs_pending: List[Tuple[str, float]] = []  # the current snapshot's values not yet sent
-        self._x: Optional[np.ndarray] = None  # preprocess output, reused every step
-        if policy is not None and cfg.loop.preprocess_in_capture and hasattr(camera, "prepare"):
-            camera.prepare = self._prepare
         self._finished = False
         self._speed_mps = float("nan")
         self._step_times: Deque[int] = deque(maxlen=64)  # for the loop rate on the status line
         self._warned_no_rc = False
         # The live view's snapshot handoff (inference.web.LiveView.publish), or None: called once per step
-        # with the step's immutable result, telemetry and frame; it only appends to a deque (~1 us).
+        # with the step's immutable result, telemetry and frame; it only appends to a deque.
         self.publish: Optional[Callable[[StepResult, Telemetry, Optional[Frame]], None]] = None
 
     # ------------------------------------------------------------------ control
@@ -225,11 +220,6 @@ class DriveLoop:
                 log.exception("fail-safe: %s failed", what)
         self._previous = NEUTRAL
 
-    def _prepare(self, image: np.ndarray) -> np.ndarray:
-        """The model input for one frame: the camera's capture thread calls this (a new array each frame)."""
-        cam = self.config.camera
-        return preprocess(image, self.policy.meta, cam.crop_top, cam.crop_bottom)
-
     # ------------------------------------------------------------------ one step
     def step(self) -> StepResult:
         try:
@@ -243,129 +233,153 @@ class DriveLoop:
             raise
 
     def _step(self) -> StepResult:
-        cfg = self.config
         t_start = time.perf_counter()
         timings: Dict[str, float] = {}
-
-        # sense
-        frame: Optional[Frame] = self.camera.latest()
-        tel: Telemetry = self.link.telemetry()
-        now = self.clock()
-        if self._t0_ns == 0:
-            self._t0_ns = now
-        dt_s = (now - self._prev_step_ns) / 1e9 if self._prev_step_ns else self.period_s
-        self._prev_step_ns = now
-
-        # freshness
-        frame_age = (now - frame.t_mono_ns) / 1e9 if frame is not None else math.inf
-        new_frame = frame is not None and frame.frame_id != self._last_frame_id
-        stalled = bool(self.camera.stalled()) or frame is None
-        tel_age = age_s(tel.velocity_t_ns, now)
-        speed = float(tel.ground_speed_mps) if math.isfinite(tel.ground_speed_mps) else float("nan")
-        self._speed_mps = speed
-        self._step_times.append(now)
-        timings["frame_age"] = frame_age
-        reason = ""
-        stale_limit_s = cfg.limits.stale_frame_periods * self.period_s
-        if stalled:
-            self._check_camera_alive(frame, now)
-            reason = "camera stalled"
-        elif frame_age > stale_limit_s:
-            reason = f"stale frame ({frame_age:.3f} s)"
-        if reason:
-            if self._seq is not None:
-                self._seq.reset()  # never mix frames across a gap
-            self.post.reset()
-
-        # command
-        cmd: Optional[Command] = self.route.command(tel, now) if self.route is not None else None
+        frame, tel, now, dt_s = self._sense()
+        new_frame, stalled, inputs = self._freshness(frame, tel, now, dt_s, timings)
+        reason, cause = self._hold_reason(frame, stalled, inputs, now)
+        cmd = self.route.command(tel, now) if self.route is not None else None
         stop = bool(cmd is not None and (cmd.stop or cmd.goal_reached))
-
-        # policy
-        pred: Optional[Prediction] = None
-        requested = NEUTRAL
         if stop:
-            # Brake through the same rules (ESC brake while rolling, nothing at standstill). The goal ends the
-            # run; any other stop (GPS lost, off route) holds the truck until the route clears it.
-            pred = Prediction(steer=0.0, gas=0.0, brake=1.0, speed_pred_mps=0.0, t_mono_ns=now)
-            requested = self.post.apply(pred, speed)
-            why = "goal reached" if cmd.goal_reached else "route stop: %s" % (cmd.reason or "stop")
-            reason = reason or why
-            if cmd.goal_reached:
-                self.stop(why)
+            pred, requested, reason = self._brake(cmd, reason, now)
         elif self.policy is None:
-            reason = reason or "no model (record only)"
+            pred, requested, reason = None, NEUTRAL, reason or "no model (record only)"
         elif cmd is None or not cmd.valid:
-            reason = reason or "no valid command from the route"
-        elif not reason:
-            t = time.perf_counter()
-            x = frame.prepared
-            if x is None:
-                # Into the same buffer every step (the ONNX run is synchronous; the FrameBuffer copies it).
-                if self._x is None:
-                    self._x = np.empty((3, self.policy.meta.input_height, self.policy.meta.input_width), np.float32)
-                x = preprocess(frame.image, self.policy.meta, cfg.camera.crop_top, cfg.camera.crop_bottom,
-                               out=self._x)
-            if self._seq is not None:
-                if new_frame:
-                    self._seq.push(x, (frame.t_source_ns or frame.t_mono_ns) / 1e9)
-                x = self._seq.stacked()
-            # Where the capture thread prepared the input, its cost counts here too (it is on the latency path).
-            timings["preprocess"] = time.perf_counter() - t + frame.prepare_s
-            pred = self.policy.predict(x, speed, cmd.code)
-            timings["inference"] = pred.inference_s
-            # post
-            t = time.perf_counter()
-            requested = self.post.apply(pred, speed)
-            timings["post"] = time.perf_counter() - t
-
-        # safety
-        t = time.perf_counter()
-        applied = apply_safety(requested, self._previous, frame_age_s=frame_age if not stalled else math.inf,
-                               telemetry_age_s=tel_age, link_alive=tel.link_alive, limits=cfg.limits,
-                               dt_s=dt_s, loop_period_s=self.period_s)
-        if not reason and not applied.engaged:
-            reason = neutral_reason(requested, frame_age_s=frame_age, telemetry_age_s=tel_age,
-                                    link_alive=tel.link_alive, limits=cfg.limits, dt_s=dt_s,
-                                    loop_period_s=self.period_s)
-        timings["post"] = timings.get("post", 0.0) + (time.perf_counter() - t)
-
-        # send
-        t = time.perf_counter()
-        sent = self.link.send_controls(applied)
-        t_sent = self.clock()
-        timings["send"] = time.perf_counter() - t
-        if sent is None:
-            sent = applied
-        # The steer rate limit starts from what the servo was really given: after a release (switch off,
-        # link refusal) that is not the policy's last value, so the next engagement ramps from centre.
-        self._previous = applied if sent.engaged else NEUTRAL
-        if frame is not None and new_frame and pred is not None:
-            timings["latency"] = (t_sent - frame.t_mono_ns) / 1e9  # capture -> MAVLink bytes written
+            pred, requested, reason = None, NEUTRAL, reason or "no valid command from the route"
+        elif reason:
+            pred, requested = None, NEUTRAL
+        else:
+            pred, requested = self._drive(frame, new_frame, cmd, timings)
+        applied, reason, cause = self._safety(requested, inputs, reason, cause, timings)
+        sent = self._send(applied, frame if new_frame and pred is not None else None, timings)
         timings["step"] = time.perf_counter() - t_start
-
-        # log
         result = StepResult(t_mono_ns=now, frame_id=frame.frame_id if frame is not None else -1, new_frame=new_frame,
-                            frame_age_s=frame_age, telemetry_age_s=tel_age, command=cmd, prediction=pred,
-                            requested=requested, applied=applied, sent=sent, reason=reason,
-                            fired=self.post.fired if pred is not None else (), stop=stop, timings_s=timings)
+                            frame_age_s=timings["frame_age"], telemetry_age_s=inputs.telemetry_age_s, command=cmd,
+                            prediction=pred, requested=requested, applied=applied, sent=sent, reason=reason,
+                            cause=cause, fired=self.post.fired if pred is not None else (), stop=stop,
+                            timings_s=timings)
         self._log(result, tel, frame)
         if frame is not None:
             self._last_frame_id = frame.frame_id
         self.steps += 1
         return result
 
+    # The stages of ``_step``, in order.
+    def _sense(self) -> Tuple[Optional[Frame], Telemetry, int, float]:
+        """The newest frame and telemetry, now, and the time since the previous step."""
+        frame = self.camera.latest()
+        tel = self.link.telemetry()
+        now = self.clock()
+        if self._t0_ns == 0:
+            self._t0_ns = now
+        dt_s = (now - self._prev_step_ns) / 1e9 if self._prev_step_ns else self.period_s
+        self._prev_step_ns = now
+        return frame, tel, now, dt_s
+
+    def _freshness(self, frame: Optional[Frame], tel: Telemetry, now: int, dt_s: float,
+                   timings: Dict[str, float]) -> Tuple[bool, bool, SafetyInputs]:
+        """(new frame, camera stalled, what the safety layer judges this step by)."""
+        frame_age = (now - frame.t_mono_ns) / 1e9 if frame is not None else math.inf
+        new_frame = frame is not None and frame.frame_id != self._last_frame_id
+        stalled = bool(self.camera.stalled()) or frame is None
+        speed = tel.ground_speed_mps
+        self._speed_mps = float(speed) if math.isfinite(speed) else float("nan")
+        self._step_times.append(now)
+        timings["frame_age"] = frame_age
+        inputs = SafetyInputs(frame_age if not stalled else math.inf, age_s(tel.velocity_t_ns, now), tel.link_alive,
+                              self.config.limits, dt_s, self.period_s)
+        return new_frame, stalled, inputs
+
+    def _hold_reason(self, frame: Optional[Frame], stalled: bool, inputs: SafetyInputs,
+                     now: int) -> Tuple[str, Optional[NeutralReason]]:
+        """Why this step's frame must not reach the policy ("" when it may): a stalled camera or the safety
+        layer's stale-frame rule. Either forgets the sequence history and the steering filter."""
+        if stalled:
+            self._check_camera_alive(frame, now)
+            reason, cause = "camera stalled", NeutralReason.STALE_FRAME
+        elif frame_stale(inputs.frame_age_s, inputs.limits, inputs.loop_period_s):
+            cause = NeutralReason.STALE_FRAME
+            reason = reason_text(cause, inputs)
+        else:
+            return "", None
+        if self._seq is not None:
+            self._seq.reset()  # never mix frames across a gap
+        self.post.reset()
+        return reason, cause
+
+    def _brake(self, cmd: Command, reason: str, now: int) -> Tuple[Prediction, Controls, str]:
+        """The route wants the truck stopped: brake through the same rules (ESC brake while rolling, nothing
+        at standstill). The goal ends the run; any other stop (GPS lost, off route) holds the truck until
+        the route clears it."""
+        pred = Prediction(steer=0.0, gas=0.0, brake=1.0, speed_pred_mps=0.0, t_mono_ns=now)
+        requested = self.post.apply(pred, self._speed_mps)
+        why = "goal reached" if cmd.goal_reached else "route stop: %s" % (cmd.reason or "stop")
+        if cmd.goal_reached:
+            self.stop(why)
+        return pred, requested, reason or why
+
+    def _drive(self, frame: Frame, new_frame: bool, cmd: Command,
+               timings: Dict[str, float]) -> Tuple[Prediction, Controls]:
+        """Model input, one policy run, post-processing."""
+        assert self.policy is not None
+        t = time.perf_counter()
+        x, prepare_s = self._model_input(frame, new_frame)
+        # Where the capture thread prepared the input, its cost counts here too (it is on the latency path).
+        timings["preprocess"] = time.perf_counter() - t + prepare_s
+        pred = self.policy.predict(x, self._speed_mps, cmd.code)
+        timings["inference"] = pred.inference_s
+        t = time.perf_counter()
+        requested = self.post.apply(pred, self._speed_mps)
+        timings["post"] = time.perf_counter() - t
+        return pred, requested
+
+    def _model_input(self, frame: Frame, new_frame: bool) -> Tuple[np.ndarray, float]:
+        """The policy's input for ``frame`` (stacked with its history for sequence models) and the capture
+        thread's preprocessing time (0 where it is done here)."""
+        if isinstance(frame, PreparedFrame):
+            x, prepare_s = frame.model_input, frame.prepare_s
+        else:
+            assert self._preprocess is not None
+            x, prepare_s = self._preprocess(frame.image, out=self._x), 0.0
+        if self._seq is not None:
+            if new_frame:
+                self._seq.push(x, (frame.t_source_ns or frame.t_mono_ns) / 1e9)
+            x = self._seq.stacked()
+        return x, prepare_s
+
+    def _safety(self, requested: Controls, inputs: SafetyInputs, reason: str, cause: Optional[NeutralReason],
+                timings: Dict[str, float]) -> Tuple[Controls, str, Optional[NeutralReason]]:
+        """Layer 2 (firmware_bridge.safety), judged once: the applied controls, and why they are neutral."""
+        t = time.perf_counter()
+        applied, why = judge(requested, self._previous, inputs)
+        if not reason and why is not None:
+            reason, cause = reason_text(why, inputs), why
+        timings["post"] = timings.get("post", 0.0) + (time.perf_counter() - t)
+        return applied, reason, cause
+
+    def _send(self, applied: Controls, timed_frame: Optional[Frame], timings: Dict[str, float]) -> Controls:
+        """What the link really sent; ``timed_frame``: the new frame the policy drove on (its latency)."""
+        t = time.perf_counter()
+        sent = self.link.send_controls(applied)
+        t_sent = self.clock()
+        timings["send"] = time.perf_counter() - t
+        # The steer rate limit starts from what the servo was really given: after a release (switch off,
+        # link refusal) that is not the policy's last value, so the next engagement ramps from centre.
+        self._previous = applied if sent.engaged else NEUTRAL
+        if timed_frame is not None:
+            timings["latency"] = (t_sent - timed_frame.t_mono_ns) / 1e9  # capture -> MAVLink bytes written
+        return sent
+
     def _check_camera_alive(self, frame: Optional[Frame], now: int) -> None:
         """A stalled camera is neutral; one that can never deliver (``camera.error``) or is dead for
         ``camera.dead_timeout_s`` is a UserError (step() sends neutral and releases first; exit non-zero)."""
-        error = getattr(self.camera, "error", "")
-        if error:
-            raise UserError(error)
+        if self.camera.error:
+            raise UserError(self.camera.error)
         last_ns = frame.t_mono_ns if frame is not None else self._t0_ns
         dead_s = (now - last_ns) / 1e9
         limit_s = self.config.camera.dead_timeout_s
         if dead_s > limit_s:
-            raise UserError(f"camera {getattr(self.camera, 'uri', '')}: no frame for {dead_s:.1f} s "
+            raise UserError(f"camera {self.camera.uri}: no frame for {dead_s:.1f} s "
                             f"(camera.dead_timeout_s = {limit_s:g}): check the camera's cable or stream; "
                             "drive exits so that systemd restarts it")
 
@@ -394,12 +408,11 @@ class DriveLoop:
             self._record(r, tel, frame)
         self._was_engaged = bool(r.sent.engaged)
         now = r.t_mono_ns
-        if hasattr(self.link, "send_named_float"):
-            if now >= self._next_gcs_ns and not self._gcs_pending:  # a slow loop: every snapshot goes out whole
-                self._next_gcs_ns = now + int(GCS_PERIOD_S * 1e9)
-                self._gcs_pending = self._gcs_snapshot(r)
-            if self._gcs_pending:
-                self._to_gcs()
+        if now >= self._next_gcs_ns and not self._gcs_pending:  # a slow loop: every snapshot goes out whole
+            self._next_gcs_ns = now + int(GCS_PERIOD_S * 1e9)
+            self._gcs_pending = self._gcs_snapshot(r)
+        if self._gcs_pending:
+            self._to_gcs()
         if now >= self._next_status_ns:
             if self._next_status_ns:
                 self.status(self.status_line(r))
@@ -500,7 +513,7 @@ class DriveLoop:
             sleep: Callable[[float], None] = time.sleep) -> RunSummary:
         """Repeat ``step()`` until ``max_steps``, ``duration_s``, ``stop()``, the route's goal or the source's end."""
         period_ns = int(self.period_s * 1e9)
-        on_camera = self.config.loop.rate_hz == 0 and hasattr(self.camera, "wait_frame")
+        on_camera = self.config.loop.rate_hz == 0
         # Everything alive now (imports, the model session, config) stays alive: move it out of the cyclic
         # collector's sight, so a full collection during the loop scans only what the loop made (~1 ms)
         # instead of the whole heap (30-80 ms with a big import graph: an overrun each time).
@@ -525,8 +538,8 @@ class DriveLoop:
                     if delay > 0:
                         sleep(delay)
                     next_ns += period_ns
-                if getattr(self.camera, "ended", False):
-                    if getattr(self.camera, "error", ""):  # ended without one readable frame
+                if self.camera.ended:
+                    if self.camera.error:  # ended without one readable frame
                         self.fail_safe()
                         raise UserError(self.camera.error)
                     self.stop("camera source ended")  # a file or folder played to its end
@@ -545,7 +558,7 @@ class DriveLoop:
         for k, v in self.timings.items():
             p50, p99 = v.pcts(50, 99)
             timings[k] = {"p50": 1e3 * p50, "p99": 1e3 * p99, "max": 1e3 * v.max, "n": v.count}
-        cam_stats = self.camera.stats() if hasattr(self.camera, "stats") else {}
+        cam_stats = self.camera.stats()
         summary = RunSummary(steps=self.steps, overruns=self.overruns, reason=self.stop_reason or "stopped",
                              duration_s=(self.clock() - start) / 1e9, timings_ms=timings, camera=cam_stats)
         self.status(f"done: {summary.reason} after {summary.steps} steps, {summary.overruns} overruns")
@@ -556,8 +569,6 @@ class DriveLoop:
         if self._finished:
             return
         self._finished = True
-        if getattr(self.camera, "prepare", None) == self._prepare:
-            self.camera.prepare = None
         try:
             self.link.release()
         except Exception:  # noqa: BLE001 - still close the files

@@ -87,6 +87,24 @@ def preprocess(image_bgr: np.ndarray, meta: ModelMetadata, crop_top: int = 0, cr
     return out
 
 
+class Preprocessor:
+    """:func:`preprocess` bound to one model's metadata and the vehicle's crop rows.
+
+    The one preprocessing path of the drive stack: the camera's capture thread calls it (as its
+    ``prepare`` hook, a new array per frame) and the drive loop calls it for a frame that came without a
+    model input (into a reused buffer, ``out``). Both give the same array for the same image.
+    """
+
+    def __init__(self, meta: ModelMetadata, crop_top: int = 0, crop_bottom: int = 0) -> None:
+        self.meta = meta
+        self.crop_top = int(crop_top)
+        self.crop_bottom = int(crop_bottom)
+        self.shape = (3, int(meta.input_height), int(meta.input_width))
+
+    def __call__(self, image_bgr: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+        return preprocess(image_bgr, self.meta, self.crop_top, self.crop_bottom, out=out)
+
+
 class FrameBuffer:
     """The last ``T`` preprocessed frames, oldest first, for sequence models (layout NTCHW).
 

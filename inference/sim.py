@@ -270,7 +270,7 @@ def main(args: Any, cfg: VehicleConfig) -> int:
     from firmware_bridge.link import VehicleLink
     from firmware_bridge.mission_file import read_qgc_wpl
     from inference.camera import open_camera
-    from inference.drive import DriveLoop
+    from inference.drive import DriveLoop, capture_preprocessor
     from inference.policy import Policy
     from inference.route import load_route_source
 
@@ -324,7 +324,7 @@ def main(args: Any, cfg: VehicleConfig) -> int:
                            need_ekf=firmware is not None)
         _arm_when_ready(link, timeout_s=90.0 if firmware is not None else 30.0)
         route = load_route_source("autopilot", link, cfg.route)
-        camera = open_camera(cfg.camera.source, cfg.camera)
+        camera = open_camera(cfg.camera.source, cfg.camera, prepare=capture_preprocessor(policy, cfg))
         camera.start()
         loop = DriveLoop(camera, policy, route, link, config=cfg,
                          status=lambda line: print("drive: " + line, file=sys.stderr, flush=True))

@@ -50,9 +50,15 @@ class Frame:
     # When the source stamps frames itself (the simulator's render time, a camera's hardware
     # timestamp), that stamp on this machine's monotonic clock; 0 = unknown.
     t_source_ns: int = 0
-    # The model input made from ``image`` in the capture thread (``CameraSource.prepare``), or None.
-    prepared: Optional[np.ndarray] = field(default=None, repr=False)
-    prepare_s: float = 0.0  # how long making ``prepared`` took
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedFrame(Frame):
+    """A frame whose model input was made in the camera's capture thread (the camera's ``prepare`` hook,
+    inference/interfaces.py): everything a ``Frame`` is, plus that input and what making it cost."""
+
+    model_input: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment] - always given
+    prepare_s: float = 0.0
 
 
 @dataclass(frozen=True)

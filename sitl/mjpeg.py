@@ -196,7 +196,11 @@ Pose = Tuple[float, float, float]
 
 
 class SimCamera:
-    """In-process camera on the injected (simulated) clock, with the ``CameraSource`` interface."""
+    """In-process camera on the injected (simulated) clock: an ``inference.interfaces.FrameSource``."""
+
+    uri = "sim:in-process"
+    ended = False  # rendering on demand never ends
+    error = ""
 
     def __init__(self, renderer, pose: Callable[[], Pose], clock: Callable[[], int] = time.monotonic_ns,
                  fps: float = 20.0, stall_timeout_s: float = 1.0,

@@ -15,7 +15,7 @@ from firmware_bridge.link import VehicleLink
 from firmware_bridge.transport import open_transport
 from inference.camera import CameraSource, open_camera
 from inference.config import load_vehicle_config
-from inference.drive import DriveLoop, FixedCommand
+from inference.drive import DriveLoop, FixedCommand, capture_preprocessor
 from inference.policy import Policy
 
 DATA = Path(__file__).resolve().parent.parent / "data"
@@ -31,8 +31,8 @@ RECOVER_S = 1.0  # engaged again after the fault clears
 class SyntheticCamera(CameraSource):
     """A live source (capture thread, stall detection, reopen) that makes grey frames at ``fps``."""
 
-    def __init__(self, cfg) -> None:
-        super().__init__("synthetic", cfg)
+    def __init__(self, cfg, prepare=None) -> None:
+        super().__init__("synthetic", cfg, prepare=prepare)
         self._img = np.full((120, 160, 3), 128, np.uint8)
 
     def _open(self) -> None:
@@ -55,10 +55,12 @@ class DriveRig:
         self.link = VehicleLink(self.cfg.link, self.cfg.channels, transport=self.transport)
         self.link.start()
         self.link.connect(5.0)
-        self.camera = open_camera(camera_url, self.cfg.camera) if camera_url else SyntheticCamera(self.cfg.camera)
-        self.camera.start()
         self.policy = Policy(MODEL, self.cfg.policy)
         self.policy.warmup()
+        prepare = capture_preprocessor(self.policy, self.cfg)
+        self.camera = (open_camera(camera_url, self.cfg.camera, prepare=prepare) if camera_url
+                       else SyntheticCamera(self.cfg.camera, prepare))
+        self.camera.start()
         self.route = route(self.link, self.cfg) if callable(route) else FixedCommand("FOLLOW")
         self.loop = DriveLoop(self.camera, self.policy, self.route, self.link, config=self.cfg,
                               status=lambda line: None)

@@ -6,7 +6,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_bridge.config import LimitsConfig
-from firmware_bridge.safety import apply_safety, neutral_reason
+from firmware_bridge.safety import (
+    NeutralReason,
+    SafetyInputs,
+    apply_safety,
+    judge,
+    neutral_cause,
+    neutral_reason,
+    safe_controls,
+)
 from firmware_bridge.types import NEUTRAL, Controls
 
 LIM = LimitsConfig(throttle_cap=0.5, steer_rate_per_s=4.0, reverse_allowed=False,
@@ -76,14 +84,15 @@ def test_stale_telemetry_boundary(age, neutral):
 @pytest.mark.parametrize(
     "req, kw, reason",
     [
-        (Controls(throttle=0.2, engaged=False), {}, "not engaged"),
-        (Controls(throttle=0.2, engaged=True), {"link_alive": False}, "link lost"),
-        (Controls(steer=math.nan, engaged=True), {}, "non-finite"),
-        (Controls(throttle=math.inf, engaged=True), {}, "non-finite"),
-        (Controls(throttle=0.1, engaged=True), {"dt_s": math.nan}, "timing"),
-        (Controls(throttle=0.1, engaged=True), {"dt_s": -0.1}, "timing"),
-        (Controls(throttle=0.1, engaged=True), {"loop_period_s": 0.0}, "timing"),
-        (Controls(throttle=0.1, engaged=True), {"frame_age_s": -1.0}, "stale frame"),
+        (Controls(throttle=0.2, engaged=False), {}, NeutralReason.NOT_ENGAGED),
+        (Controls(throttle=0.2, engaged=True), {"link_alive": False}, NeutralReason.LINK_LOST),
+        (Controls(steer=math.nan, engaged=True), {}, NeutralReason.NON_FINITE),
+        (Controls(throttle=math.inf, engaged=True), {}, NeutralReason.NON_FINITE),
+        (Controls(throttle=0.1, engaged=True), {"dt_s": math.nan}, NeutralReason.INVALID_TIMING),
+        (Controls(throttle=0.1, engaged=True), {"dt_s": -0.1}, NeutralReason.INVALID_TIMING),
+        (Controls(throttle=0.1, engaged=True), {"loop_period_s": 0.0}, NeutralReason.INVALID_TIMING),
+        (Controls(throttle=0.1, engaged=True), {"frame_age_s": -1.0}, NeutralReason.STALE_FRAME),
+        (Controls(throttle=0.1, engaged=True), {"telemetry_age_s": 0.6}, NeutralReason.STALE_TELEMETRY),
     ],
 )
 def test_neutral_on_invalid(req, kw, reason):
@@ -91,7 +100,17 @@ def test_neutral_on_invalid(req, kw, reason):
     args = dict(frame_age_s=0.01, telemetry_age_s=0.05, link_alive=True, limits=LIM, dt_s=PERIOD,
                 loop_period_s=PERIOD)
     args.update(kw)
-    assert reason in neutral_reason(req, **args)
+    inputs = SafetyInputs(**args)
+    assert neutral_cause(req, inputs) is reason
+    assert judge(req, Controls(engaged=True), inputs) == (NEUTRAL, reason)  # one evaluation, the same verdict
+    assert neutral_reason(req, **args).startswith(reason.value)  # the text is derived from the enum
+
+
+def test_judge_is_safe_controls_and_neutral_cause():
+    inputs = SafetyInputs(0.01, 0.05, True, LIM, PERIOD, PERIOD)
+    req, prev = Controls(steer=0.8, throttle=0.9, engaged=True), Controls(steer=0.0, engaged=True)
+    assert judge(req, prev, inputs) == (safe_controls(req, prev, inputs), None)
+    assert neutral_cause(req, inputs) is None
 
 
 anyfloat = st.floats(allow_nan=True, allow_infinity=True)

@@ -1,12 +1,12 @@
 """Fakes for the drive-loop tests: a clock, a camera, a link. No hardware, no threads."""
-from typing import List, Optional
+from typing import Callable, List, Optional
 
 import numpy as np
 
 from firmware_bridge.config import ChannelConfig
 from firmware_bridge.pwm import value_to_pwm
 from firmware_bridge.types import NEUTRAL, Controls, Telemetry
-from inference.types import Frame
+from inference.types import Frame, PreparedFrame
 
 
 class FakeClock:
@@ -24,10 +24,18 @@ class FakeClock:
 
 
 class FakeCamera:
-    """Each ``latest()`` after ``tick()`` is a new frame whose brightness ``level_fn(i)`` gives (0..1)."""
+    """Each ``latest()`` is a new frame (unless ``stall``) whose brightness ``level_fn(i)`` gives (0..1).
+    Implements ``inference.interfaces.FrameSource`` in full, like every camera the drive loop is given.
+    ``prepare``: the capture hook, run on each new frame (a ``PreparedFrame``), as ``CameraSource`` does."""
 
-    def __init__(self, clock: FakeClock, level_fn, age_s: float = 0.005, shape=(120, 160, 3)) -> None:
+    uri = "fake"
+    ended = False
+    error = ""
+
+    def __init__(self, clock: FakeClock, level_fn, age_s: float = 0.005, shape=(120, 160, 3),
+                 prepare: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> None:
         self.clock = clock
+        self.prepare = prepare
         self.level_fn = level_fn
         self.age_s = age_s
         self.shape = shape
@@ -42,8 +50,17 @@ class FakeCamera:
             grey = int(round(float(self.level_fn(self.i)) * 255))
             self.levels.append(grey / 255.0)  # the level the model really sees
             img = np.full(self.shape, grey, np.uint8)
-            self._frame = Frame(image=img, t_mono_ns=self.clock() - int(self.age_s * 1e9), frame_id=self.i)
+            t = self.clock() - int(self.age_s * 1e9)
+            if self.prepare is None:
+                self._frame = Frame(image=img, t_mono_ns=t, frame_id=self.i)
+            else:
+                self._frame = PreparedFrame(image=img, t_mono_ns=t, frame_id=self.i, model_input=self.prepare(img),
+                                            prepare_s=0.0005)
         return self._frame
+
+    def wait_frame(self, after_id: int, timeout_s: float) -> Optional[Frame]:
+        f = self.latest()
+        return f if f is not None and f.frame_id > after_id else None
 
     def stalled(self) -> bool:
         return self.stall

@@ -11,6 +11,7 @@ import pytest
 from firmware_bridge.errors import UserError
 from inference.camera import CameraSource, FolderSource, MjpegSource, OpenCVSource, has_gstreamer, open_camera
 from inference.config import CameraConfig
+from inference.types import Frame, PreparedFrame
 
 CFG = CameraConfig(fps=100.0, stall_timeout_s=0.3)
 
@@ -112,7 +113,6 @@ def test_slow_consumer_never_sees_an_old_frame():
 
 
 def test_prepare_runs_in_the_capture_thread_after_the_capture_stamp():
-    src = _Burst("burst", CFG)
     started = []
 
     def prepare(image):
@@ -120,13 +120,13 @@ def test_prepare_runs_in_the_capture_thread_after_the_capture_stamp():
         time.sleep(0.01)
         return image.astype(np.float32) * 2.0
 
-    src.prepare = prepare
+    src = _Burst("burst", CFG, prepare=prepare)
     with src:
         frames = _collect(src, 3)
     assert len(frames) == 3
     for f in frames:
-        assert f.prepared is not None and f.prepared.dtype == np.float32
-        np.testing.assert_array_equal(f.prepared, f.image * 2.0)
+        assert isinstance(f, PreparedFrame) and f.model_input.dtype == np.float32
+        np.testing.assert_array_equal(f.model_input, f.image * 2.0)
         assert f.prepare_s >= 0.009
     assert {name for _, name in started} == {"camera"}
     # The capture time is stamped before prepare: frame age and capture->send latency include its cost.
@@ -134,15 +134,13 @@ def test_prepare_runs_in_the_capture_thread_after_the_capture_stamp():
 
 
 def test_prepare_that_raises_leaves_the_frame_unprepared():
-    src = _Burst("burst", CFG)
-
     def prepare(image):
         raise ValueError("bad crop")
 
-    src.prepare = prepare
+    src = _Burst("burst", CFG, prepare=prepare)
     with src:
         frames = _collect(src, 2)
-    assert len(frames) == 2 and all(f.prepared is None and f.prepare_s == 0.0 for f in frames)
+    assert len(frames) == 2 and all(type(f) is Frame for f in frames)
 
 
 class _Stalling(CameraSource):

@@ -10,11 +10,13 @@ from fakes import FakeCamera, FakeClock, FakeLink
 from probe_models import DATA
 
 from firmware_bridge.pwm import value_to_pwm
+from firmware_bridge.safety import NeutralReason
 from inference.config import PolicyConfig, VehicleConfig, load_vehicle_config
-from inference.drive import DriveLoop, DryRunLink, FixedCommand
+from inference.drive import DriveLoop, DryRunLink, FixedCommand, capture_preprocessor, model_preprocessor
 from inference.policy import Policy
+from inference.preprocess import preprocess
 from inference.recording import RunReader, RunWriter
-from inference.types import Command, CommandCode
+from inference.types import Command, CommandCode, PreparedFrame
 
 CPU = PolicyConfig(providers=("CPUExecutionProvider",), warmup_runs=1, intra_op_threads=1)
 
@@ -84,7 +86,7 @@ def test_stalled_camera_sends_neutral_and_recovers():
     stalled = results[20:40]
     assert all(not r.sent.engaged and r.prediction is None for r in stalled)
     assert all(link.pwm[i] is None for i in range(20, 40))
-    assert stalled[0].reason == "camera stalled"
+    assert stalled[0].reason == "camera stalled" and stalled[0].cause is NeutralReason.STALE_FRAME
     assert all(r.sent.engaged for r in results[45:])
 
 
@@ -92,7 +94,8 @@ def test_stale_frame_is_neutral_even_if_the_camera_claims_fine():
     loop, cam, link, clock = make(probe("probe_cil"))
     cam.age_s = 0.5  # > 3 loop periods at 20 Hz
     r = loop.step()
-    assert not r.sent.engaged and r.reason.startswith("stale frame")
+    assert not r.sent.engaged and r.cause is NeutralReason.STALE_FRAME and r.prediction is None
+    assert r.reason == "stale frame (0.500 s)"  # the text for humans, from the enum and the age
 
 
 def test_nan_model_sends_neutral():
@@ -105,7 +108,7 @@ def test_nan_model_sends_neutral():
     assert all(r.sent.engaged for r in results[:10])
     for r in results[10:]:
         assert math.isnan(r.prediction.steer)
-        assert not r.applied.engaged and not r.sent.engaged and r.reason == "non-finite controls"
+        assert not r.applied.engaged and not r.sent.engaged and r.cause is NeutralReason.NON_FINITE
     assert all(p is None for p in link.pwm[10:])
 
 
@@ -172,9 +175,10 @@ def test_overruns_are_counted():
             self._clock.advance(0.08)  # longer than the 50 ms period
             return self._p.predict(*a)
 
-    loop, cam, link, clock = make(None)
-    loop.policy = Slow(probe("probe_cil"), clock)
-    loop._seq = None
+    clock = FakeClock()
+    config = cfg()
+    loop = DriveLoop(FakeCamera(clock, slow_wave), Slow(probe("probe_cil"), clock), FixedCommand("FOLLOW"),
+                     FakeLink(clock, config.channels), clock, config)
     summary = loop.run(max_steps=5, sleep=clock.sleep)
     assert summary.overruns == 5
 
@@ -318,39 +322,36 @@ def test_ground_station_values_are_spread_over_steps():
     assert names.count("bp_rstop") >= int(60 / steps_per_snapshot) - 1
 
 
-class _PreparingCamera(FakeCamera):
-    """A fake camera with the capture-thread hook: ``prepare`` runs on each new frame, as CameraSource does."""
-
-    prepare = None
-
-    def latest(self):
-        before = self._frame
-        f = super().latest()
-        if f is not None and f is not before and self.prepare is not None:
-            f = dataclasses.replace(f, prepared=self.prepare(f.image), prepare_s=0.0005)
-            self._frame = f
-        return f
-
-
 def test_capture_thread_preprocess_drives_the_same_as_the_step():
     pol = probe("probe_cil")
     sent = {}
     for in_capture in (True, False):
         clock = FakeClock()
         config = cfg(preprocess_in_capture=in_capture)
-        cam = _PreparingCamera(clock, slow_wave)
+        hook = capture_preprocessor(pol, config)
+        assert (hook is not None) == in_capture
+        cam = FakeCamera(clock, slow_wave, prepare=hook)
         link = FakeLink(clock, config.channels)
         loop = DriveLoop(cam, pol, FixedCommand("FOLLOW"), link, clock, config)
-        assert (cam.prepare is not None) == in_capture
         results = [loop.step() for _ in range(60)]
         assert all(r.sent.engaged for r in results)
         if in_capture:
-            assert cam._frame.prepared is not None
+            assert isinstance(cam._frame, PreparedFrame)
             assert results[-1].timings_s["preprocess"] >= 0.0005  # the capture thread's cost is counted
         loop.finish()
-        assert cam.prepare is None  # the hook goes with the loop
         sent[in_capture] = list(link.pwm)
     assert sent[True] == sent[False]
+
+
+def test_capture_hook_and_the_loop_prepare_the_same_input():
+    """One preprocessing path: the camera's hook and the loop's own preprocessing give the same array."""
+    pol = probe("probe_cil")
+    config = cfg()
+    hook = capture_preprocessor(pol, config)
+    image = np.random.default_rng(3).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    out = np.empty(hook.shape, np.float32)
+    np.testing.assert_array_equal(hook(image), model_preprocessor(pol, config)(image, out=out))
+    np.testing.assert_array_equal(out, preprocess(image, pol.meta, config.camera.crop_top, config.camera.crop_bottom))
 
 
 def test_run_keeps_the_startup_heap_out_of_the_collector():

@@ -11,6 +11,7 @@ from probe_models import DATA
 from firmware_bridge.config import LinkConfig
 from firmware_bridge.link import VehicleLink
 from firmware_bridge.pwm import value_to_pwm
+from firmware_bridge.safety import NeutralReason
 from firmware_bridge.transport import memory_pair
 from inference.config import PolicyConfig, load_vehicle_config
 from inference.drive import DriveLoop, FixedCommand
@@ -92,7 +93,7 @@ def test_nan_model_and_stalled_camera_release_the_channels():
     out = lockstep(loop, clock, ap, link, 60)
     assert all(r.sent.engaged for r, _ in out[2:20])
     for r, ov in out[20:60]:
-        assert not r.sent.engaged and r.reason == "non-finite controls"
+        assert not r.sent.engaged and r.cause is NeutralReason.NON_FINITE
         assert ov.get(cfg.channels.steering.channel, 0) == 0  # released to the radio
     cam.level_fn = lambda i: 0.3
     out = lockstep(loop, clock, ap, link, 10)
@@ -100,7 +101,7 @@ def test_nan_model_and_stalled_camera_release_the_channels():
     cam.stall = True
     out = lockstep(loop, clock, ap, link, 10)
     for r, ov in out:
-        assert not r.sent.engaged and r.reason == "camera stalled"
+        assert not r.sent.engaged and r.reason == "camera stalled" and r.cause is NeutralReason.STALE_FRAME
         assert ov.get(cfg.channels.throttle.channel, 0) == 0
 
 

@@ -21,6 +21,10 @@ DATA = Path(__file__).resolve().parent.parent / "data"
 
 
 class _Camera:
+    """A FrameSource (inference/interfaces.py) whose frame the test sets through ``n`` and ``t``."""
+
+    uri, ended, error = "test", False, ""
+
     def __init__(self):
         self.n = 0
         self.t = 0
@@ -28,8 +32,14 @@ class _Camera:
     def latest(self):
         return Frame(np.full((240, 320, 3), self.n % 255, np.uint8), self.t, self.n)
 
+    def wait_frame(self, after_id, timeout_s):
+        return self.latest()
+
     def stalled(self):
         return False
+
+    def stats(self):
+        return {"frames": self.n}
 
 
 def _get(url):
