@@ -502,20 +502,24 @@ class VehicleLink(MissionSide, GroundStationSide):
                 switch=self._switch.state())
 
     def send_controls(self, controls: Controls) -> Controls:
-        """Send ``controls`` if engagement allows it, a release otherwise; returns what was sent."""
+        """Send ``controls`` if engagement allows it, a release otherwise; returns what was sent.
+
+        The range of ``controls`` is the safety layer's to enforce (``firmware_bridge.safety`` clamps them,
+        once): here a value outside [-1, 1], or not finite, is refused (a release), never clamped."""
         allowed, reason = self.engagement()
         stamp = controls.t_mono_ns or self._clock()
-        finite = math.isfinite(controls.steer) and math.isfinite(controls.throttle)
-        if controls.engaged and allowed and finite and self._target is not None:
-            steer = max(-1.0, min(1.0, controls.steer))
-            throttle = max(-1.0, min(1.0, controls.throttle))
+        steer, throttle = controls.steer, controls.throttle
+        finite = math.isfinite(steer) and math.isfinite(throttle)
+        in_range = finite and -1.0 <= steer <= 1.0 and -1.0 <= throttle <= 1.0
+        if controls.engaged and allowed and in_range and self._target is not None:
             self._send_drive(steer, throttle)
             sent = Controls(steer=steer, throttle=throttle, engaged=True, t_mono_ns=stamp)
             why = "engaged"
         else:
             self._send_release()
             sent = Controls(engaged=False, t_mono_ns=stamp)
-            why = reason if not allowed else ("non-finite controls" if not finite else "released by the companion")
+            why = (reason if not allowed else "non-finite controls" if not finite
+                   else "controls out of range" if not in_range else "released by the companion")
         self._announce(sent.engaged, why)
         self._last_sent = sent
         return sent

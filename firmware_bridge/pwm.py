@@ -2,6 +2,11 @@
 
 Piecewise linear around trim so that 0 is always exactly trim even when the calibration is
 asymmetric (ESCs usually are: the Maxx's neutral is rarely mid-way between its end points).
+
+The limit this module owns is the servo's calibrated end points: whatever value comes in (the drive
+stack's controls, already inside [-1, 1] from the safety layer, or the simulated autopilot's own
+navigation output), the PWM stays between ``pwm_min`` and ``pwm_max``. That is why ``value_to_pwm``
+clamps its input; the control range itself is clamped once, in ``firmware_bridge.safety``.
 """
 import math
 

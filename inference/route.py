@@ -42,6 +42,7 @@ from firmware_bridge.errors import UserError
 from firmware_bridge.types import NAN, Telemetry, age_s
 from inference.config import RouteConfig
 from inference.geodesy import LocalFrame, wrap_180_deg
+from inference.interfaces import CommandSource
 from inference.route_plan import BEND_MIN_DEG, Manoeuvre, RoutePlan, plan_summary  # noqa: F401 - re-exported
 from inference.routefile import DUPLICATE_M, Route, Waypoint, read_route, route_from_autopilot
 from inference.types import Command, CommandCode
@@ -59,13 +60,6 @@ _MAX_PREDICT_S = 2.0
 # A fix beyond jump_reset_m from the prediction is ignored until this many in a row (0.3-0.6 s at
 # 5-10 Hz) say the truck really is there: one glitch must not skip a leg or stop the truck.
 _JUMP_CONFIRM_FIXES = 3
-
-
-class CommandSource:
-    """Anything with ``command(telemetry, now_ns) -> Command`` (documentation; duck-typed)."""
-
-    def command(self, telemetry: Telemetry, now_ns: int) -> Command:  # pragma: no cover - interface
-        raise NotImplementedError
 
 
 class FixedCommand(CommandSource):

@@ -137,6 +137,20 @@ def test_nonfinite_controls_release():
     assert last_override(r).chan1_raw == 0
 
 
+@pytest.mark.parametrize("steer, throttle", [(1.2, 0.1), (0.0, -1.01), (-7.0, 0.0)])
+def test_out_of_range_controls_release_not_clamp(steer, throttle):
+    """The safety layer owns the range and clamps; the link only checks it: out of range is a release."""
+    r = engaged_rig()
+    assert r.link.send_controls(Controls(steer=0.5, throttle=0.1, engaged=True)).engaged
+    r.pump(0.02)
+    assert last_override(r).chan1_raw != 0
+    sent = r.link.send_controls(Controls(steer=steer, throttle=throttle, engaged=True))
+    assert not sent.engaged
+    r.pump(0.02)
+    assert last_override(r).chan1_raw == 0
+    assert r.link.send_controls(Controls(steer=1.0, throttle=-1.0, engaged=True)).engaged  # the ends are in range
+
+
 def test_manual_control_ardupilot_maps_onto_rc_calibration():
     ch = ChannelConfig(steering=ServoChannel(channel=1, pwm_min=1000, pwm_trim=1500, pwm_max=2000),
                        throttle=ServoChannel(channel=3, pwm_min=1100, pwm_trim=1520, pwm_max=1900))
