@@ -155,7 +155,7 @@ def make_tasks(town, suite: str = "corl2017", per_task: int = 5, seed: int = 0) 
             seen.add((a, b))
             try:
                 r = town.route(a, b)
-            except Exception:  # noqa: BLE001 - no U-turn-free route between these two: try another pair
+            except UserError:  # Town.route: no U-turn-free route between these two: try another pair
                 continue
             n = _turns(r)
             ok = (n == 0) if task == "straight" else (n == 1) if task == "one_turn" else (n >= 2)

@@ -151,7 +151,7 @@ class ManoeuvreCover:
                     continue
                 try:
                     r = town.route(a, b)
-                except Exception:  # noqa: BLE001 - no U-turn-free route between these two
+                except UserError:  # Town.route: no U-turn-free route between these two
                     continue
                 if r.length_m < MIN_ROUTE_M or not r.manoeuvres:
                     continue

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from firmware_bridge.errors import UserError
 from inference.config import load_vehicle_config
 from inference.policy import Policy
 from inference.types import Prediction
@@ -279,7 +280,7 @@ def test_traffic_stops_behind_the_truck_and_yields_at_crossings(town):
             if a != b:
                 try:
                     r = town.route(a, b)
-                except Exception:  # noqa: BLE001
+                except UserError:  # Town.route: no U-turn-free route between them
                     continue
                 if r.length_m > 20:
                     task_route = r
@@ -318,7 +319,6 @@ def test_traffic_stops_behind_the_truck_and_yields_at_crossings(town):
 
 
 def test_run_bench_tasks_filter_keeps_the_same_episodes():
-    from firmware_bridge.errors import UserError
     from sitl.bench import run_bench
 
     rep = run_bench(str(TINY), towns=["town1"], weathers=["clear_noon"], episodes_per_task=1, time_limit_s=1.0,
