@@ -2,7 +2,7 @@
 (deploy/ardupilot/rover-companion.parm sets them), and the check of the values read back.
 
 Beside the .parm parser (parm.py) because both are the bridge's knowledge of ArduPilot; pure (the
-parameter reader is injected), so ``drive --check`` (inference/preflight.py) and the conformance tests
+parameter reader is injected), so ``drive --check`` (deploy/preflight.py) and the conformance tests
 against the real firmware share them.
 """
 from dataclasses import dataclass, field

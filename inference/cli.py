@@ -11,7 +11,6 @@ release first, then the error, then a non-zero exit (systemd restarts the servic
 """
 import argparse
 import dataclasses
-import importlib.util
 import json
 import logging
 import signal
@@ -99,20 +98,6 @@ def _route_source(args: argparse.Namespace, cfg: VehicleConfig, link: Any, polic
     return None  # record-only: no command labels unless a route is given
 
 
-def start_live_view(spec: Optional[str], cfg: VehicleConfig, route: Any, loop: Any, map_dir: Any = None):
-    """``--web [HOST:]PORT``: the live view attached to ``loop`` and started, its URL printed; None if off."""
-    if not spec or spec.strip().lower() == "off":
-        return None
-    from inference.web import LiveView, parse_address
-
-    host, port = parse_address(spec)
-    view = LiveView(cfg, route, host=host, port=port, map_dir=map_dir)
-    view.attach(loop)
-    view.start()
-    print("drive: live view at %s (read-only)" % view.url, file=sys.stderr, flush=True)
-    return view
-
-
 def _drive(args: argparse.Namespace, cfg: VehicleConfig) -> int:
     from inference.realtime import enter_realtime
 
@@ -166,6 +151,8 @@ def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int
                 cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, run_log=step_log))
         loop = DriveLoop(camera, policy, route, link, config=cfg, recorder=recorder,
                          status=lambda line: print("drive: " + line, file=sys.stderr, flush=True))
+        from inference.web import start_live_view
+
         view = start_live_view(args.web, cfg, route, loop)
 
         def on_signal(signum, _frame):
@@ -213,14 +200,13 @@ def _main(argv: List[str]) -> int:
     setup_logging(args.verbose)
     cfg = config_from_args(args)
     if args.sim:
-        if importlib.util.find_spec("inference.sim") is None:
-            raise UserError("drive --sim is not built yet (demo issue): start `sitl` yourself and run "
-                            "drive --vehicle sim --model M.onnx --route FILE")
-        from inference import sim
+        # The one place inference imports sitl (docs/interfaces.md, departures): only with --sim.
+        from sitl import drive_sim
 
-        return int(sim.main(args, cfg) or 0)
+        return int(drive_sim.main(args, cfg) or 0)
     if args.check:
-        from inference.preflight import run_preflight
+        # The preflight is the deployment's (deploy/preflight.py); like --sim, imported only when asked for.
+        from deploy.preflight import run_preflight
 
         return int(run_preflight(cfg, args.model, record_dir=args.record) or 0)
     return _drive(args, cfg)

@@ -16,6 +16,7 @@ Runs on the truck's Python 3.8 with the core dependencies (stdlib http.server, n
 import json
 import logging
 import math
+import sys
 import threading
 import time
 from collections import deque
@@ -24,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, Deque, Dict, List, Optional, Tuple
 
 from firmware_bridge.errors import UserError
+from inference.config import VehicleConfig
 from inference.types import CommandCode
 
 log = logging.getLogger(__name__)
@@ -501,3 +503,15 @@ class LiveView:
                 return None
 
         return Handler
+
+
+def start_live_view(spec: Optional[str], cfg: VehicleConfig, route: Any, loop: Any, map_dir: Any = None):
+    """``--web [HOST:]PORT``: the live view attached to ``loop`` and started, its URL printed; None if off."""
+    if not spec or spec.strip().lower() == "off":
+        return None
+    host, port = parse_address(spec)
+    view = LiveView(cfg, route, host=host, port=port, map_dir=map_dir)
+    view.attach(loop)
+    view.start()
+    print("drive: live view at %s (read-only)" % view.url, file=sys.stderr, flush=True)
+    return view

@@ -32,9 +32,15 @@ from torch import nn
 
 from inference.cliutil import run_cli, setup_logging
 from inference.errors import UserError
-from inference.metadata import METADATA_KEY, ModelMetadata
+from inference.metadata import ModelMetadata
 from models.inputs import COMMANDS, example_batch
 from models.onnx_fold import fold_lstm_weights
+from models.onnx_meta import (  # noqa: F401 - re-exported: the export API
+    FP16_DISABLED_OPTIMIZERS,
+    get_metadata,
+    ort_session,
+    set_metadata,
+)
 from models.quantize import ACTIVATIONS, METHODS
 from models.registry import ARCHITECTURES, arch_of, build_model, config_of
 
@@ -82,22 +88,6 @@ def build_metadata(module: nn.Module, precision: str = "fp32", provenance: Optio
     return meta
 
 
-def set_metadata(model: onnx.ModelProto, meta: ModelMetadata) -> None:
-    for p in list(model.metadata_props):
-        if p.key == METADATA_KEY:
-            model.metadata_props.remove(p)
-    entry = model.metadata_props.add()
-    entry.key, entry.value = METADATA_KEY, meta.to_json()
-
-
-def get_metadata(model: onnx.ModelProto, where: str = "model") -> ModelMetadata:
-    for p in model.metadata_props:
-        if p.key == METADATA_KEY:
-            return ModelMetadata.from_json(p.value, where)
-    raise UserError("%s has no %r metadata: export it with export-onnx (branchpilot models only)"
-                    % (where, METADATA_KEY))
-
-
 def to_onnx_proto(module: nn.Module, opset: int = DEFAULT_OPSET) -> onnx.ModelProto:
     """The traced fp32 graph of ``module`` in eval mode (module's own mode restored afterwards)."""
     was_training = module.training
@@ -119,26 +109,6 @@ def to_onnx_proto(module: nn.Module, opset: int = DEFAULT_OPSET) -> onnx.ModelPr
     model = onnx.load_from_string(buf.getvalue())
     model.producer_name = "branchpilot"
     return fold_lstm_weights(model)
-
-
-# ONNX Runtime 1.32's CPU layout pass (NCHWc) crashes the process (SIGSEGV at session creation) on our
-# fp16 supercam_lstm_attn graph; 1.19 (the vehicle venv's) is fine, and so are the other fp16 graphs and
-# every fp32 one. Disabling only that pass costs fp16 on CPU little (fp16 is for TensorRT on the TX2).
-FP16_DISABLED_OPTIMIZERS = ("NchwcTransformer",)
-
-
-def ort_session(model: Union[onnx.ModelProto, str, Path], fp16: bool = False, threads: int = 0):
-    """A CPU session (``threads`` 0 = onnxruntime's default) for checks and benchmarks."""
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.log_severity_level = 3
-    if threads:
-        so.intra_op_num_threads = threads
-        so.inter_op_num_threads = 1
-    data = model.SerializeToString() if isinstance(model, onnx.ModelProto) else str(model)
-    disabled = list(FP16_DISABLED_OPTIMIZERS) if fp16 else None
-    return ort.InferenceSession(data, so, providers=["CPUExecutionProvider"], disabled_optimizers=disabled)
 
 
 def run_session(sess, image: torch.Tensor, speed: torch.Tensor, command: torch.Tensor) -> List[np.ndarray]:

@@ -18,8 +18,8 @@ from torch import nn
 
 from inference.errors import UserError
 from inference.metadata import ModelMetadata
-from models.export import get_metadata
 from models.onnx_fold import torch_lstm_params
+from models.onnx_meta import get_metadata
 from models.registry import build_model
 
 

@@ -227,7 +227,7 @@ def quantize_int8(fp32_path: Union[str, Path], out_path: Union[str, Path], calib
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from models.export import get_metadata, ort_session, set_metadata
+    from models.onnx_meta import get_metadata, ort_session, set_metadata
 
     if activations not in ACTIVATIONS:
         raise UserError("int8 activations %r: use %s" % (activations, " or ".join(ACTIVATIONS)))

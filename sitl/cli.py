@@ -23,7 +23,7 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import List, Optional
+from typing import Dict, List, Optional
 
 from inference.cliutil import add_config_args, run_cli, setup_logging
 from inference.errors import UserError
@@ -198,6 +198,106 @@ def endpoint_lines(links, server) -> list:
     return out
 
 
+def main_run_firmware(args: argparse.Namespace) -> int:
+    """``sitl run --ardupilot``: the real firmware paced at ``--speed-factor`` (its own ``--speedup``), our
+    truck, town and camera as its physics, the simulated radio on its RC input, and each ``--link`` bridged
+    to one of its serial ports (the first to SERIAL2 = TELEM2, the companion's port; a second to SERIAL1)."""
+    from firmware_bridge.transport import open_transport
+    from inference.config import load_vehicle_config
+    from sitl.ardupilot import BOOT_SETTLE_S, FirmwareAutopilot, SerialBridge
+    from sitl.autopilot import parse_rc_assignments
+    from sitl.params import default_parm_file
+    from sitl.vehicle import BicycleModel
+    from sitl.weather import get_weather
+    from sitl.world import load_town
+
+    binary = Path(resolve_ardupilot(args.ardupilot))
+    if not args.link:
+        raise UserError("no --link given: add e.g. --link udpout:127.0.0.1:14550 (bridged to the firmware's SERIAL2)")
+    if len(args.link) > 2:
+        raise UserError("--ardupilot: give at most two --link (bridged to SERIAL2 and SERIAL1); a ground station "
+                        "can also connect to the firmware's SERIAL1 directly")
+    if args.signing_key or args.gps_noise is not None:
+        raise UserError("--signing-key and --gps-noise are settings of sitl's own autopilot: with --ardupilot set "
+                        "the firmware's parameters instead (--param SIM_GPS1_NOISE=... and MAVLink signing setup)")
+    if not (0.05 <= args.speed_factor <= 100.0):
+        raise UserError("--speed-factor %g: give 0.05 .. 100" % args.speed_factor)
+    if args.duration is not None and args.duration <= 0:
+        raise UserError("--duration %g: give a positive number of seconds" % args.duration)
+    rc = parse_rc_assignments(args.rc)
+    extra: Dict[str, float] = {}
+    for item in args.param:
+        name, _, value = item.partition("=")
+        try:
+            extra[name.strip().upper()] = float(value)
+        except ValueError:
+            raise UserError("--param %r: expected NAME=NUMBER, e.g. --param RC_OVERRIDE_TIME=0.5" % item) from None
+    cfg = load_vehicle_config(args.vehicle, args.overrides)
+    town = load_town(args.town)
+    weather = get_weather(args.weather)
+    route = resolve_route(town, args.route)
+    parm = None if args.no_params else (args.params or (str(default_parm_file()) if default_parm_file() else None))
+
+    vehicle = BicycleModel()
+    x, y, yaw = route.pose_at(0.0)
+    vehicle.reset(x, y, yaw)
+    fw = FirmwareAutopilot(binary, vehicle, town, Path(parm) if parm else None, channels=cfg.channels,
+                           speedup=args.speed_factor, extra_params=extra)
+    fw.rc.set(cfg.channels.mode_channel, 1100)
+    for ch, pwm in rc:
+        fw.rc.set(ch, pwm)
+    stopping: List[str] = []
+    signal.signal(signal.SIGTERM, lambda *_: stopping.append("SIGTERM"))
+    bridges: List[SerialBridge] = []
+    camera = None
+    try:
+        fw.start()
+        for conn, port, what in zip(args.link, (fw.ports["serial2"], fw.ports["serial1"]), ("SERIAL2", "SERIAL1")):
+            bridges.append(SerialBridge(open_transport(conn), fw.open_serial(port), "%s <-> %s" % (conn, what)))
+        camera = _start_camera(args, town, weather, cfg, vehicle, None)
+        log.info("ArduPilot firmware %s as the autopilot (-I %d, %d Hz physics, speedup %g); town %s, weather %s, "
+                 "route %s -> %s (%.0f m); links %s; camera %s", binary, fw.instance_used, fw.frame_rate,
+                 args.speed_factor, town.name, weather.name, route.start.name, route.goal.name, route.length_m,
+                 "; ".join(b.name for b in bridges),
+                 "port %d" % args.camera_port if camera else "off")
+        log.info("firmware endpoints: %s", ", ".join("%s %s" % kv for kv in fw.endpoints().items()))
+        while fw.sim_s < BOOT_SETTLE_S and not stopping:  # it refuses missions right after its boot
+            fw.advance(LOOP_DT_S)
+            for b in bridges:
+                b.pump()
+        print("READY", flush=True)
+        frame_period_s = 1.0 / cfg.camera.fps
+        next_frame_sim = 0.0
+        next_status = STATUS_PERIOD_S
+        t0 = fw.sim_s
+        while not stopping:
+            fw.advance(LOOP_DT_S)  # the firmware sleeps to keep --speedup: this paces the loop
+            for b in bridges:
+                b.pump()
+            sim = fw.sim_s - t0
+            if camera is not None and sim >= next_frame_sim:
+                next_frame_sim = max(next_frame_sim + frame_period_s, sim)
+                renderer, server = camera
+                st = vehicle.state
+                server.publish(renderer.render(st.x_m, st.y_m, st.yaw_rad, st.t_s), time.time())
+            if sim >= next_status:
+                next_status += STATUS_PERIOD_S
+                st = vehicle.state
+                log.info("t=%.0f s x=%.1f y=%.1f m %.2f m/s servos steer %d throttle %d", sim, st.x_m, st.y_m,
+                         st.speed_mps, fw.pwm[fw.servo_map.steer.channel - 1], fw.pwm[fw.servo_map.throttle.channel - 1])
+            if args.duration is not None and sim >= args.duration:
+                break
+    finally:
+        for b in bridges:
+            b.close()
+        if camera is not None:
+            camera[1].close()
+        fw.stop()
+    log.info("stopped after %.1f s simulated: odometer %.1f m", fw.sim_s, vehicle.state.odometer_m)
+    sys.stdout.flush()
+    return 0
+
+
 def main_run(args: argparse.Namespace) -> int:
     from firmware_bridge.transport import open_transport
     from inference.config import load_vehicle_config
@@ -208,8 +308,6 @@ def main_run(args: argparse.Namespace) -> int:
     from sitl.world import load_town
 
     if getattr(args, "ardupilot", None) is not None:  # the real firmware as the autopilot
-        from sitl.ardupilot import main_run_firmware
-
         return main_run_firmware(args)
     if not args.link:
         raise UserError("no --link given: add e.g. --link udpout:127.0.0.1:14550 (where drive listens)")

@@ -36,7 +36,7 @@ def test_drive_sim_refuses_to_overwrite_and_names_missing_model(root, tmp_path):
 
 
 def test_new_report_dir_never_overwrites(tmp_path):
-    from inference.sim import new_report_dir
+    from sitl.drive_sim import new_report_dir
 
     a = new_report_dir(str(tmp_path / "r"), "town1", "clear_noon")
     (a / "summary.json").write_text("{}")
@@ -45,7 +45,7 @@ def test_new_report_dir_never_overwrites(tmp_path):
 
 
 def test_pace_against_the_expert(tmp_path):
-    from inference.sim import pace_against_expert
+    from sitl.drive_sim import pace_against_expert
 
     f = tmp_path / "expert.json"
     assert pace_against_expert(f, {"goal_reached": True, "duration_s": 50.0}) == {}  # no file: no pace

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from inference import preflight as pf
+from deploy import preflight as pf
 from inference.config import load_vehicle_config
 
 sitl_autopilot = pytest.importorskip("sitl.autopilot", reason="sitl not importable here")

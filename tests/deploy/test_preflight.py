@@ -9,9 +9,9 @@ from collections import namedtuple
 import numpy as np
 import pytest
 
+from deploy import preflight as pf
 from firmware_bridge.errors import UserError
 from firmware_bridge.types import Telemetry
-from inference import preflight as pf
 from inference.config import load_vehicle_config
 from inference.metadata import ModelMetadata
 from inference.types import Frame

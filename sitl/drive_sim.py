@@ -4,7 +4,9 @@ What a user would do by hand, in one command: start ``sitl`` as a separate proce
 over UDP, the camera as an MJPEG stream), upload the town's route to the simulated autopilot as a ground
 station would, switch to MANUAL, arm, turn the radio's autonomy switch on, and run the normal drive loop
 with ``--route autopilot`` until the goal. ``drive`` talks to the simulator exactly as to the truck: this
-module only orchestrates processes and writes the report; it never imports ``sitl``.
+module orchestrates processes and writes the report; the simulator runs as its own process (no other
+module of ``sitl`` is imported here). It lives in ``sitl/`` because it knows the simulator's CLI and the
+bundled model's place (models/zoo); ``drive --sim`` imports it only when --sim is given.
 
 Report folder: ``trajectory.png`` (the drive over the town map, coloured by the active command, with the
 route), ``latency.png`` (capture -> MAVLink-sent histogram), ``summary.json``, ``drive.jsonl`` (every step),
@@ -328,7 +330,7 @@ def main(args: Any, cfg: VehicleConfig) -> int:
         camera.start()
         loop = DriveLoop(camera, policy, route, link, config=cfg,
                          status=lambda line: print("drive: " + line, file=sys.stderr, flush=True))
-        from inference.cli import start_live_view
+        from inference.web import start_live_view
 
         view = start_live_view(getattr(args, "web", None) or "127.0.0.1:0", cfg, route, loop, map_dir=out)
         summary = loop.run(duration_s=duration_s)
