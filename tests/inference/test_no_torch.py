@@ -6,7 +6,7 @@ import sys
 def test_importing_vehicle_packages_does_not_import_torch():
     code = ("import sys, firmware_bridge, inference, inference.cli, inference.config, inference.metadata, deploy, "
             "inference.camera, inference.policy, inference.preprocess, inference.postprocess, inference.drive, "
-            "inference.recording; "
+            "inference.recording, deploy.preflight; "
             "bad = [m for m in ('torch', 'models', 'finetune', 'sitl') if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
