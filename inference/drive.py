@@ -48,9 +48,9 @@ log = logging.getLogger(__name__)
 
 # Ground-station values (NAMED_VALUE_FLOAT) at 5 Hz: enough to watch, a few hundred bytes/s on a 57600-baud radio.
 GCS_PERIOD_S = 0.2
-# Each snapshot of those values goes out over the next steps, at most this many messages per step: one
-# MAVLink encode + send costs tens of microseconds, and a whole snapshot (9+ messages) in one step was
-# the loop's slowest step every 0.2 s (the overhead's p99).
+# Each snapshot of those values goes out over the next steps, at most this many messages per step: each
+# message is one MAVLink encode + send, and a whole snapshot (9+ messages) in one step would make that step
+# the slowest of every 0.2 s (it would set the overhead's p99).
 GCS_SENDS_PER_STEP = 2
 STAGES = ("frame_age", "preprocess", "inference", "post", "send", "step", "latency")
 
@@ -515,8 +515,8 @@ class DriveLoop:
         period_ns = int(self.period_s * 1e9)
         on_camera = self.config.loop.rate_hz == 0
         # Everything alive now (imports, the model session, config) stays alive: move it out of the cyclic
-        # collector's sight, so a full collection during the loop scans only what the loop made (~1 ms)
-        # instead of the whole heap (30-80 ms with a big import graph: an overrun each time).
+        # collector's sight, so a full collection during the loop scans only what the loop made instead of
+        # the whole heap (with a big import graph, long enough to overrun a step; bench_inference shows it).
         gc.collect()
         gc.freeze()
         start = self.clock()

@@ -9,11 +9,12 @@ The resize is nearly all of the cost. OpenCV's area resampling has a vectorised 
 factors and a slow general one (per-element weight tables) for the rest, whose cost grows with the
 *input* size. So a crop that shrinks by ``PREDECIMATE_MIN_SCALE`` or more in both directions (the
 truck's 640x320 crop: 3.2 x 3.6) is first halved by the exact 2x2 mean, then area-resampled from the
-half-size image: about half the time. The result is not bit-identical to one area resample (a source
-pixel on an output cell's edge is weighted as part of its 2x2 block): on 200 640x480 sitl frames with
-the maxx crop, 0.44 grey levels mean absolute difference (max 41, at single-pixel rain streaks); see
-tests/inference/test_preprocess.py. Smaller shrinks (the simulator's 320x240 camera, 1.6 x 1.8, on
-which the bundled model was trained) take the single resample as before, bit for bit.
+half-size image, which is much cheaper (bench_inference's ``preprocess`` rows). The result is not
+bit-identical to one area resample (a source pixel on an output cell's edge is weighted as part of its
+2x2 block): on 200 640x480 sitl frames with the maxx crop, 0.44 grey levels mean absolute difference
+(max 41, at single-pixel rain streaks); tests/inference/test_preprocess.py bounds it. Smaller shrinks
+(the simulator's 320x240 camera, 1.6 x 1.8, on which the bundled model was trained) take the single area
+resample, so the bundled model sees exactly the input it was trained on.
 """
 import math
 from collections import deque

@@ -1,10 +1,9 @@
 """Realtime scheduling for the drive process (the idea of openpilot's ``config_realtime_process``).
 
 At normal priority the drive loop shares the CPU fairly with everything else on the computer: a
-log rotation, the recorder's JPEG writes, a ``pip`` in another shell. Then one step in a few
-thousand comes late, and on this 2-core development machine a 2-minute loop at 30 Hz shows one
-or two overruns, each an ONNX run whose second thread was scheduled out (measured:
-``bench/bench_inference.py``, README "Benchmarks"). ``SCHED_FIFO`` lets the drive thread, and the
+log rotation, the recorder's JPEG writes, a ``pip`` in another shell. Then now and then a step comes
+late: an ONNX run whose second thread was scheduled out is an overrun (``bench/bench_inference.py``
+counts them; the figures are in the README's "Benchmarks"). ``SCHED_FIFO`` lets the drive thread, and the
 threads created after it (onnxruntime's pool, the capture thread, the MAVLink receiver), run as
 soon as they are runnable. They sleep between frames, and the kernel's RT throttling
 (``/proc/sys/kernel/sched_rt_runtime_us``, 95% by default) still leaves the rest of the system

@@ -386,7 +386,7 @@ class _SpacedProbe:
 @pytest.mark.parametrize("spacing_s,back", [(0.1, 3), (0.0, 1)])
 def test_sequence_history_is_fed_at_the_trained_spacing_on_a_faster_camera(spacing_s, back):
     """A 30 fps camera and loop: with frame_spacing_s 0.1 the model's three frames are 0.1 s (3 frames) apart,
-    as in training; a model without a spacing (older exports) gets consecutive frames, as before."""
+    as in training; a model without a spacing (frame_spacing_s 0) gets consecutive frames."""
     config = cfg()
     config = dataclasses.replace(config, loop=dataclasses.replace(config.loop, rate_hz=30.0))
     pol = _SpacedProbe(probe("probe_seq3"), spacing_s)

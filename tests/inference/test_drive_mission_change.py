@@ -1,8 +1,8 @@
 """Issue #17 item 3 (and #16 item 3): a mission changed while the link was down must be re-read and the
 route replanned, or the truck stops; it never drives the old route. The drive loop, the real VehicleLink
 and the bridge tests' scripted autopilot on a memory pipe, in lockstep on a fake clock (the rig of
-test_drive_mavlink). Before the fix drive kept driving the old route after an autopilot restart with a
-mission 500 m away."""
+test_drive_mavlink). The case that matters: an autopilot restarted with a mission 500 m away, which the
+old plan would keep driving toward."""
 import math
 
 from fakes import FakeCamera

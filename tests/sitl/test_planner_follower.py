@@ -1,4 +1,4 @@
-"""The route issue's check: inference/route.py's follower, fed the planner's GPS waypoints and the GPS of
+"""Route following against ground truth: inference/route.py's follower, fed the planner's GPS waypoints and the GPS of
 expert drives, agrees with the planner's ground-truth command on >= 99% of frames."""
 import numpy as np
 import pytest
