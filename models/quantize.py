@@ -18,9 +18,8 @@ weights; figures in bench/results, bench_models):
   another such layer (cil: each branch's FC 256 -> 3 and the speed head's FC 256 -> 1). Quantizing them
   puts steer, gas and brake logits on one per-tensor scale set by the widest of them (brake logits
   reach large magnitudes), so steer, the smallest, loses most. They are a tiny share of the FLOPs.
-  The input convolution (3 input channels, reading the image) stays fp32 too: ONNX Runtime's fp32 NCHWc kernel for a
-  few-channel conv beats its QLinearConv there (bundled model: int8 1.64x -> 1.93x fp32 at p50, same
-  deviation). The command selection (Mul, ReduceSum), tanh and sigmoid are never quantized; the LSTM stays float
+  The input convolution (3 input channels, reading the image) stays fp32 too: ONNX Runtime's fp32 NCHWc
+  kernel for a few-channel conv beats its QLinearConv there, at the same deviation (bench_models rows). The command selection (Mul, ReduceSum), tanh and sigmoid are never quantized; the LSTM stays float
   (ONNX Runtime has no static int8 LSTM). Conv, Gemm, MatMul and Relu are the quantized op types.
 - MinMax calibration on CALIB_MAX samples. Percentile and Entropy (``method=``) gave the same steer
   deviation within 0.0005 on the bundled model; more frames did not help either.
