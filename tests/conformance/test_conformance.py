@@ -266,8 +266,8 @@ def test_parameters_of_our_parm_file(ap):
 def test_preflight_reads_the_gcs_id_under_either_name(ap):
     """deploy/preflight.py's parameter rows against each autopilot: the GCS id row passes on both (4.7
     answers MAV_GCS_SYSID only, and the row says so)."""
-    from inference.config import load_vehicle_config
     from firmware_bridge.param_rules import PASS, check_params, param_rules
+    from inference.config import load_vehicle_config
 
     cfg = load_vehicle_config("sim")
     rows = check_params(lambda name: ap.param(name, 1.0), param_rules(cfg))
