@@ -9,11 +9,12 @@ The resize is nearly all of the cost. OpenCV's area resampling has a vectorised 
 factors and a slow general one (per-element weight tables) for the rest, whose cost grows with the
 *input* size. So a crop that shrinks by ``PREDECIMATE_MIN_SCALE`` or more in both directions (the
 truck's 640x320 crop: 3.2 x 3.6) is first halved by the exact 2x2 mean, then area-resampled from the
-half-size image: about half the time. The result is not bit-identical to one area resample (a source
-pixel on an output cell's edge is weighted as part of its 2x2 block): on 200 640x480 sitl frames with
-the maxx crop, 0.44 grey levels mean absolute difference (max 41, at single-pixel rain streaks); see
-tests/inference/test_preprocess.py. Smaller shrinks (the simulator's 320x240 camera, 1.6 x 1.8, on
-which the bundled model was trained) take the single resample as before, bit for bit.
+half-size image, which is much cheaper (bench_inference's ``preprocess`` rows). The result is not
+bit-identical to one area resample (a source pixel on an output cell's edge is weighted as part of its
+2x2 block): on 200 640x480 sitl frames with the maxx crop, 0.44 grey levels mean absolute difference
+(max 41, at single-pixel rain streaks); tests/inference/test_preprocess.py bounds it. Smaller shrinks
+(the simulator's 320x240 camera, 1.6 x 1.8, on which the bundled model was trained) take the single area
+resample, so the bundled model sees exactly the input it was trained on.
 """
 import math
 from collections import deque
@@ -85,6 +86,24 @@ def preprocess(image_bgr: np.ndarray, meta: ModelMetadata, crop_top: int = 0, cr
     np.multiply(chw, gain, out=out, dtype=np.float32)
     np.subtract(out, offset, out=out)
     return out
+
+
+class Preprocessor:
+    """:func:`preprocess` bound to one model's metadata and the vehicle's crop rows.
+
+    The one preprocessing path of the drive stack: the camera's capture thread calls it (as its
+    ``prepare`` hook, a new array per frame) and the drive loop calls it for a frame that came without a
+    model input (into a reused buffer, ``out``). Both give the same array for the same image.
+    """
+
+    def __init__(self, meta: ModelMetadata, crop_top: int = 0, crop_bottom: int = 0) -> None:
+        self.meta = meta
+        self.crop_top = int(crop_top)
+        self.crop_bottom = int(crop_bottom)
+        self.shape = (3, int(meta.input_height), int(meta.input_width))
+
+    def __call__(self, image_bgr: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+        return preprocess(image_bgr, self.meta, self.crop_top, self.crop_bottom, out=out)
 
 
 class FrameBuffer:
