@@ -96,7 +96,9 @@ def test_policy_without_command_is_a_user_error(capsys, tmp_path, model):
 
 def test_route_source_from_the_vehicle_config(capsys, tmp_path, model):
     """No --route: route.source decides (maxx.toml: the autopilot's mission, which --dry-run cannot read)."""
-    frames = _frames(tmp_path, 3)
+    # 30 frames, not 3: a folder camera plays at its rate, and on a loaded machine 3 frames could all be gone
+    # before the loop's first step, leaving no row to check.
+    frames = _frames(tmp_path, 30)
     assert main(["--vehicle", "maxx", "--model", model, "--camera", str(frames), "--dry-run"] + CPU) == 2
     err = capsys.readouterr().err.strip()
     assert "route.source = autopilot needs the vehicle link" in err and "\n" not in err
