@@ -93,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch threads: 0 = cores / ranks (default); auto = time each step and use the faster of "
                         "cores, cores/2, 1 (for shared machines; results then vary in the last bits between reruns)")
     p.add_argument("--max-frames", type=int, help="use at most this many frames of --data")
+    p.add_argument("--max-frames-by", default="order", choices=("order", "command"),
+                   help="which frames --max-frames keeps: order = the first N (default); command = an equal "
+                        "share of each command (all of a rarer one), evenly spaced within it: a labelling "
+                        "budget spent on the turns")
     p.add_argument("--max-memory-mb", type=float, default=4000.0,
                    help="memory for frames: data that fits is preloaded, larger data is streamed from disk "
                         "(--loader auto); default %(default)s")
@@ -167,7 +171,8 @@ def _train_main(argv: List[str]) -> int:
         check_sim=args.check_sim, check_sim_episodes=args.check_sim_episodes,
         check_sim_weathers=args.check_sim_weathers, check_sim_vehicle=args.check_sim_vehicle, val_fraction=args.val_fraction,
         split_block=args.split_block, seed=args.seed, workers=args.workers, threads=args.threads,
-        max_frames=args.max_frames, max_memory_mb=args.max_memory_mb, loader=args.loader, on_bad=args.on_bad,
+        max_frames=args.max_frames, max_frames_by=args.max_frames_by, max_memory_mb=args.max_memory_mb,
+        loader=args.loader, on_bad=args.on_bad,
         crop=crop, include_policy=args.include_policy, progress=not args.no_progress, precision=args.precision)
     report = train(cfg)
     if report:

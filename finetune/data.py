@@ -50,6 +50,9 @@ CARLA_EPISODE_JUMP_M = 20.0
 KMH_TO_MPS = 1.0 / 3.6
 H5_SUFFIXES = (".h5", ".hdf5")
 STREAM_MODES = ("auto", "preload", "stream")
+# Which frames --max-frames keeps: "order" the first N in reading order; "command" an equal share of each
+# command (all the frames of a rarer one), evenly spaced within it (pick_by_command).
+MAX_FRAMES_BY = ("order", "command")
 MAX_EXAMPLES = 20  # bad-data lines kept for the report; the log has all of them
 
 
@@ -174,6 +177,8 @@ class _Collector:
         self.skipped: Counter = Counter()
         self.hashes: List = []  # per group
         self.checked_roundtrip = False
+        # {run folder: labels.csv line numbers} when only some rows may be read (pick_by_command), else None
+        self.keep: Optional[Dict[str, frozenset]] = None
 
     lazy = False  # a _StreamCollector records where each frame is instead of decoding it
 
@@ -343,7 +348,7 @@ def _load_run(ref: "GroupRef", col: _Collector, crop: Optional[Tuple[int, int]],
     group = col.new_group(str(path))
     csv_path = reader.path / "labels.csv"
     for line, row in _read_rows(reader, col):
-        if col.full:
+        if col.full or (col.keep is not None and line not in col.keep.get(str(path), ())):
             col.skipped["max_frames"] += 1
             continue
         if isinstance(row, str):
@@ -580,19 +585,76 @@ def scan_groups(paths: Iterable, on_bad: str = "skip") -> List[GroupRef]:
     return out
 
 
+class _NoIssues:
+    """Stands in for a collector while rows are only counted: the real read reports bad data."""
+
+    def issue(self, kind: str, path, row: int, detail: str) -> None:
+        pass
+
+
+def pick_by_command(refs: Sequence[GroupRef], n: int, include_policy: bool = False) -> Dict[str, frozenset]:
+    """The labels.csv lines (per run folder) of at most ``n`` trainable rows, commands balanced.
+
+    Each command gets an equal share of ``n``; a command with fewer rows gives all of them and its unused
+    share goes to the others (water filling). Within a command the kept rows are evenly spaced over its
+    rows in reading order, so every run and every part of each turn is represented. Deterministic: the
+    same runs and ``n`` give the same rows. Rows that would not be trained on (bad, unlabelled, policy
+    rows) are not counted; a frame whose image turns out missing at load makes the result one frame short.
+    """
+    if any(r.kind != "run" for r in refs):
+        raise UserError("--max-frames-by command reads recorded runs only, not CARLA files: use --max-frames-by "
+                        "order for them")
+    rows: Dict[int, List[Tuple[str, int]]] = {int(c): [] for c in CommandCode}
+    for ref in refs:
+        path = Path(ref.files[0])
+        try:
+            reader = RunReader(path)
+        except UserError:
+            continue  # the real read reports it
+        for line, row in _read_rows(reader, _NoIssues()):
+            if isinstance(row, str) or _row_problem(row) or row.command is None:
+                continue
+            if row.source == "policy" and not row.intervention and not include_policy:
+                continue
+            rows[int(row.command)].append((str(path), line))
+    quota = {c: 0 for c in rows}
+    left, open_ = int(n), [c for c in rows if rows[c]]
+    while left > 0 and open_:
+        share = max(1, left // len(open_))
+        for c in list(open_):
+            take = min(share, len(rows[c]) - quota[c], left)
+            quota[c] += take
+            left -= take
+            if quota[c] >= len(rows[c]):
+                open_.remove(c)
+            if left <= 0:
+                break
+    keep: Dict[str, set] = {}
+    for c, have in rows.items():
+        q = quota[c]
+        for i in range(q):
+            run, line = have[(2 * i + 1) * len(have) // (2 * q)]
+            keep.setdefault(run, set()).add(line)
+    return {run: frozenset(lines) for run, lines in keep.items()}
+
+
 def load_groups(refs: Sequence[GroupRef], meta: ModelMetadata, *, on_bad: str = "skip",
                 crop: Optional[Tuple[int, int]] = None, include_policy: bool = False,
                 max_frames: Optional[int] = None, max_memory_mb: float = 4000.0,
-                allow_empty: bool = False, stream: str = "preload") -> FrameSet:
+                allow_empty: bool = False, stream: str = "preload", max_frames_by: str = "order") -> FrameSet:
     """Decode and preprocess the frames of ``refs`` (in order) into one FrameSet.
 
     ``crop`` (top, bottom) overrides each run's ``meta.json`` camera crop; CARLA frames are never cropped.
     ``allow_empty``: an empty result is a FrameSet of 0 frames instead of an error (a rank's empty shard).
     ``stream``: "preload" decodes every frame now (within ``max_memory_mb``); "stream" keeps only the labels
     and reads frames on demand (``finetune.stream``); "auto" preloads when the frames fit ``max_memory_mb``.
+    ``max_frames_by``: which ``max_frames`` frames are kept, the first ones ("order") or a command-balanced
+    pick over all of them ("command", ``pick_by_command``).
     """
     if stream not in STREAM_MODES:
         raise UserError("--loader %r: use one of %s" % (stream, ", ".join(STREAM_MODES)))
+    if max_frames_by not in MAX_FRAMES_BY:
+        raise UserError("--max-frames-by %r: use one of %s" % (max_frames_by, ", ".join(MAX_FRAMES_BY)))
     if stream == "auto":
         from finetune.stream import estimate_preload_mb
 
@@ -604,6 +666,8 @@ def load_groups(refs: Sequence[GroupRef], meta: ModelMetadata, *, on_bad: str = 
             log.info("data: up to %.0f MB of preprocessed frames, over --max-memory-mb %.0f: streaming them from "
                      "disk", need, max_memory_mb)
     col = (_StreamCollector if stream == "stream" else _Collector)(meta, on_bad, max_frames, max_memory_mb)
+    if max_frames is not None and max_frames_by == "command":
+        col.keep = pick_by_command(refs, max_frames, include_policy)
     for ref in refs:
         if ref.kind == "carla":
             _load_carla(ref, col)

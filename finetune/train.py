@@ -97,6 +97,7 @@ class TrainConfig:
     workers: int = 0  # DataLoader workers for augmentation; 0 = in the training process
     threads: int = 0  # torch intra-op threads; 0 = CPU cores / ranks; -1 = auto (ThreadTuner)
     max_frames: Optional[int] = None
+    max_frames_by: str = "order"  # order: the first max_frames; command: a command-balanced pick (data.py)
     max_memory_mb: float = 4000.0
     # auto: preload the frames when they fit max_memory_mb, else stream them from disk (finetune/stream.py)
     loader: str = "auto"
@@ -867,10 +868,10 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             vshards = assign_shards([r.rows for r in val_refs], dist_.world)
             train_refs = [train_refs[i] for i in tshards[dist_.rank]]
             val_refs = [val_refs[i] for i in vshards[dist_.rank]]
-        train_set = load_groups(train_refs, meta, max_frames=max_frames, **common)
+        train_set = load_groups(train_refs, meta, max_frames=max_frames, max_frames_by=cfg.max_frames_by, **common)
         val_set = load_groups(val_refs, meta, allow_empty=sharded, **common)
     else:
-        frames = load_groups(refs, meta, max_frames=max_frames, **common)
+        frames = load_groups(refs, meta, max_frames=max_frames, max_frames_by=cfg.max_frames_by, **common)
         split = split_by_group(frames.group, frames.groups, cfg.val_fraction, cfg.seed,
                                block_frames=cfg.split_block)
         train_set, val_set = frames.subset(split.train), frames.subset(split.val)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from ft_synth import write_carla, write_run
 
-from finetune.data import CARLA_MIN_SPEED_KMH, load_frames
+from finetune.data import CARLA_MIN_SPEED_KMH, load_frames, pick_by_command, scan_groups
 from inference.errors import UserError
 from inference.metadata import ModelMetadata
 from inference.preprocess import preprocess
@@ -60,6 +60,37 @@ def test_max_frames_and_memory_limit(two_runs):
     assert len(fs) == 15 and fs.summary.skipped["max_frames"] == 25
     with pytest.raises(UserError, match="max-memory-mb"):
         load_frames([root], META, max_memory_mb=0.5)
+
+
+def test_max_frames_by_command_spends_the_budget_on_the_rare_commands(tmp_path):
+    # Run a: 30 FOLLOW frames, then a 4-frame LEFT turn; run b: 20 FOLLOW, then 6 RIGHT. The first 12 frames
+    # are all FOLLOW; a command-balanced pick of 12 gives each of the three commands a share of 4.
+    a = write_run(tmp_path / "d" / "a", [2] * 30 + [3] * 4)
+    b = write_run(tmp_path / "d" / "b", [2] * 20 + [4] * 6)
+    first = load_frames([tmp_path / "d"], META, max_frames=12)
+    assert first.summary.per_command == {"FOLLOW": 12, "LEFT": 0, "RIGHT": 0, "STRAIGHT": 0}
+    fs = load_frames([tmp_path / "d"], META, max_frames=12, max_frames_by="command")
+    assert fs.summary.per_command == {"FOLLOW": 4, "LEFT": 4, "RIGHT": 4, "STRAIGHT": 0}
+    assert fs.summary.skipped["max_frames"] == 60 - 12
+    # Evenly spaced within each command, over both runs: FOLLOW rows 6, 18 of a and 1, 13 of b (its FOLLOW
+    # rows are 30..49 of the 50); RIGHT rows 0, 2, 3, 5 of its 6. labels.csv line = row + 2 (header = 1).
+    keep = pick_by_command(scan_groups([tmp_path / "d"]), 12)
+    assert keep[str(a)] == frozenset(2 + r for r in (6, 18, 30, 31, 32, 33))
+    assert keep[str(b)] == frozenset(2 + r for r in (1, 13, 20, 22, 23, 25))
+    # A command with fewer frames than its share gives all of them, and the rest goes to the others.
+    fill = load_frames([tmp_path / "d"], META, max_frames=20, max_frames_by="command")
+    assert fill.summary.per_command == {"FOLLOW": 10, "LEFT": 4, "RIGHT": 6, "STRAIGHT": 0}
+    assert len(load_frames([tmp_path / "d"], META, max_frames=100, max_frames_by="command")) == 60
+    with pytest.raises(UserError, match="max-frames-by 'random'"):
+        load_frames([tmp_path / "d"], META, max_frames=6, max_frames_by="random")
+
+
+def test_max_frames_by_command_refuses_carla_files(tmp_path):
+    d = tmp_path / "carla"
+    d.mkdir()
+    write_carla(d / "data_06000.h5")
+    with pytest.raises(UserError, match="recorded runs only"):
+        load_frames([d], META, max_frames=50, max_frames_by="command")
 
 
 def test_carla_layout_speed_filter_units_and_episodes(tmp_path):

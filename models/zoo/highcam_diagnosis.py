@@ -1,0 +1,182 @@
+"""Why a fine-tune on the new camera (deploy/vehicles/sim_highcam.toml) leaves the road: the README's
+700-frame experiment (issue 19), reproducible.
+
+  python models/zoo/highcam_diagnosis.py frames MODEL.onnx... --runs RUN_FOLDER...   # open loop, per command
+  python models/zoo/highcam_diagnosis.py episode MODEL.onnx --task navigation --start CG_1 --goal BF_1 \
+      [--vehicle sim_highcam] [--weather clear_noon]                                # one bench episode, traced
+  python models/zoo/highcam_diagnosis.py commands RUN_FOLDER... [--max-frames 700]   # the frames' command mix
+
+``frames``: on every frame of the runs (with the runs' vehicle crop), each model's commanded branch
+against the expert's label, per command: steer MAE, mean signed steer (label and model), gas, and the
+speed head against the recorded speed. ``episode``: the lockstep benchmark's episode (same task list,
+seed and traffic as ``sitl bench --episodes-per-task 3``), with per step the command, the progress
+along the route, the lateral offset, the speed, the speed head and the steer the model asked for and
+sent; it prints the steps around each intersection and where the episode ended. ``commands``: how
+many frames of each command the first ``--max-frames`` frames (in ``finetune``'s reading order) hold.
+"""
+import argparse
+import csv
+import glob
+import json
+import os
+import sys
+
+import numpy as np
+
+NAMES = {2: "FOLLOW", 3: "LEFT", 4: "RIGHT", 5: "STRAIGHT"}
+
+
+def _runs(folders):
+    out = []
+    for f in folders:
+        out += sorted(os.path.dirname(p) for p in glob.glob(os.path.join(f, "**", "labels.csv"), recursive=True))
+    return out
+
+
+def cmd_commands(a):
+    total = {k: 0 for k in NAMES}
+    left = a.max_frames
+    for r in _runs(a.runs):
+        lab = list(csv.DictReader(open(os.path.join(r, "labels.csv"))))
+        take = lab if left is None else lab[:max(0, left)]
+        if left is not None:
+            left -= len(take)
+        c = {k: sum(1 for x in take if int(x["command"]) == k) for k in NAMES}
+        for k in NAMES:
+            total[k] += c[k]
+        route = json.load(open(os.path.join(r, "meta.json"))).get("route", {}).get("commands", [])
+        print("%s: %d of %d frames, route %s: %s" % (os.path.basename(r), len(take), len(lab), "/".join(route),
+                                                     ", ".join("%s %d" % (NAMES[k], c[k]) for k in NAMES if c[k])))
+    print("all: %d frames: %s" % (sum(total.values()), ", ".join("%s %d" % (NAMES[k], v) for k, v in total.items())))
+
+
+def _vehicle_cfg(name):
+    from inference.config import load_vehicle_config
+
+    return load_vehicle_config(name, ['policy.providers=["CPUExecutionProvider"]'])
+
+
+def cmd_frames(a):
+    import cv2
+
+    from inference.policy import Policy
+    from inference.preprocess import preprocess
+    from inference.types import CommandCode
+
+    runs = _runs(a.runs)
+    vehicle = json.load(open(os.path.join(runs[0], "meta.json"))).get("vehicle", "sim")
+    cfg = _vehicle_cfg(vehicle)
+    frames = []
+    for r in runs:
+        for x in csv.DictReader(open(os.path.join(r, "labels.csv"))):
+            frames.append((r, x))
+    print("%d frames of %d runs (vehicle %s)" % (len(frames), len(runs), vehicle))
+    for model in a.models:
+        pol = Policy(model, cfg.policy)
+        rows = []
+        for r, x in frames:
+            img = cv2.imread("%s/frames/%06d.jpg" % (r, int(x["frame"])))
+            t = preprocess(img, pol.meta, cfg.camera.crop_top, cfg.camera.crop_bottom)
+            c = int(x["command"])
+            p = pol.predict(t, float(x["speed_mps"]), CommandCode(c))
+            rows.append((c, float(x["steer"]), p.steer, float(x["throttle"]), p.gas, float(x["speed_mps"]),
+                         p.speed_pred_mps))
+        m = np.array(rows)
+        print("\n%s" % model)
+        print("command | frames | steer MAE | label steer mean | model steer mean | gas label | gas model | "
+              "speed | speed head")
+        for k in list(NAMES) + [0]:
+            sel = m[:, 0] == k if k else np.ones(len(m), bool)
+            if not sel.any():
+                continue
+            s = m[sel]
+            print("%s | %d | %.4f | %+.3f | %+.3f | %.3f | %.3f | %.2f | %.2f" % (
+                NAMES.get(k, "all"), len(s), np.abs(s[:, 1] - s[:, 2]).mean(), s[:, 1].mean(), s[:, 2].mean(),
+                s[:, 3].mean(), s[:, 4].mean(), s[:, 5].mean(), s[:, 6].mean()))
+
+
+def cmd_episode(a):
+    from inference.policy import Policy
+    from sitl.bench import LockstepEpisode, make_tasks
+    from sitl.weather import get_weather
+    from sitl.world import load_town
+
+    cfg = _vehicle_cfg(a.vehicle)
+    pol = Policy(a.model, cfg.policy)
+    town = load_town(a.town)
+    tasks = make_tasks(town, "corl2017", a.episodes_per_task, a.seed)
+    idx = [i for i, t in enumerate(tasks) if (t.name, t.start, t.goal) == (a.task, a.start, a.goal)]
+    if not idx:
+        raise SystemExit("no %s task %s -> %s in the bench's list: %s" % (
+            a.task, a.start, a.goal, ", ".join("%s %s->%s" % (t.name, t.start, t.goal) for t in tasks)))
+    task = tasks[idx[0]]
+    rec = []
+
+    class Recorder:
+        meta = pol.meta
+
+        def predict(self, x, v, c):
+            p = pol.predict(x, v, c)
+            rec.append((int(c), p.steer, p.gas, p.brake, p.speed_pred_mps))
+            return p
+
+    ep = LockstepEpisode(town, get_weather(a.weather), task, Recorder(), cfg, seed=a.seed + idx[0])
+    res = ep.run()
+    tr = ep.trace
+    route = ep.route
+    s_hint, prog, lat = 0.0, [], []
+    for x, y in tr["path"]:
+        s_hint, d = route.project(x, y, s_hint)
+        prog.append(s_hint)
+        lat.append(d)
+    n = min(len(rec), len(prog))
+    print("%s %s %s -> %s (%s), %s: %s at %.1f of %.1f m after %.1f s sim, %.2f m/s (expert %s s)" % (
+        a.model, task.name, task.start, task.goal, "/".join(task.commands), a.vehicle, res.outcome, res.progress_m,
+        res.route_length_m, res.sim_s, res.mean_speed_mps, res.expert_time_s))
+    print("step | s m | lateral m | speed | command | model steer | sent steer | gas | speed head")
+    last = None
+    for i in range(n):
+        c = rec[i][0]
+        near_end = i >= n - a.tail
+        if c != 2 or near_end or c != last:
+            if i % a.every == 0 or near_end or c != last:
+                print("%d | %.1f | %+.2f | %.2f | %s | %+.3f | %+.3f | %.3f | %.2f" % (
+                    i, prog[i], lat[i], tr["speed"][i], NAMES.get(c, c), rec[i][1], tr["steer"][i], rec[i][2],
+                    rec[i][4]))
+        last = c
+    turn = [i for i in range(n) if rec[i][0] in (3, 4, 5)]
+    if turn:
+        sp = np.array([tr["speed"][i] for i in turn])
+        st = np.array([rec[i][1] for i in turn])
+        print("intersection steps %d: speed mean %.2f max %.2f m/s; model steer mean %+.3f, max |steer| %.3f" % (
+            len(turn), sp.mean(), sp.max(), st.mean(), np.abs(st).max()))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    f = sub.add_parser("frames")
+    f.add_argument("models", nargs="+")
+    f.add_argument("--runs", nargs="+", required=True)
+    e = sub.add_parser("episode")
+    e.add_argument("model")
+    e.add_argument("--task", required=True)
+    e.add_argument("--start", required=True)
+    e.add_argument("--goal", required=True)
+    e.add_argument("--vehicle", default="sim_highcam")
+    e.add_argument("--town", default="town1")
+    e.add_argument("--weather", default="clear_noon")
+    e.add_argument("--episodes-per-task", type=int, default=3)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--every", type=int, default=5, help="print every Nth step at an intersection")
+    e.add_argument("--tail", type=int, default=20, help="print the last N steps")
+    c = sub.add_parser("commands")
+    c.add_argument("runs", nargs="+")
+    c.add_argument("--max-frames", type=int)
+    a = p.parse_args(argv)
+    {"frames": cmd_frames, "episode": cmd_episode, "commands": cmd_commands}[a.cmd](a)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
