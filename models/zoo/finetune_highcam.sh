@@ -1,63 +1,104 @@
 #!/usr/bin/env bash
-# The README's 700-frame experiment ("Closed-loop results"): fine-tune the bundled model on 700 expert frames
-# from a different camera mount (deploy/vehicles/sim_highcam.toml), rehearsing its own training data
-# (models/zoo/cil_sim/rehearsal, found beside the model), then sitl bench before and after on the new camera
-# and on the original one. Rerun it whenever models/zoo/cil_sim.onnx changes; the benches of the untuned
-# model are kept per model hash, so a rerun with the same model only fine-tunes and benches the result.
+# The README's 700-frame experiment ("Fine-tuning on 700 labelled frames"): fine-tune the bundled model on 700
+# expert frames from a different camera mount (deploy/vehicles/sim_highcam.toml), rehearsing its own training
+# data (models/zoo/cil_sim/rehearsal, found beside the model), then sitl bench before and after on the new
+# camera and on the original one. Rerun it whenever models/zoo/cil_sim.onnx changes: the untuned model's
+# benches are kept per model hash, the fine-tune and its benches per model hash and recipe.
 #
-#   models/zoo/finetune_highcam.sh [WORK_DIR]     (default data/highcam)
-#   BIN=.venv/bin THREADS=2 REHEARSE=none models/zoo/finetune_highcam.sh data/highcam_plain   (the failed recipe)
+#   models/zoo/finetune_highcam.sh [WORK_DIR]            (default data/highcam; the recommended recipe)
 #
-# Measured on the project's shared 2-core CPU (README "Closed-loop results"): collect ~30 s; fine-tune and
-# benches take minutes on an idle machine and far longer when it is shared (see the README for the figures);
-# 4 benches of 24 episodes on a first run, 2 on a rerun with the same model.
+# Knobs (environment):
+#   BIN=.venv/bin       the venv's bin folder
+#   THREADS=2           finetune --threads
+#   PICK=command        which 700 frames are labelled: command = an equal share per command, evenly spaced
+#                       (finetune --max-frames-by command); order = the first 700 (the failed recipe)
+#   COVER=8             also record COVER more new-camera episodes with sitl collect --cover (every turn
+#                       of the town gets driven) for the 700 to be picked from; 0 = only the 4 episodes
+#   EPOCHS=10           finetune --epochs (the fine-tuning default)
+#   REHEARSE=auto       finetune --rehearse (auto = the set beside the model; none = plain fine-tuning)
+#   RATIO=0.5           finetune --rehearse-ratio
+#   EXTRA=""            more finetune options, e.g. EXTRA="--freeze perception" or EXTRA="--lr 2e-5"
+#
+#   PICK=order COVER=0 EPOCHS=2 models/zoo/finetune_highcam.sh data/highcam   the issue 19 first try (12/24)
+#   PICK=order COVER=0 REHEARSE=none models/zoo/finetune_highcam.sh data/highcam   no rehearsal (12-14 recipe)
+#
+# Time: see the README section (collect ~2 min, each 24-episode bench ~4 min, the fine-tune ~25 min on the
+# shared 2-core CPU at load ~10).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 work=${1:-data/highcam}
 bin=${BIN:-.venv/bin}
 threads=${THREADS:-2}
+pick=${PICK:-command}
+cover=${COVER:-8}
+epochs=${EPOCHS:-10}
 rehearse=${REHEARSE:-auto}
-epochs=${EPOCHS:-2}
+ratio=${RATIO:-0.5}
+extra=${EXTRA:-}
 model=models/zoo/cil_sim.onnx
-weathers="clear_noon,wet_noon"
-bench_args=(--towns town1 --weathers "$weathers" --episodes-per-task 3)
+highcam=deploy/vehicles/sim_highcam.toml
+bench_args=(--towns town1 --weathers clear_noon,wet_noon --episodes-per-task 3)
 mkdir -p "$work"
 sha=$(sha256sum "$model" | cut -c1-12)
 stamp() { date -u +%H:%M:%S; }
 
-# 1. Data with the new camera: 4 episodes for training (1,216 frames, the first 700 used), 3 for validation.
-[ -d "$work/ft_data" ] || "$bin"/sitl collect --vehicle deploy/vehicles/sim_highcam.toml --town town1 \
+# 1. Data with the new camera: 4 episodes (1,216 frames), 3 for validation (1,150 frames, seed 32) and, with
+#    COVER, COVER more episodes that drive every turn of the town in turn (seed 33). Runs on a start/goal pair
+#    that sitl bench drives are dropped, so the benchmark's own routes stay out of the training data.
+[ -d "$work/ft_data" ] || "$bin"/sitl collect --vehicle "$highcam" --town town1 \
   --weathers clear_noon,wet_noon --episodes 4 --fps 10 --seed 31 --out "$work/ft_data"
-[ -d "$work/val_data" ] || "$bin"/sitl collect --vehicle deploy/vehicles/sim_highcam.toml --town town1 \
+[ -d "$work/val_data" ] || "$bin"/sitl collect --vehicle "$highcam" --town town1 \
   --weathers clear_noon,wet_noon --episodes 3 --fps 10 --seed 32 --out "$work/val_data"
+data=("$work/ft_data")
+if [ "$cover" -gt 0 ]; then
+  d="$work/ft_cover$cover"
+  if [ ! -d "$d" ]; then
+    "$bin"/sitl collect --vehicle "$highcam" --town town1 --weathers clear_noon,wet_noon --episodes "$cover" \
+      --fps 10 --cover --seed 33 --out "$d"
+    "$bin"/python - "$d" <<'PY'
+import json, shutil, sys
+from pathlib import Path
+from sitl.bench import make_tasks
+from sitl.world import load_town
+bench = {(t.start, t.goal) for t in make_tasks(load_town("town1"), "corl2017", 3, 0)}
+for meta in sorted(Path(sys.argv[1]).glob("*/meta.json")):
+    route = json.loads(meta.read_text())["route"]
+    if (route["start"], route["goal"]) in bench:
+        shutil.rmtree(meta.parent)
+        print("dropped", meta.parent.name, "(a benchmark start/goal pair)")
+PY
+  fi
+  data+=("$d")
+fi
 
 # 2. The untuned model in closed loop, new camera and original camera (kept per model hash).
-for vehicle in sim_highcam sim; do
-  out="$work/bench_untuned_${sha}_$vehicle"
+for vehicle in "$highcam" sim; do
+  out="$work/bench_untuned_${sha}_$(basename "$vehicle" .toml)"
   if [ ! -f "$out/bench.json" ]; then
     echo "$(stamp) bench untuned on $vehicle"
     "$bin"/sitl bench --model "$model" --vehicle "$vehicle" "${bench_args[@]}" --out "$out" > "$out.log"
   fi
 done
 
-# 3. Fine-tune: the fine-tuning defaults (lr 5e-5, batch 32), steering-first loss, and (new) rehearsal: half
-#    of every batch from the bundled model's rehearsal set, balanced by command. 2 epochs, not the default 10:
-#    with rehearsal an epoch has twice the steps, and on the shared 2-core CPU one epoch took 10-18 min.
-#    EPOCHS=10 runs the default.
-ft="$work/ft_${sha}_rehearse_${rehearse}_e$epochs"
+# 3. Fine-tune: 700 labelled frames (--max-frames 700, picked by PICK), the fine-tuning defaults (lr 5e-5,
+#    batch 32, 10 epochs), steering-first loss, rehearsal (half of every batch from the bundled model's
+#    rehearsal set, balanced by command).
+tag="${pick}_c${cover}_r${rehearse}_${ratio}_e${epochs}${extra:+_$(echo "$extra" | tr -cs 'a-zA-Z0-9.\n' '_')}"
+ft="$work/ft_${sha}_$tag"
 if [ ! -f "$ft/model.onnx" ]; then
   rm -rf "$ft"
   echo "$(stamp) finetune -> $ft"
   t0=$SECONDS
-  "$bin"/finetune --data "$work/ft_data" --init "$model" --max-frames 700 \
-    --val-data "$work/val_data" --loss-weights steer --rehearse "$rehearse" --epochs "$epochs" --threads "$threads" --seed 0 \
-    --no-progress --out "$ft"
+  # shellcheck disable=SC2086
+  "$bin"/finetune --data "${data[@]}" --init "$model" --max-frames 700 --max-frames-by "$pick" \
+    --val-data "$work/val_data" --loss-weights steer --rehearse "$rehearse" --rehearse-ratio "$ratio" \
+    --epochs "$epochs" --threads "$threads" --seed 0 $extra --no-progress --out "$ft"
   echo "finetune took $((SECONDS - t0)) s"
 fi
 
 # 4. The fine-tuned model in closed loop, same benches.
-for vehicle in sim_highcam sim; do
-  out="$ft/bench_$vehicle"
+for vehicle in "$highcam" sim; do
+  out="$ft/bench_$(basename "$vehicle" .toml)"
   if [ ! -f "$out/bench.json" ]; then
     echo "$(stamp) bench fine-tuned on $vehicle"
     "$bin"/sitl bench --model "$ft/model.onnx" --vehicle "$vehicle" "${bench_args[@]}" --out "$out" > "$out.log"
@@ -76,8 +117,8 @@ def cells(prefix, vehicle):
     return {k: "%.0f%% (%d/%d)" % (100.0 * s / n, s, n) for k, (s, n) in per.items()}
 cols = [cells(sys.argv[1], "sim_highcam"), cells(sys.argv[2], "sim_highcam"), cells(sys.argv[1], "sim"),
         cells(sys.argv[2], "sim")]
-print("| task | untuned, new camera | fine-tuned + rehearsal, new camera | untuned, original camera | "
-      "fine-tuned + rehearsal, original camera |")
+print("| task | untuned, new camera | fine-tuned, new camera | untuned, original camera | "
+      "fine-tuned, original camera |")
 print("|---|---|---|---|---|")
 for t in tasks + ("all",):
     print("| %s | %s |" % (t, " | ".join(c[t] for c in cols)))

@@ -203,3 +203,17 @@ def test_threads_auto_times_both_counts_and_trains(runs, tmp_path, monkeypatch):
 def test_fp32_forced_on_any_cpu(runs, tmp_path):
     r = train(cfg(runs, tmp_path / "fp", export=False, epochs=1, augment="none", precision="fp32"))
     assert r["config"]["precision"] == "fp32" and r["precision"]["why"] == "requested"
+
+
+def test_max_frames_by_command_fine_tunes_on_the_balanced_pick(trained, runs, tmp_path):
+    # 3 runs x 40 frames (FOLLOW 16, LEFT 8, RIGHT 8, STRAIGHT 8 each); r2 validates. A budget of 24 of r0
+    # and r1's 80 frames: the first 24 are r0's 12 FOLLOW, 8 LEFT and 4 FOLLOW; by command, 6 of each.
+    src, _ = trained
+    common = dict(data=(str(runs / "r0"), str(runs / "r1")), val_data=(str(runs / "r2"),), init=str(src / "ckpt.pt"), max_frames=24,
+                  epochs=1, progress=False, export=False, threads=1)
+    first = train(TrainConfig(out=str(tmp_path / "first"), **common))
+    assert first["train_summary"]["per_command"] == {"FOLLOW": 16, "LEFT": 8, "RIGHT": 0, "STRAIGHT": 0}
+    picked = train(TrainConfig(out=str(tmp_path / "picked"), max_frames_by="command", **common))
+    assert picked["train_summary"]["per_command"] == {"FOLLOW": 6, "LEFT": 6, "RIGHT": 6, "STRAIGHT": 6}
+    assert picked["config"]["max_frames_by"] == "command"
+    assert picked["train_summary"]["groups"] == 2  # evenly spaced: both runs give frames
