@@ -48,7 +48,7 @@ from inference.types import CommandCode
 
 log = logging.getLogger(__name__)
 
-FREEZE_MODES = ("none", "convs", "perception", "perception+speed")
+FREEZE_MODES = ("none", "convs", "perception", "perception+speed", "heads")
 PERTURBED_MODES = ("keep", "drop-steer", "drop")
 PRECISIONS = ("auto", "fp32", "bf16")
 # Parameter-name prefixes of the image pathway of every architecture in models/ (cil: image, image_fc;
@@ -390,13 +390,18 @@ def apply_freeze(module: nn.Module, mode: str) -> List[str]:
     """Set requires_grad False on the frozen pathway; returns the frozen parameter names."""
     if mode not in FREEZE_MODES:
         raise UserError("unknown --freeze %r: use one of %s" % (mode, ", ".join(FREEZE_MODES)))
+    # heads: everything but the image pathway (the speed input, join, branches, speed head), for a new camera
+    # whose driving the model already knows: only what it sees is re-learnt.
+    invert = mode == "heads"
     if mode == "convs":
         prefixes: Tuple[str, ...] = CONV_PREFIXES
+    elif invert:
+        prefixes = PERCEPTION_PREFIXES
     else:
         prefixes = () if mode == "none" else PERCEPTION_PREFIXES + (SPEED_PREFIXES if mode == "perception+speed" else ())
     frozen = []
     for name, p in module.named_parameters():
-        if name.startswith(prefixes):
+        if name.startswith(prefixes) != invert:
             p.requires_grad_(False)
             frozen.append(name)
     if mode != "none" and not frozen:

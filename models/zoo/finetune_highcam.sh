@@ -5,32 +5,37 @@
 # camera and on the original one. Rerun it whenever models/zoo/cil_sim.onnx changes: the untuned model's
 # benches are kept per model hash, the fine-tune and its benches per model hash and recipe.
 #
-#   models/zoo/finetune_highcam.sh [WORK_DIR]            (default data/highcam; the recommended recipe)
+#   models/zoo/finetune_highcam.sh [WORK_DIR]            (default data/highcam)
 #
-# Knobs (environment):
+# The defaults are the README's "rehearsal, 10 epochs" row: the first 700 frames of the 4 episodes, the
+# fine-tuning defaults (lr 5e-5, batch 32, 10 epochs), steering-first loss, half of every batch rehearsed.
+# Knobs (environment), with the README's other rows:
 #   BIN=.venv/bin       the venv's bin folder
-#   THREADS=2           finetune --threads
-#   PICK=command        which 700 frames are labelled: command = an equal share per command, evenly spaced
-#                       (finetune --max-frames-by command); order = the first 700 (the failed recipe)
-#   COVER=8             also record COVER more new-camera episodes with sitl collect --cover (every turn
-#                       of the town gets driven) for the 700 to be picked from; 0 = only the 4 episodes
-#   EPOCHS=10           finetune --epochs (the fine-tuning default)
+#   THREADS=2           finetune --threads (the README's runs used 1; the last bits differ between counts)
+#   PICK=order          which 700 frames are labelled: order = the first 700; command = an equal share per
+#                       command, evenly spaced (finetune --max-frames-by command)
+#   COVER=0             also record COVER more new-camera episodes with sitl collect --cover (every turn of
+#                       the town in turn, seed 33) for the 700 to be picked from
+#   EPOCHS=10           finetune --epochs
 #   REHEARSE=auto       finetune --rehearse (auto = the set beside the model; none = plain fine-tuning)
 #   RATIO=0.5           finetune --rehearse-ratio
 #   EXTRA=""            more finetune options, e.g. EXTRA="--freeze perception" or EXTRA="--lr 2e-5"
 #
-#   PICK=order COVER=0 EPOCHS=2 models/zoo/finetune_highcam.sh data/highcam   the issue 19 first try (12/24)
-#   PICK=order COVER=0 REHEARSE=none models/zoo/finetune_highcam.sh data/highcam   no rehearsal (12-14 recipe)
+#   PICK=command models/zoo/finetune_highcam.sh                 700 frames picked by command (4 episodes)
+#   PICK=command COVER=8 models/zoo/finetune_highcam.sh         ... from 11 episodes
+#   EPOCHS=2 models/zoo/finetune_highcam.sh                     issue 19's first try
+#   REHEARSE=none models/zoo/finetune_highcam.sh                no rehearsal (the 12-14 recipe)
 #
-# Time: see the README section (collect ~2 min, each 24-episode bench ~4 min, the fine-tune ~25 min on the
-# shared 2-core CPU at load ~10).
+# Time (README, "Fine-tuning on 700 labelled frames"): on the shared 2-core CPU at load 10-22, collect
+# about 1 min per 4 episodes, each 24-episode bench 3-7 min, the fine-tune 25-33 min; 4 benches on a first
+# run, 2 on a rerun with the same model.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 work=${1:-data/highcam}
 bin=${BIN:-.venv/bin}
 threads=${THREADS:-2}
-pick=${PICK:-command}
-cover=${COVER:-8}
+pick=${PICK:-order}
+cover=${COVER:-0}
 epochs=${EPOCHS:-10}
 rehearse=${REHEARSE:-auto}
 ratio=${RATIO:-0.5}
@@ -81,8 +86,8 @@ for vehicle in "$highcam" sim; do
 done
 
 # 3. Fine-tune: 700 labelled frames (--max-frames 700, picked by PICK), the fine-tuning defaults (lr 5e-5,
-#    batch 32, 10 epochs), steering-first loss, rehearsal (half of every batch from the bundled model's
-#    rehearsal set, balanced by command).
+#    batch 32), steering-first loss, rehearsal (RATIO of every batch from the bundled model's rehearsal set,
+#    balanced by command).
 tag="${pick}_c${cover}_r${rehearse}_${ratio}_e${epochs}${extra:+_$(echo "$extra" | tr -cs 'a-zA-Z0-9.\n' '_')}"
 ft="$work/ft_${sha}_$tag"
 if [ ! -f "$ft/model.onnx" ]; then

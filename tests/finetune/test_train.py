@@ -113,6 +113,23 @@ def test_finetune_from_onnx_with_frozen_perception_keeps_it(trained, runs, tmp_p
     assert any(not torch.equal(sb[n], sa[n]) for n in sb if n.startswith("branches."))
 
 
+def test_finetune_with_frozen_heads_learns_only_the_image_pathway(trained, runs, tmp_path):
+    src, _ = trained
+    report = train(TrainConfig(data=(str(runs),), out=str(tmp_path / "ft"), init=str(src / "model.onnx"),
+                               freeze="heads", epochs=1, progress=False, val_fraction=0.3, threads=1, export=False))
+    assert report["frozen_parameters"] > 0
+    from models.checkpoint import load_checkpoint
+    from models.onnx_load import load_from_onnx
+
+    before, _ = load_from_onnx(src / "model.onnx")
+    after, _ = load_checkpoint(tmp_path / "ft" / "ckpt.pt")
+    sb, sa = before.state_dict(), after.state_dict()
+    for name in sb:
+        if name.startswith(("branches.", "join.", "speed_fc.", "speed_head.")):
+            assert torch.equal(sb[name], sa[name]), name
+    assert any(not torch.equal(sb[n], sa[n]) for n in sb if n.startswith("image."))
+
+
 def test_early_stopping_and_ckpt_init(trained, runs, tmp_path):
     src, _ = trained
     # Nothing can change: every trainable weight moves by ~1e-30, the rest is frozen -> stops after patience.
