@@ -77,7 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check-sim-episodes", type=int, default=1, help="episodes per task for --check-sim; default 1")
     p.add_argument("--check-sim-weathers", default="", help="comma list; default the new data's weathers")
     p.add_argument("--check-sim-vehicle", default="", help="vehicle config to bench; default the new data's")
-    p.add_argument("--freeze", default="none", choices=FREEZE_MODES)
+    p.add_argument("--freeze", default="none", choices=FREEZE_MODES,
+                   help="keep these weights: convs, perception (the image pathway), perception+speed, or heads "
+                        "(all but the image pathway: a new camera); default none")
     p.add_argument("--balance", default="upsample", choices=BALANCE_MODES,
                    help="upsample: repeat the last third of LEFT/RIGHT segments (thesis 6.6.3); sampler: "
                         "command-balanced sampling with replacement")
