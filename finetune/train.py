@@ -48,7 +48,7 @@ from inference.types import CommandCode
 
 log = logging.getLogger(__name__)
 
-FREEZE_MODES = ("none", "convs", "perception", "perception+speed")
+FREEZE_MODES = ("none", "convs", "perception", "perception+speed", "heads")
 PERTURBED_MODES = ("keep", "drop-steer", "drop")
 PRECISIONS = ("auto", "fp32", "bf16")
 # Parameter-name prefixes of the image pathway of every architecture in models/ (cil: image, image_fc;
@@ -97,6 +97,7 @@ class TrainConfig:
     workers: int = 0  # DataLoader workers for augmentation; 0 = in the training process
     threads: int = 0  # torch intra-op threads; 0 = CPU cores / ranks; -1 = auto (ThreadTuner)
     max_frames: Optional[int] = None
+    max_frames_by: str = "order"  # order: the first max_frames; command: a command-balanced pick (data.py)
     max_memory_mb: float = 4000.0
     # auto: preload the frames when they fit max_memory_mb, else stream them from disk (finetune/stream.py)
     loader: str = "auto"
@@ -389,13 +390,18 @@ def apply_freeze(module: nn.Module, mode: str) -> List[str]:
     """Set requires_grad False on the frozen pathway; returns the frozen parameter names."""
     if mode not in FREEZE_MODES:
         raise UserError("unknown --freeze %r: use one of %s" % (mode, ", ".join(FREEZE_MODES)))
+    # heads: everything but the image pathway (the speed input, join, branches, speed head), for a new camera
+    # whose driving the model already knows: only what it sees is re-learnt.
+    invert = mode == "heads"
     if mode == "convs":
         prefixes: Tuple[str, ...] = CONV_PREFIXES
+    elif invert:
+        prefixes = PERCEPTION_PREFIXES
     else:
         prefixes = () if mode == "none" else PERCEPTION_PREFIXES + (SPEED_PREFIXES if mode == "perception+speed" else ())
     frozen = []
     for name, p in module.named_parameters():
-        if name.startswith(prefixes):
+        if name.startswith(prefixes) != invert:
             p.requires_grad_(False)
             frozen.append(name)
     if mode != "none" and not frozen:
@@ -867,10 +873,10 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             vshards = assign_shards([r.rows for r in val_refs], dist_.world)
             train_refs = [train_refs[i] for i in tshards[dist_.rank]]
             val_refs = [val_refs[i] for i in vshards[dist_.rank]]
-        train_set = load_groups(train_refs, meta, max_frames=max_frames, **common)
+        train_set = load_groups(train_refs, meta, max_frames=max_frames, max_frames_by=cfg.max_frames_by, **common)
         val_set = load_groups(val_refs, meta, allow_empty=sharded, **common)
     else:
-        frames = load_groups(refs, meta, max_frames=max_frames, **common)
+        frames = load_groups(refs, meta, max_frames=max_frames, max_frames_by=cfg.max_frames_by, **common)
         split = split_by_group(frames.group, frames.groups, cfg.val_fraction, cfg.seed,
                                block_frames=cfg.split_block)
         train_set, val_set = frames.subset(split.train), frames.subset(split.val)

@@ -113,6 +113,23 @@ def test_finetune_from_onnx_with_frozen_perception_keeps_it(trained, runs, tmp_p
     assert any(not torch.equal(sb[n], sa[n]) for n in sb if n.startswith("branches."))
 
 
+def test_finetune_with_frozen_heads_learns_only_the_image_pathway(trained, runs, tmp_path):
+    src, _ = trained
+    report = train(TrainConfig(data=(str(runs),), out=str(tmp_path / "ft"), init=str(src / "model.onnx"),
+                               freeze="heads", epochs=1, progress=False, val_fraction=0.3, threads=1, export=False))
+    assert report["frozen_parameters"] > 0
+    from models.checkpoint import load_checkpoint
+    from models.onnx_load import load_from_onnx
+
+    before, _ = load_from_onnx(src / "model.onnx")
+    after, _ = load_checkpoint(tmp_path / "ft" / "ckpt.pt")
+    sb, sa = before.state_dict(), after.state_dict()
+    for name in sb:
+        if name.startswith(("branches.", "join.", "speed_fc.", "speed_head.")):
+            assert torch.equal(sb[name], sa[name]), name
+    assert any(not torch.equal(sb[n], sa[n]) for n in sb if n.startswith("image."))
+
+
 def test_early_stopping_and_ckpt_init(trained, runs, tmp_path):
     src, _ = trained
     # Nothing can change: every trainable weight moves by ~1e-30, the rest is frozen -> stops after patience.
@@ -203,3 +220,17 @@ def test_threads_auto_times_both_counts_and_trains(runs, tmp_path, monkeypatch):
 def test_fp32_forced_on_any_cpu(runs, tmp_path):
     r = train(cfg(runs, tmp_path / "fp", export=False, epochs=1, augment="none", precision="fp32"))
     assert r["config"]["precision"] == "fp32" and r["precision"]["why"] == "requested"
+
+
+def test_max_frames_by_command_fine_tunes_on_the_balanced_pick(trained, runs, tmp_path):
+    # 3 runs x 40 frames (FOLLOW 16, LEFT 8, RIGHT 8, STRAIGHT 8 each); r2 validates. A budget of 24 of r0
+    # and r1's 80 frames: the first 24 are r0's 12 FOLLOW, 8 LEFT and 4 FOLLOW; by command, 6 of each.
+    src, _ = trained
+    common = dict(data=(str(runs / "r0"), str(runs / "r1")), val_data=(str(runs / "r2"),), init=str(src / "ckpt.pt"), max_frames=24,
+                  epochs=1, progress=False, export=False, threads=1)
+    first = train(TrainConfig(out=str(tmp_path / "first"), **common))
+    assert first["train_summary"]["per_command"] == {"FOLLOW": 16, "LEFT": 8, "RIGHT": 0, "STRAIGHT": 0}
+    picked = train(TrainConfig(out=str(tmp_path / "picked"), max_frames_by="command", **common))
+    assert picked["train_summary"]["per_command"] == {"FOLLOW": 6, "LEFT": 6, "RIGHT": 6, "STRAIGHT": 6}
+    assert picked["config"]["max_frames_by"] == "command"
+    assert picked["train_summary"]["groups"] == 2  # evenly spaced: both runs give frames
