@@ -5,11 +5,17 @@ successful episodes (expert time / policy time; "-" without a success) and the s
 (policy route progress per second / the expert's mean speed on the same episodes).
 
   .venv/bin/python models/zoo/table_10_1.py cil_sim=bench_cil/bench.json supercam=bench_sc/bench.json [...]
+  .venv/bin/python models/zoo/table_10_1.py --out models/zoo/supercam/table_10_1.md \\
+      cil_sim='models/zoo/supercam/bench/cil_*.json' supercam_lstm_attn_sim='models/zoo/supercam/bench/sc_*.json'
 
-Several reports of one model (e.g. one per town) are merged: ``supercam=a.json,b.json``.
+Several reports of one model (e.g. one per town) are merged: ``supercam=a.json,b.json`` or a quoted glob. An
+episode (task, town, weather, start, goal) that two reports of one model both hold counts once (the later one).
 """
+import argparse
+import glob
 import json
 import sys
+from collections import OrderedDict
 from typing import Dict, List
 
 from sitl.weather import TEST_WEATHERS, TRAIN_WEATHERS
@@ -17,6 +23,8 @@ from sitl.weather import TEST_WEATHERS, TRAIN_WEATHERS
 TASKS = ("straight", "one_turn", "navigation", "navigation_dynamic")
 CONDITIONS = (("T1W1", "town1", "train"), ("T1W2", "town1", "test"), ("T2W1", "town2", "train"),
               ("T2W2", "town2", "test"), ("T3W1", "town3", "train"), ("T3W2", "town3", "test"))
+HEADERS = {"T1W1": "T1W1 training town+weathers", "T1W2": "T1W2 new weathers", "T2W1": "T2W1 new town",
+           "T2W2": "T2W2 new town+weathers", "T3W1": "T3W1 town3", "T3W2": "T3W2 town3+new weathers"}
 
 
 def _condition(town: str, weather: str) -> str:
@@ -36,27 +44,76 @@ def cell(eps: List[Dict]) -> str:
     return "%d%% (%d/%d) · %s / %s" % (round(100.0 * len(ok) / len(eps)), len(ok), len(eps), pace, ratio)
 
 
+def failures(eps: List[Dict]) -> str:
+    """'2 collision, 1 offroad' over the episodes that did not succeed ('' when none failed)."""
+    counts: Dict[str, int] = {}
+    for e in eps:
+        if not e["success"]:
+            counts[e["outcome"]] = counts.get(e["outcome"], 0) + 1
+    return ", ".join("%d %s" % (n, k) for k, n in sorted(counts.items()))
+
+
 def table(models: Dict[str, List[Dict]]) -> str:
     used = [c for c in CONDITIONS if any(_condition(e["town"], e["weather"]) == c[0]
                                          for eps in models.values() for e in eps)]
-    lines = ["| model | task | " + " | ".join(c[0] for c in used) + " |",
+    lines = ["| model | task | " + " | ".join(HEADERS[c[0]] for c in used) + " |",
              "|---|---|" + "---|" * len(used)]
     for name, eps in models.items():
-        for task in TASKS:
-            row = [cell([e for e in eps if e["task"] == task and _condition(e["town"], e["weather"]) == c[0]])
-                   for c in used]
-            lines.append("| %s | %s | %s |" % (name, task, " | ".join(row)))
+        for task in list(TASKS) + ["all"]:
+            row = [cell([e for e in eps if (task == "all" or e["task"] == task)
+                         and _condition(e["town"], e["weather"]) == c[0]]) for c in used]
+            lines.append("| %s | %s | %s |" % (name, "**all**" if task == "all" else task, " | ".join(row)))
     return "\n".join(lines)
 
 
-def main(argv: List[str]) -> int:
-    models: Dict[str, List[Dict]] = {}
-    for arg in argv:
-        name, _, paths = arg.partition("=")
+def summary(models: Dict[str, List[Dict]]) -> str:
+    """One line per model and condition: weathers, episodes, and how the failures ended."""
+    out = []
+    for name, eps in models.items():
+        for c, _, _ in CONDITIONS:
+            sel = [e for e in eps if _condition(e["town"], e["weather"]) == c]
+            if sel:
+                weathers = sorted({e["weather"] for e in sel})
+                out.append("- %s %s (%s): %d episodes; failures: %s" % (name, c, ", ".join(weathers), len(sel),
+                                                                        failures(sel) or "none"))
+    return "\n".join(out)
+
+
+def load(specs: List[str]) -> Dict[str, List[Dict]]:
+    models: Dict[str, "OrderedDict[tuple, Dict]"] = {}
+    for arg in specs:
+        name, sep, paths = arg.partition("=")
+        if not sep or not name or not paths:
+            raise SystemExit("table_10_1.py: %r is not NAME=REPORT.json[,REPORT2.json|GLOB]" % arg)
+        files: List[str] = []
         for path in paths.split(","):
-            with open(path, encoding="utf-8") as f:
-                models.setdefault(name, []).extend(json.load(f)["episodes"])
-    print(table(models))
+            found = sorted(glob.glob(path)) if any(ch in path for ch in "*?[") else [path]
+            if not found:
+                raise SystemExit("table_10_1.py: no bench report matches %r" % path)
+            files += found
+        eps = models.setdefault(name, OrderedDict())
+        for path in files:
+            try:
+                with open(path, encoding="utf-8") as f:
+                    report = json.load(f)
+            except (OSError, ValueError) as exc:
+                raise SystemExit("table_10_1.py: cannot read bench report %s: %s" % (path, exc))
+            for e in report["episodes"]:
+                eps[(e["task"], e["town"], e["weather"], e["start"], e["goal"])] = e
+    return {k: list(v.values()) for k, v in models.items()}
+
+
+def main(argv: List[str]) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("models", nargs="+", help="NAME=REPORT.json[,REPORT2.json] or NAME='GLOB'")
+    p.add_argument("--out", help="also write the table (and the failure summary) to this markdown file")
+    args = p.parse_args(argv)
+    models = load(args.models)
+    text = table(models) + "\n\n" + summary(models) + "\n"
+    sys.stdout.write(text)
+    if args.out:
+        with open(args.out, "w", encoding="utf-8") as f:
+            f.write(text)
     return 0
 
 

@@ -24,6 +24,7 @@ model with augmentation, at about T x the cost per frame of a cil.
 import argparse
 import copy
 import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -85,8 +86,15 @@ def main(argv: List[str] = None) -> int:
     p.add_argument("--episode-stride", type=int, default=1,
                    help="use every Nth episode of each --data folder (the conv features of all 65k frames take "
                         "~40 min on 2 shared cores)")
-    p.add_argument("--cache", help="folder for the per-folder conv features (.npy, keyed by folder, stride and data "
-                                   "hash), reused on a rerun: empty it when --init changes")
+    p.add_argument("--cache", help="folder for the per-folder conv features (.npy, keyed by folder, stride, data "
+                                   "hash and the --init file's sha256), reused on a rerun")
+    p.add_argument("--features-only", action="store_true", help="fill --cache and stop (no training)")
+    p.add_argument("--time-budget-min", type=float, default=0.0,
+                   help="stop training after this many minutes (mid-epoch: that epoch is validated and counts), "
+                        "0 = no limit")
+    p.add_argument("--loss", default="l1", choices=("l1", "mse"))
+    p.add_argument("--repeat", help="comma list, one integer per --data folder: its training frames appear that many "
+                                    "times per epoch (e.g. to give a smaller collection more weight)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--seed", type=int, default=1)
     args = p.parse_args(argv)
@@ -98,6 +106,19 @@ def main(argv: List[str] = None) -> int:
     out.mkdir(parents=True, exist_ok=False)
     t_start = time.perf_counter()
 
+    repeat = [1] * len(args.data)
+    if args.repeat:
+        try:
+            repeat = [int(x) for x in args.repeat.split(",")]
+        except ValueError:
+            repeat = []
+        if len(repeat) != len(args.data) or min(repeat) < 1:
+            raise SystemExit("train_supercam_sim.py: --repeat %r: give one integer >= 1 per --data folder (%d)"
+                             % (args.repeat, len(args.data)))
+    if args.features_only and not args.cache:
+        raise SystemExit("train_supercam_sim.py: --features-only needs --cache FOLDER")
+    init_sha = hashlib.sha256(Path(args.init).read_bytes()).hexdigest()
+    log.info("init %s sha256 %s", args.init, init_sha[:12])
     cil, _ = load_from_onnx(args.init)
     cfg = dataclasses.asdict(cil.config)
     cfg.update(sequence_length=args.sequence_length, frame_spacing_s=args.frame_spacing)
@@ -108,7 +129,7 @@ def main(argv: List[str] = None) -> int:
     model.eval()
 
     # Features per --data folder (the frames of one folder at a time are in memory), whole episodes split.
-    parts: Dict[str, list] = {k: [] for k in ("feat", "ctl", "spd", "cmd", "grp", "t", "pert")}
+    parts: Dict[str, list] = {k: [] for k in ("feat", "ctl", "spd", "cmd", "grp", "t", "pert", "rep")}
     group_names: List[str] = []
     t_feat = time.perf_counter()
     for item in args.data:
@@ -117,25 +138,32 @@ def main(argv: List[str] = None) -> int:
         cached = None
         if args.cache:
             Path(args.cache).mkdir(parents=True, exist_ok=True)
-            cached = Path(args.cache) / ("%s_every%d_%s.npy" % (Path(item).name, args.episode_stride,
-                                                                 fs.data_hash[:12]))
-        if cached is not None and cached.is_file():
+            cached = Path(args.cache) / ("%s_%s_every%d_%s_init%s.npy" % (
+                Path(item).parent.name, Path(item).name, args.episode_stride, fs.data_hash[:12], init_sha[:12]))
+        if cached is not None and cached.is_file() and len(np.load(cached, mmap_mode="r")) == len(fs):
             log.info("%s: %d frames, %d episodes: conv features from %s", item, len(fs), len(fs.groups), cached)
             parts["feat"].append(np.load(cached))
         else:
             log.info("%s: %d frames, %d episodes: conv features ...", item, len(fs), len(fs.groups))
             parts["feat"].append(conv_features(model, fs, scaler))
             if cached is not None:
-                np.save(cached, parts["feat"][-1])
+                tmp = cached.with_suffix(".tmp.npy")
+                np.save(tmp, parts["feat"][-1])
+                tmp.replace(cached)
+            log.info("%s: conv features done at %.0f s", item, time.perf_counter() - t_feat)
         parts["ctl"].append(fs.controls)
         parts["spd"].append(fs.speed_mps)
         parts["cmd"].append(fs.command)
         parts["grp"].append(fs.group + len(group_names))
         parts["t"].append(fs.times())
         parts["pert"].append(fs.perturbed)
+        parts["rep"].append(np.full(len(fs), repeat[len(parts["rep"])], np.int64))
         group_names += list(fs.groups)
         del fs
     feat_s = time.perf_counter() - t_feat
+    if args.features_only:
+        log.info("conv features of %d folders in %.0f s, in %s", len(args.data), feat_s, args.cache)
+        return 0
     a = {k: np.concatenate(v) for k, v in parts.items()}
     n = len(a["cmd"])
     log.info("%d frames, %d episodes, conv features in %.0f s", n, len(group_names), feat_s)
@@ -150,6 +178,9 @@ def main(argv: List[str] = None) -> int:
     ctl, spd, cmd = torch.from_numpy(a["ctl"]), torch.from_numpy(a["spd"]), torch.from_numpy(a["cmd"])
     weights = weights_named(args.loss_weights)
     train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    train_idx = np.repeat(train_idx, a["rep"][train_idx])  # --repeat: a folder's frames k times per epoch
+    log.info("%d training samples per epoch before turn upsampling (%d frames), %d validation frames of %d episodes",
+             len(train_idx), int((~is_val).sum()), len(val_idx), len(held))
 
     for name, prm in model.named_parameters():
         prm.requires_grad_(not name.startswith("image."))
@@ -164,24 +195,43 @@ def main(argv: List[str] = None) -> int:
         model.eval()
         tot, e = 0.0, torch.zeros(3, dtype=torch.float64)
         sp = 0.0
+        preds = []
         with torch.no_grad():
             for s in range(0, len(val_idx), 512):
                 f, c, v, k = batch_of(val_idx[s:s + 512])
                 _, br, sp_pred = forward_from_features(model, f, v.view(-1, 1), k)
-                lo = branch_masked_loss(br, sp_pred, c, v, k, weights, model.config.speed_norm_mps)
+                lo = branch_masked_loss(br, sp_pred, c, v, k, weights, model.config.speed_norm_mps, kind=args.loss)
                 tot += float(lo["loss"]) * len(k)
-                e += (select_branch(br, k) - c).abs().sum(0).double()
+                pick = select_branch(br, k)
+                preds.append(pick.numpy())
+                e += (pick - c).abs().sum(0).double()
                 sp += float((sp_pred.view(-1) - v).abs().sum())
         m = max(len(val_idx), 1)
-        return {"loss": tot / m, "steer_mae": float(e[0]) / m, "gas_mae": float(e[1]) / m,
-                "brake_mae": float(e[2]) / m, "speed_mae_mps": sp / m}
+        res = {"loss": tot / m, "steer_mae": float(e[0]) / m, "gas_mae": float(e[1]) / m,
+               "brake_mae": float(e[2]) / m, "speed_mae_mps": sp / m}
+        if preds:  # the pace problem in numbers: gas asked for vs the label, when slow
+            pr = np.concatenate(preds)
+            v, lab = a["spd"][val_idx], a["ctl"][val_idx]
+            for lo_v, hi_v in ((0.3, 1.0), (1.0, 1.6)):
+                sel = (v >= lo_v) & (v < hi_v)
+                if sel.any():
+                    res["gas_pred_%.1f_%.1f" % (lo_v, hi_v)] = float(pr[sel, 1].mean())
+                    res["gas_label_%.1f_%.1f" % (lo_v, hi_v)] = float(lab[sel, 1].mean())
+            braking = lab[:, 2] > 0.05
+            if braking.any():
+                res["brake_pred_where_label_brakes"] = float(pr[braking, 2].mean())
+                res["brake_label_where_label_brakes"] = float(lab[braking, 2].mean())
+        return res
 
     before = evaluate()
     log.info("validation before: %s", before)
     best = {"loss": math.inf, "epoch": 0, "state": None}
     history = []
     t_train = time.perf_counter()
+    out_of_time = False
     for epoch in range(1, args.epochs + 1):
+        if out_of_time:
+            break
         model.train()
         model.image.eval()  # frozen batch-norm statistics (features are cached from eval mode)
         order = train_idx[epoch_order(a["cmd"][train_idx], a["grp"][train_idx], "upsample", rng)]
@@ -189,7 +239,7 @@ def main(argv: List[str] = None) -> int:
         for s in range(0, len(order) - 1, args.batch_size):
             f, c, v, k = batch_of(order[s:s + args.batch_size])
             _, br, sp_pred = forward_from_features(model, f, v.view(-1, 1), k)
-            lo = branch_masked_loss(br, sp_pred, c, v, k, weights, model.config.speed_norm_mps)
+            lo = branch_masked_loss(br, sp_pred, c, v, k, weights, model.config.speed_norm_mps, kind=args.loss)
             opt.zero_grad(set_to_none=True)
             lo["loss"].backward()
             opt.step()
@@ -197,9 +247,14 @@ def main(argv: List[str] = None) -> int:
             count += len(k)
             if (s // args.batch_size) % 50 == 0:
                 log.info("epoch %d: %d/%d frames, train loss %.4f", epoch, count, len(order), total / count)
+            if args.time_budget_min and time.perf_counter() - t_train > 60.0 * args.time_budget_min:
+                log.info("time budget of %.0f min reached in epoch %d at %d/%d frames", args.time_budget_min,
+                         epoch, count, len(order))
+                out_of_time = True
+                break
         val = evaluate()
         history.append({"epoch": epoch, "train_loss": total / max(count, 1), "val": val,
-                        "epoch_s": time.perf_counter() - t0, "frames": count})
+                        "epoch_s": time.perf_counter() - t0, "frames": count, "epoch_frames": int(len(order))})
         log.info("epoch %d: train %.4f, validation %.4f (%.0f s)", epoch, total / max(count, 1), val["loss"],
                  time.perf_counter() - t0)
         if val["loss"] < best["loss"]:
@@ -210,9 +265,9 @@ def main(argv: List[str] = None) -> int:
     provenance = {"init_model": init_desc, "tool": "models/zoo/train_supercam_sim.py", "data": list(args.data),
                   "epochs": best["epoch"], "epochs_run": args.epochs, "frames": int(len(train_idx)),
                   "val_frames": int(len(val_idx)), "val_loss": after["loss"], "freeze": "convs (cached features)",
-                  "augmentation": "none", "seed": args.seed, "frame_spacing_s": args.frame_spacing}
+                  "augmentation": "none", "seed": args.seed, "init_sha256_12": init_sha[:12], "frame_spacing_s": args.frame_spacing}
     export_onnx(model, out / "model.onnx", provenance=provenance, check_parity=True)
-    report = {"init": init_desc, "data": list(args.data), "frames": n, "train_frames": int(len(train_idx)),
+    report = {"init": init_desc, "init_sha256": init_sha, "data": list(args.data), "frames": n, "train_frames": int(len(train_idx)),
               "val_frames": int(len(val_idx)), "val_episodes": sorted(group_names[g] for g in held),
               "sequence_length": args.sequence_length, "frame_spacing_s": args.frame_spacing,
               "before": before, "after": after, "best_epoch": best["epoch"], "history": history,
