@@ -134,7 +134,9 @@ def main(argv: List[str] = None) -> int:
     t_feat = time.perf_counter()
     for item in args.data:
         refs = scan_groups([item])[::args.episode_stride]
-        fs = load_groups(refs, meta)
+        # Labels only (frames left on disk; the hash covers the labels and each JPEG's size): decoding 87k
+        # frames again on every rerun would cost more than the training.
+        fs = load_groups(refs, meta, stream="stream")
         cached = None
         if args.cache:
             Path(args.cache).mkdir(parents=True, exist_ok=True)
@@ -145,7 +147,11 @@ def main(argv: List[str] = None) -> int:
             parts["feat"].append(np.load(cached))
         else:
             log.info("%s: %d frames, %d episodes: conv features ...", item, len(fs), len(fs.groups))
-            parts["feat"].append(conv_features(model, fs, scaler))
+            pixels = load_groups(refs, meta)
+            if len(pixels) != len(fs) or not np.array_equal(pixels.controls, fs.controls):
+                raise SystemExit("train_supercam_sim.py: %s changed while it was read: rerun" % item)
+            parts["feat"].append(conv_features(model, pixels, scaler))
+            del pixels
             if cached is not None:
                 tmp = cached.with_suffix(".tmp.npy")
                 np.save(tmp, parts["feat"][-1])
