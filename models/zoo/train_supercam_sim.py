@@ -83,9 +83,9 @@ def main(argv: List[str] = None) -> int:
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--loss-weights", default="steer=0.6,gas=0.35,brake=0.05")
     p.add_argument("--val-fraction", type=float, default=0.1)
-    p.add_argument("--episode-stride", type=int, default=1,
-                   help="use every Nth episode of each --data folder (the conv features of all 65k frames take "
-                        "~40 min on 2 shared cores)")
+    p.add_argument("--episode-stride", default="1",
+                   help="use every Nth episode of each --data folder: one integer, or a comma list with one per "
+                        "folder (the conv features of all 65k frames take ~40 min on 2 shared cores)")
     p.add_argument("--cache", help="folder for the per-folder conv features (.npy, keyed by folder, stride, data "
                                    "hash and the --init file's sha256), reused on a rerun")
     p.add_argument("--features-only", action="store_true", help="fill --cache and stop (no training)")
@@ -115,6 +115,15 @@ def main(argv: List[str] = None) -> int:
         if len(repeat) != len(args.data) or min(repeat) < 1:
             raise SystemExit("train_supercam_sim.py: --repeat %r: give one integer >= 1 per --data folder (%d)"
                              % (args.repeat, len(args.data)))
+    try:
+        strides = [int(x) for x in args.episode_stride.split(",")]
+    except ValueError:
+        strides = []
+    if len(strides) == 1:
+        strides *= len(args.data)
+    if len(strides) != len(args.data) or min(strides) < 1:
+        raise SystemExit("train_supercam_sim.py: --episode-stride %r: give one integer >= 1, or one per --data "
+                         "folder (%d)" % (args.episode_stride, len(args.data)))
     if args.features_only and not args.cache:
         raise SystemExit("train_supercam_sim.py: --features-only needs --cache FOLDER")
     init_sha = hashlib.sha256(Path(args.init).read_bytes()).hexdigest()
@@ -132,8 +141,8 @@ def main(argv: List[str] = None) -> int:
     parts: Dict[str, list] = {k: [] for k in ("feat", "ctl", "spd", "cmd", "grp", "t", "pert", "rep")}
     group_names: List[str] = []
     t_feat = time.perf_counter()
-    for item in args.data:
-        refs = scan_groups([item])[::args.episode_stride]
+    for item, stride in zip(args.data, strides):
+        refs = scan_groups([item])[::stride]
         # Labels only (frames left on disk; the hash covers the labels and each JPEG's size): decoding 87k
         # frames again on every rerun would cost more than the training.
         fs = load_groups(refs, meta, stream="stream")
@@ -141,7 +150,7 @@ def main(argv: List[str] = None) -> int:
         if args.cache:
             Path(args.cache).mkdir(parents=True, exist_ok=True)
             cached = Path(args.cache) / ("%s_%s_every%d_%s_init%s.npy" % (
-                Path(item).parent.name, Path(item).name, args.episode_stride, fs.data_hash[:12], init_sha[:12]))
+                Path(item).parent.name, Path(item).name, stride, fs.data_hash[:12], init_sha[:12]))
         if cached is not None and cached.is_file() and len(np.load(cached, mmap_mode="r")) == len(fs):
             log.info("%s: %d frames, %d episodes: conv features from %s", item, len(fs), len(fs.groups), cached)
             parts["feat"].append(np.load(cached))
@@ -267,7 +276,7 @@ def main(argv: List[str] = None) -> int:
             best = {"loss": val["loss"], "epoch": epoch, "state": copy.deepcopy(model.state_dict())}
     model.load_state_dict(best["state"])
     model.eval()
-    after = evaluate()
+    after = history[-1]["val"] if best["epoch"] == len(history) else evaluate()  # the last epoch's, if best
     provenance = {"init_model": init_desc, "tool": "models/zoo/train_supercam_sim.py", "data": list(args.data),
                   "epochs": best["epoch"], "epochs_run": args.epochs, "frames": int(len(train_idx)),
                   "val_frames": int(len(val_idx)), "val_loss": after["loss"], "freeze": "convs (cached features)",
