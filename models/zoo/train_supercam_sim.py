@@ -14,9 +14,18 @@ train in the time this was made in, so the recipe is:
    history picking (``finetune.train.Samples``' spacing), whole episodes held out for validation;
 4. the full model (conv stack included) is exported by ``models.export.export_onnx`` with frame_spacing_s.
 
-  .venv/bin/python models/zoo/train_supercam_sim.py --data data/zoo/town1_train data/zoo/town1_train_b ... \\
-      --init models/zoo/cil_sim.onnx --epochs 3 --threads 2 --out data/zoo/supercam
-  cp data/zoo/supercam/model.onnx models/zoo/supercam_lstm_attn_sim.onnx
+The run of record (models/zoo/README.md, SuperCam card): the bundled cil's collections plus issue 18's pace
+data (/work/data/pace, the same data the cil's pace fix trains on), whole episodes held out:
+
+  .venv/bin/python models/zoo/train_supercam_sim.py \
+      --data data/zoo/town1_train data/zoo/town1_train_b data/zoo/town1_f data/zoo/town1_traffic \
+             data/zoo/town1_fr_s26 data/zoo/town1_fr_s27 data/pace/cover data/pace/traffic \
+      --episode-stride 1,1,1,1,2,2,1,1 --repeat 1,1,1,1,1,1,2,2 --cache data/supercam/features \
+      --init models/zoo/cil_sim.onnx --epochs 3 --time-budget-min 24 --lr 2e-4 --batch-size 64 \
+      --loss-weights steer=0.5,gas=0.3,brake=0.2 --val-fraction 0.1 --threads 2 --seed 1 --out data/supercam/train
+  cp data/supercam/train/model.onnx models/zoo/supercam_lstm_attn_sim.onnx
+
+(``--features-only`` fills the cache first, e.g. one process per folder group in parallel.)
 
 ``finetune --arch supercam_lstm_attn --init-weights models/zoo/cil_sim.onnx --freeze convs`` trains the same
 model with augmentation, at about T x the cost per frame of a cil.
@@ -92,6 +101,9 @@ def main(argv: List[str] = None) -> int:
     p.add_argument("--time-budget-min", type=float, default=0.0,
                    help="stop training after this many minutes (mid-epoch: that epoch is validated and counts), "
                         "0 = no limit")
+    p.add_argument("--max-samples", type=int, default=0,
+                   help="stop training after this many samples (in all epochs; that epoch is validated and counts): "
+                        "reproduces a --time-budget-min run exactly; 0 = no limit")
     p.add_argument("--loss", default="l1", choices=("l1", "mse"))
     p.add_argument("--repeat", help="comma list, one integer per --data folder: its training frames appear that many "
                                     "times per epoch (e.g. to give a smaller collection more weight)")
@@ -244,6 +256,7 @@ def main(argv: List[str] = None) -> int:
     history = []
     t_train = time.perf_counter()
     out_of_time = False
+    seen = 0  # training samples over all epochs
     for epoch in range(1, args.epochs + 1):
         if out_of_time:
             break
@@ -262,6 +275,12 @@ def main(argv: List[str] = None) -> int:
             count += len(k)
             if (s // args.batch_size) % 50 == 0:
                 log.info("epoch %d: %d/%d frames, train loss %.4f", epoch, count, len(order), total / count)
+            seen += len(k)
+            if args.max_samples and seen >= args.max_samples:
+                log.info("--max-samples %d reached in epoch %d at %d/%d frames", args.max_samples, epoch, count,
+                         len(order))
+                out_of_time = True
+                break
             if args.time_budget_min and time.perf_counter() - t_train > 60.0 * args.time_budget_min:
                 log.info("time budget of %.0f min reached in epoch %d at %d/%d frames", args.time_budget_min,
                          epoch, count, len(order))
@@ -287,7 +306,7 @@ def main(argv: List[str] = None) -> int:
               "sequence_length": args.sequence_length, "frame_spacing_s": args.frame_spacing,
               "before": before, "after": after, "best_epoch": best["epoch"], "history": history,
               "args": vars(args), "feature_s": feat_s, "train_s": time.perf_counter() - t_train,
-              "wall_s": time.perf_counter() - t_start}
+              "wall_s": time.perf_counter() - t_start, "samples_trained": seen}
     (out / "report.json").write_text(json.dumps(report, indent=1), encoding="utf-8")
     log.info("best epoch %d: validation %.4f -> %.4f; wrote %s", best["epoch"], before["loss"], after["loss"],
              out / "model.onnx")

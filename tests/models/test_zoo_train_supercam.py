@@ -66,6 +66,14 @@ def test_features_are_cached_once_then_training_reuses_them(tmp_path, caplog):
     _, meta = load_from_onnx(out / "model.onnx")
     assert (meta.architecture, meta.sequence_length, meta.frame_spacing_s) == ("supercam_lstm_attn", 4, 0.1)
     assert meta.provenance["init_sha256_12"] == sha
+    # --max-samples stops inside the first epoch, which is still validated and exported
+    out2 = tmp_path / "out2"
+    assert t.main(["--data", str(a), str(b), "--init", str(TINY_CIL), "--cache", str(cache), "--epochs", "3",
+                   "--max-samples", "16", "--batch-size", "8", "--val-fraction", "0.3", "--threads", "1",
+                   "--out", str(out2)]) == 0
+    rep2 = json.loads((out2 / "report.json").read_text(encoding="utf-8"))
+    assert rep2["samples_trained"] == 16 and len(rep2["history"]) == 1 and rep2["history"][0]["frames"] == 16
+    assert (out2 / "model.onnx").is_file()
 
 
 def test_repeat_needs_one_count_per_folder(tmp_path):
