@@ -80,7 +80,7 @@ def summary(models: Dict[str, List[Dict]]) -> str:
 
 
 def load(specs: List[str]) -> Dict[str, List[Dict]]:
-    models: Dict[str, "OrderedDict[tuple, Dict]"] = {}
+    models: Dict[str, OrderedDict] = {}
     for arg in specs:
         name, sep, paths = arg.partition("=")
         if not sep or not name or not paths:
@@ -97,7 +97,7 @@ def load(specs: List[str]) -> Dict[str, List[Dict]]:
                 with open(path, encoding="utf-8") as f:
                     report = json.load(f)
             except (OSError, ValueError) as exc:
-                raise SystemExit("table_10_1.py: cannot read bench report %s: %s" % (path, exc))
+                raise SystemExit("table_10_1.py: cannot read bench report %s: %s" % (path, exc)) from None
             for e in report["episodes"]:
                 eps[(e["task"], e["town"], e["weather"], e["start"], e["goal"])] = e
     return {k: list(v.values()) for k, v in models.items()}
