@@ -93,6 +93,10 @@ class PostprocessConfig:
     # at least this share of what holds the measured speed (gas_per_mps x speed). A behaviour-cloned model
     # asks for about the holding gas when it means "go on" and for much less before a car or a stop.
     speed_track_min_gas_ratio: float = spec(0.5, min=0.0, max=1.0, help="no floor while gas < this x the holding gas")
+    # In a LEFT/RIGHT branch (an intersection turn) the speed law aims at no more than this speed, and above
+    # it the law's gas (or brake) replaces a larger gas: the bundled model under-steers in turns taken at the
+    # expert's cruise speed (models/zoo/README.md, "Pace"). 0 = off.
+    speed_track_turn_mps: float = spec(0.0, min=0.0, max=10.0, help="speed tracking's target in LEFT/RIGHT turns (0 = off)")
     # Below this measured speed a negative throttle would put the ESC into reverse, not brake; 0.2 m/s is
     # above the GPS speed noise of a standing truck (u-blox M8: ~0.05-0.1 m/s).
     reverse_lockout_speed_mps: float = spec(0.2, min=0.0, max=5.0, help="no negative throttle below this speed")

@@ -10,6 +10,9 @@ CIL reference agent), run once per drive-loop step. Each rule is switchable in `
    holds the measured speed (the model is not slowing down on purpose) -> gas at least
    ``speed_track_gas_per_mps`` x the speed head's prediction + ``speed_track_kp`` x (prediction - measured
    speed) (issue 18: the gas branch copies the speed input, the speed head does not);
+4a. turn speed (with speed tracking, off unless ``speed_track_turn_mps`` > 0): in a LEFT/RIGHT branch, above
+   min(``speed_track_turn_mps``, the speed head) the speed law's gas (or brake, when negative) replaces a
+   larger gas (issue 18: the bundled model under-steers in turns at the expert's cruise);
 4b. anti-stall: measured speed below ``stall_speed_mps`` while the speed head predicts more than
    ``stall_pred_speed_mps`` -> add ``stall_gas`` and drop the brake (thesis 5.4 "fake stopping"; the CIL
    agent does this at < 2 m/s measured vs > 3 m/s predicted, scaled here for a 3 m/s truck);
@@ -30,6 +33,7 @@ from inference.config import PostprocessConfig
 from inference.types import Prediction
 
 NAN = float("nan")
+TURN_BRANCHES = (1, 2)  # LEFT, RIGHT (branch = command code - 2)
 
 
 def _clamp(x: float, lo: float, hi: float) -> float:
@@ -68,14 +72,23 @@ class PostProcessor:
             brake = 0.0
             fired.append("gas_beats_brake")
         pred_speed = float(pred.speed_pred_mps)
+        target = pred_speed  # what speed tracking aims at
+        turn = pp.speed_track and pp.speed_track_turn_mps > 0.0 and pred.branch in TURN_BRANCHES
+        if turn:
+            target = min(pp.speed_track_turn_mps, pred_speed) if math.isfinite(pred_speed) else pp.speed_track_turn_mps
         holding_gas = pp.speed_track_gas_per_mps * max(speed_mps, 0.0)
-        if (pp.speed_track and math.isfinite(pred_speed) and brake == 0.0
+        if (pp.speed_track and math.isfinite(target) and brake == 0.0
                 and gas >= pp.speed_track_min_gas_ratio * holding_gas):
-            floor = _clamp(pp.speed_track_gas_per_mps * pred_speed + pp.speed_track_kp * (pred_speed - speed_mps),
+            floor = _clamp(pp.speed_track_gas_per_mps * target + pp.speed_track_kp * (target - speed_mps),
                            0.0, 1.0)
             if floor > gas:
                 gas = floor
                 fired.append("speed_track")
+        if turn and speed_mps > target:
+            u = pp.speed_track_gas_per_mps * target + pp.speed_track_kp * (target - speed_mps)
+            if u < gas - brake:
+                gas, brake = _clamp(u, 0.0, 1.0), _clamp(-u, 0.0, 1.0)
+                fired.append("turn_speed")
         if (pp.anti_stall and math.isfinite(pred_speed) and speed_mps < pp.stall_speed_mps
                 and pred_speed > pp.stall_pred_speed_mps):
             gas = min(1.0, gas + pp.stall_gas)

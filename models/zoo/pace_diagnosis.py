@@ -3,12 +3,17 @@
   python models/zoo/pace_diagnosis.py data MODEL.onnx RUN_FOLDER...   # gas vs the speed input, open loop
   python models/zoo/pace_diagnosis.py loop MODEL.onnx [--limit 90]    # drive --sim's route, closed loop
   python models/zoo/pace_diagnosis.py labels RUN_FOLDER...            # the data's gas labels by speed
+  python models/zoo/pace_diagnosis.py follow MODEL.onnx [--town T --weather W --start A --goal B]
+                                                                     # behind a car: brake vs the gap
 
 ``data``: on every 5th frame of the runs, the commanded branch's gas at the recorded speed and at speed
 inputs 0, 0.5, 1, 2, 3 m/s (same image, same command), and the speed head. ``loop``: the lockstep
 benchmark's episode on drive --sim's default route (town1, clear_noon); per step the model's gas, brake
 and speed head, what the post-processing made of them (and which rules fired), and the expert's label at
-the same state (cruise 2.0 m/s, no noise). ``labels``: share of slow frames and the gas labels per speed
+the same state (cruise 2.0 m/s, no noise). ``follow``: one navigation_dynamic episode of the lockstep bench
+(default the one the speed-tracked stage 5 model crashed in, town1 clear_noon JK_0 -> EF_0); per step the gap
+to the car ahead in the truck's lane, the model's gas, brake and speed head, the applied throttle, and the
+expert's label at the same state and gap, binned by the gap. ``labels``: share of slow frames and the gas labels per speed
 bin. The sim's ESC holds 8 m/s x throttle (``sitl.vehicle.VehicleParams.max_speed_mps``), so holding a
 speed v takes a gas of v / 8.
 """
@@ -46,11 +51,11 @@ def cmd_labels(a):
                                                         v[m, 0].mean() / 8))
 
 
-def _policy(model):
+def _policy(model, overrides=()):
     from inference.config import load_vehicle_config
     from inference.policy import Policy
 
-    cfg = load_vehicle_config("sim", ['policy.providers=["CPUExecutionProvider"]'])
+    cfg = load_vehicle_config("sim", ['policy.providers=["CPUExecutionProvider"]'] + list(overrides))
     return cfg, Policy(model, cfg.policy)
 
 
@@ -90,7 +95,7 @@ def cmd_loop(a):
     from sitl.weather import get_weather
     from sitl.world import load_town
 
-    cfg, pol = _policy(a.model)
+    cfg, pol = _policy(a.model, a.set)
     town = load_town("town1")
     r = resolve_route(town, "default")
     rec = []
@@ -142,6 +147,73 @@ def cmd_loop(a):
                                                                 lab[k].mean(), m[k, 3].mean()))
 
 
+GAP_BINS = [(0.0, 1.5), (1.5, 2.0), (2.0, 2.5), (2.5, 3.0), (3.0, 4.0), (4.0, 6.0)]
+
+
+def cmd_follow(a):
+    from inference.postprocess import PostProcessor
+    from inference.types import Prediction
+    from sitl.bench import LockstepEpisode, Task, make_tasks
+    from sitl.expert import Expert, ExpertConfig, reference_cruise_mps
+    from sitl.weather import get_weather
+    from sitl.world import load_town
+
+    cfg, pol = _policy(a.model, a.set)
+    town = load_town(a.town)
+    r = town.route(a.start, a.goal, cfg.route)
+    # The bench's traffic seed: the episode's index in its task list (sitl bench --episodes-per-task 3, seed 0).
+    chosen = make_tasks(town, "corl2017", 3, 0)
+    seed = next((i for i, t in enumerate(chosen) if t.name == "navigation_dynamic" and (t.start, t.goal) == (
+        a.start, a.goal)), 0)
+    rec = []
+
+    class Recorder:
+        meta = pol.meta
+
+        def predict(self, x, v, c):
+            p = pol.predict(x, v, c)
+            rec.append((v, p.gas, p.brake, p.speed_pred_mps))
+            return p
+
+    task = Task("navigation_dynamic", a.town, a.start, a.goal, round(r.length_m, 2), ())
+    ep = LockstepEpisode(town, get_weather(a.weather), task, Recorder(), cfg, seed=seed)
+    cruise = reference_cruise_mps(cfg.limits.speed_limit_mps)
+    ex = Expert(ep.route, ep.vehicle.params, ExpertConfig(noise_fraction=0.0, cruise_min_mps=cruise,
+                                                          cruise_max_mps=cruise), noise=False)
+    gaps, labels = [], []
+    inner = ep.drive_step
+
+    def step():
+        st = ep.vehicle.state
+        g = ep.traffic.gap_ahead_m((st.x_m, st.y_m, st.yaw_rad))
+        gaps.append(np.nan if g is None else g)
+        labels.append(ex.act(st, 1.0 / cfg.loop_rate_hz, gap_ahead_m=g).throttle_cmd)
+        return inner()
+
+    ep.drive_step = step
+    res = ep.run()
+    m = np.array(rec)
+    n = len(m)
+    gap = np.array(gaps[-n:])
+    lab = np.clip(np.array(labels[-n:]), -1.0, cfg.limits.throttle_cap)
+    pp = PostProcessor(cfg.postprocess, cfg.limits)
+    applied = np.array([min(pp.apply(Prediction(steer=0.0, gas=g, brake=b, speed_pred_mps=s, branch=0), v).throttle,
+                            cfg.limits.throttle_cap) for v, g, b, s in m])
+    print("%s %s %s %s -> %s: %s after %.1f s, %.1f of %.1f m, %.2f m/s; expert %s in %s s; pace %s" % (
+        a.model, a.town, a.weather, a.start, a.goal, res.outcome, res.sim_s, res.progress_m, res.route_length_m,
+        res.mean_speed_mps, res.expert_outcome, "%.1f" % res.expert_time_s if res.expert_time_s else "-",
+        "%.2f" % res.pace if res.pace is not None else "-"))
+    print("%d steps, %d with a car within 6 m ahead; model brake > 0.1 on %d steps (%d of them within 3 m)" % (
+        n, int((gap < 6).sum()), int((m[:, 2] > 0.1).sum()), int(((m[:, 2] > 0.1) & (gap < 3)).sum())))
+    print("gap m | steps | speed m/s | model gas | model brake (max) | speed head | applied throttle | expert label")
+    for lo, hi in GAP_BINS + [(np.inf, np.inf)]:
+        k = (gap >= lo) & (gap < hi) if np.isfinite(lo) else np.isnan(gap)
+        if k.any():
+            print("%s | %d | %.2f | %.3f | %.3f (%.3f) | %.2f | %.3f | %.3f" % (
+                "%.1f-%.1f" % (lo, hi) if np.isfinite(lo) else "none", k.sum(), m[k, 0].mean(), m[k, 1].mean(),
+                m[k, 2].mean(), m[k, 2].max(), m[k, 3].mean(), applied[k].mean(), lab[k].mean()))
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -151,10 +223,20 @@ def main(argv=None):
     lo = sub.add_parser("loop")
     lo.add_argument("model")
     lo.add_argument("--limit", type=float, default=90.0, help="simulated seconds; default %(default)s")
+    lo.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="vehicle config override, e.g. postprocess.speed_track=false")
     la = sub.add_parser("labels")
     la.add_argument("runs", nargs="+")
+    fo = sub.add_parser("follow")
+    fo.add_argument("model")
+    fo.add_argument("--town", default="town1")
+    fo.add_argument("--weather", default="clear_noon")
+    fo.add_argument("--start", default="JK_0")
+    fo.add_argument("--goal", default="EF_0")
+    fo.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="vehicle config override, e.g. postprocess.speed_track=false")
     a = p.parse_args(argv)
-    {"data": cmd_data, "loop": cmd_loop, "labels": cmd_labels}[a.cmd](a)
+    {"data": cmd_data, "loop": cmd_loop, "labels": cmd_labels, "follow": cmd_follow}[a.cmd](a)
     return 0
 
 

@@ -87,3 +87,29 @@ def test_steer_lowpass():
     assert p.apply(Prediction(steer=-0.5), 1.0).steer == pytest.approx(-0.5)
     unfiltered = PostProcessor(PP, LIM)
     assert [unfiltered.apply(Prediction(steer=s), 1.0).steer for s in (0.0, 1.0)] == [0.0, 1.0]
+
+
+@pytest.mark.parametrize("branch,v,gas,throttle,fired", [
+    # LEFT at 2 m/s, turn speed 1.2: the law 0.125 x 1.2 + 0.5 x (1.2 - 2.0) = -0.25, a brake
+    (1, 2.0, 0.25, -0.25, ("turn_speed",)),
+    # RIGHT just above the turn speed: the law's smaller gas, 0.15 + 0.5 x (1.2 - 1.4) = 0.05
+    (2, 1.4, 0.25, 0.05, ("turn_speed",)),
+    (0, 2.0, 0.25, 0.25, ()),  # FOLLOW: untouched
+    (3, 2.0, 0.25, 0.25, ()),  # STRAIGHT through the junction: untouched
+    # below the turn speed: the floor, aimed at the turn speed (0.15 + 0.5 x 0.2), not at the speed head's 2.0
+    (1, 1.0, 0.14, 0.25, ("speed_track",)),
+])
+def test_turn_speed_aims_the_speed_law_at_the_turn_speed(branch, v, gas, throttle, fired):
+    pp = dataclasses.replace(PP, speed_track=True, speed_track_turn_mps=1.2, anti_stall=False)
+    p = PostProcessor(pp, LIM)
+    c = p.apply(Prediction(gas=gas, speed_pred_mps=2.0, branch=branch), v)
+    assert c.throttle == pytest.approx(throttle)
+    assert p.fired == fired
+
+
+def test_turn_speed_is_off_without_speed_tracking_or_at_zero():
+    for pp in (dataclasses.replace(PP, speed_track_turn_mps=1.2),
+               dataclasses.replace(PP, speed_track=True, speed_track_turn_mps=0.0)):
+        p = PostProcessor(pp, LIM)
+        assert p.apply(Prediction(gas=0.25, speed_pred_mps=2.0, branch=1), 2.0).throttle == pytest.approx(0.25)
+        assert "turn_speed" not in p.fired
