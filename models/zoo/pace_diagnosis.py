@@ -105,7 +105,7 @@ def cmd_loop(a):
 
         def predict(self, x, v, c):
             p = pol.predict(x, v, c)
-            rec.append((v, p.gas, p.brake, p.speed_pred_mps))
+            rec.append((v, p.gas, p.brake, p.speed_pred_mps, p.branch))
             return p
 
     task = Task("navigation", "town1", r.start.name, r.goal.name, r.length_m, ())
@@ -126,8 +126,8 @@ def cmd_loop(a):
     lab = np.clip(np.array(labels[-len(m):]), -1.0, cfg.limits.throttle_cap)
     pp = PostProcessor(cfg.postprocess, cfg.limits)
     applied, fired = [], {}
-    for v, g, b, s in m:
-        ctl = pp.apply(Prediction(steer=0.0, gas=g, brake=b, speed_pred_mps=s, branch=0), v)
+    for v, g, b, s, br in m:
+        ctl = pp.apply(Prediction(steer=0.0, gas=g, brake=b, speed_pred_mps=s, branch=int(br)), v)
         applied.append(min(ctl.throttle, cfg.limits.throttle_cap))
         for f in pp.fired:
             fired[f] = fired.get(f, 0) + 1
@@ -172,7 +172,7 @@ def cmd_follow(a):
 
         def predict(self, x, v, c):
             p = pol.predict(x, v, c)
-            rec.append((v, p.gas, p.brake, p.speed_pred_mps))
+            rec.append((v, p.gas, p.brake, p.speed_pred_mps, p.branch))
             return p
 
     task = Task("navigation_dynamic", a.town, a.start, a.goal, round(r.length_m, 2), ())
@@ -197,8 +197,8 @@ def cmd_follow(a):
     gap = np.array(gaps[-n:])
     lab = np.clip(np.array(labels[-n:]), -1.0, cfg.limits.throttle_cap)
     pp = PostProcessor(cfg.postprocess, cfg.limits)
-    applied = np.array([min(pp.apply(Prediction(steer=0.0, gas=g, brake=b, speed_pred_mps=s, branch=0), v).throttle,
-                            cfg.limits.throttle_cap) for v, g, b, s in m])
+    applied = np.array([min(pp.apply(Prediction(steer=0.0, gas=g, brake=b, speed_pred_mps=s, branch=int(br)),
+                                     v).throttle, cfg.limits.throttle_cap) for v, g, b, s, br in m])
     print("%s %s %s %s -> %s: %s after %.1f s, %.1f of %.1f m, %.2f m/s; expert %s in %s s; pace %s" % (
         a.model, a.town, a.weather, a.start, a.goal, res.outcome, res.sim_s, res.progress_m, res.route_length_m,
         res.mean_speed_mps, res.expert_outcome, "%.1f" % res.expert_time_s if res.expert_time_s else "-",
