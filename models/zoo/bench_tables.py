@@ -57,12 +57,13 @@ def condition_table(rep: BenchReport) -> str:
     paces = [e.pace for e in eps if e.success and e.pace is not None]
     expert_col = sum(e.expert_outcome == "collision" for e in eps)
     expert_ok = sum(e.expert_outcome == "success" for e in eps)
-    speed = sum(e.mean_speed_mps for e in eps) / len(eps)
+    speed = sum(e.mean_speed_mps for e in eps) / max(1, len(eps))
     expert_speed = [e.expert_mean_speed_mps for e in eps if e.expert_mean_speed_mps]
-    out += ["", "%d episodes: %s; mean pace %.2f (min %.2f); speed %.2f m/s vs the expert's %.2f m/s; the expert: "
-            "%d success, %d collision" % (len(eps), ", ".join("%d %s" % (n, o) for o, n in outcomes.items()),
-                                          sum(paces) / len(paces), min(paces), speed,
-                                          sum(expert_speed) / len(expert_speed), expert_ok, expert_col)]
+    out += ["", "%d episodes: %s; mean pace %s (min %s); speed %.2f m/s vs the expert's %s m/s; the expert: "
+            "%d success, %d collision" % (
+                len(eps), ", ".join("%d %s" % (n, o) for o, n in outcomes.items()),
+                "%.2f" % (sum(paces) / len(paces)) if paces else "-", "%.2f" % min(paces) if paces else "-", speed,
+                "%.2f" % (sum(expert_speed) / len(expert_speed)) if expert_speed else "-", expert_ok, expert_col)]
     return "\n".join(out)
 
 
