@@ -59,6 +59,18 @@ def _policy(model, overrides=()):
     return cfg, Policy(model, cfg.policy)
 
 
+class _Recorder:
+    """A policy that drives as ``pol`` does and appends (speed in, gas, brake, speed head, branch) per step."""
+
+    def __init__(self, pol, rec):
+        self._pol, self._rec, self.meta = pol, rec, pol.meta
+
+    def predict(self, x, v, c):
+        p = self._pol.predict(x, v, c)
+        self._rec.append((v, p.gas, p.brake, p.speed_pred_mps, p.branch))
+        return p
+
+
 def cmd_data(a):
     import cv2
 
@@ -100,16 +112,8 @@ def cmd_loop(a):
     r = resolve_route(town, "default")
     rec = []
 
-    class Recorder:
-        meta = pol.meta
-
-        def predict(self, x, v, c):
-            p = pol.predict(x, v, c)
-            rec.append((v, p.gas, p.brake, p.speed_pred_mps, p.branch))
-            return p
-
     task = Task("navigation", "town1", r.start.name, r.goal.name, r.length_m, ())
-    ep = LockstepEpisode(town, get_weather("clear_noon"), task, Recorder(), cfg, time_limit_s=a.limit)
+    ep = LockstepEpisode(town, get_weather("clear_noon"), task, _Recorder(pol, rec), cfg, time_limit_s=a.limit)
     cruise = reference_cruise_mps(cfg.limits.speed_limit_mps)
     ex = Expert(ep.route, ep.vehicle.params, ExpertConfig(noise_fraction=0.0, cruise_min_mps=cruise,
                                                           cruise_max_mps=cruise), noise=False)
@@ -167,16 +171,8 @@ def cmd_follow(a):
         a.start, a.goal)), 0)
     rec = []
 
-    class Recorder:
-        meta = pol.meta
-
-        def predict(self, x, v, c):
-            p = pol.predict(x, v, c)
-            rec.append((v, p.gas, p.brake, p.speed_pred_mps, p.branch))
-            return p
-
     task = Task("navigation_dynamic", a.town, a.start, a.goal, round(r.length_m, 2), ())
-    ep = LockstepEpisode(town, get_weather(a.weather), task, Recorder(), cfg, seed=seed)
+    ep = LockstepEpisode(town, get_weather(a.weather), task, _Recorder(pol, rec), cfg, seed=seed)
     cruise = reference_cruise_mps(cfg.limits.speed_limit_mps)
     ex = Expert(ep.route, ep.vehicle.params, ExpertConfig(noise_fraction=0.0, cruise_min_mps=cruise,
                                                           cruise_max_mps=cruise), noise=False)
