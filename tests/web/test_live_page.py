@@ -67,8 +67,11 @@ def _shown(browser):
 def test_live_page_follows_the_drive(browser, live_drive, artefacts):
     url, proc, lines, _ = live_drive
     browser.get(url)
+    # The first steps can come before the route has a valid command (the mission is still being read): the
+    # policy does not run then and the branches panel says so. Wait for a step the policy ran.
     browser.wait("return /^\\d+$/.test(document.getElementById('frame-id').textContent) && "
-                 "document.getElementById('frame').naturalWidth > 0", 60)
+                 "document.getElementById('frame').naturalWidth > 0 && "
+                 "document.querySelectorAll('.branch').length > 0", 60)
     # the page shows what the server says, and the server what the loop did
     first = _shown(browser)
     state = json.loads(urllib.request.urlopen(url + "state.json", timeout=5).read())
