@@ -67,13 +67,17 @@ def _shown(browser):
 def test_live_page_follows_the_drive(browser, live_drive, artefacts):
     url, proc, lines, _ = live_drive
     browser.get(url)
-    # The first steps can come before the route has a valid command (the mission is still being read): the
-    # policy does not run then and the branches panel says so. Wait for a step the policy ran.
     browser.wait("return /^\\d+$/.test(document.getElementById('frame-id').textContent) && "
-                 "document.getElementById('frame').naturalWidth > 0 && "
-                 "document.querySelectorAll('.branch').length > 0", 60)
-    # the page shows what the server says, and the server what the loop did
+                 "document.getElementById('frame').naturalWidth > 0", 60)
+    # A step in which the policy did not run (no valid route command yet, the mission being re-read, a held
+    # frame) shows "the policy did not run this step" instead of the branches: take the first snapshot in
+    # which it ran, read in one script so the page cannot redraw between the check and the read.
+    deadline = time.monotonic() + 60
     first = _shown(browser)
+    while not first["branches"] and time.monotonic() < deadline:
+        time.sleep(0.1)
+        first = _shown(browser)
+    # the page shows what the server says, and the server what the loop did
     state = json.loads(urllib.request.urlopen(url + "state.json", timeout=5).read())
     assert first["cmd"] == state["command"]["name"]
     assert first["branches"] == ["FOLLOW", "LEFT", "RIGHT", "STRAIGHT"]
