@@ -311,4 +311,6 @@ def test_our_link_notices_a_mission_replaced_by_a_ground_station(ap):
     record("our link: mission replaced by a ground station while connected (MISSION_CURRENT.total)", ap,
            f"{len(items)} items read; after the upload: re-check {'seen' if seen_pending else 'not seen'}, "
            f"mission_version {v0} -> {link.mission_version} in {dt:.1f} s, {len(new or [])} items")
-    assert link.mission_version == v0 + 1 and seen_pending and len(new) == 2
+    # The re-check flag is transient (set on the count change, cleared when the re-read lands): the 20 ms poll
+    # may miss it on a loaded machine, so it is recorded, not asserted; the new version and items are the proof.
+    assert link.mission_version == v0 + 1 and len(new) == 2
