@@ -76,14 +76,21 @@ PY
   data+=("$d")
 fi
 
+# bench_both MODEL OUT_PREFIX LABEL: the model in closed loop on the new camera and the original one, each
+# bench kept in OUT_PREFIX<vehicle> and skipped when it is already there.
+bench_both() {
+  local vehicle out
+  for vehicle in "$highcam" sim; do
+    out="$2$(basename "$vehicle" .toml)"
+    if [ ! -f "$out/bench.json" ]; then
+      echo "$(stamp) bench $3 on $vehicle"
+      "$bin"/sitl bench --model "$1" --vehicle "$vehicle" "${bench_args[@]}" --out "$out" > "$out.log"
+    fi
+  done
+}
+
 # 2. The untuned model in closed loop, new camera and original camera (kept per model hash).
-for vehicle in "$highcam" sim; do
-  out="$work/bench_untuned_${sha}_$(basename "$vehicle" .toml)"
-  if [ ! -f "$out/bench.json" ]; then
-    echo "$(stamp) bench untuned on $vehicle"
-    "$bin"/sitl bench --model "$model" --vehicle "$vehicle" "${bench_args[@]}" --out "$out" > "$out.log"
-  fi
-done
+bench_both "$model" "$work/bench_untuned_${sha}_" untuned
 
 # 3. Fine-tune: 700 labelled frames (--max-frames 700, picked by PICK), the fine-tuning defaults (lr 5e-5,
 #    batch 32), steering-first loss, rehearsal (RATIO of every batch from the bundled model's rehearsal set,
@@ -102,13 +109,7 @@ if [ ! -f "$ft/model.onnx" ]; then
 fi
 
 # 4. The fine-tuned model in closed loop, same benches.
-for vehicle in "$highcam" sim; do
-  out="$ft/bench_$(basename "$vehicle" .toml)"
-  if [ ! -f "$out/bench.json" ]; then
-    echo "$(stamp) bench fine-tuned on $vehicle"
-    "$bin"/sitl bench --model "$ft/model.onnx" --vehicle "$vehicle" "${bench_args[@]}" --out "$out" > "$out.log"
-  fi
-done
+bench_both "$ft/model.onnx" "$ft/bench_" fine-tuned
 
 # 5. The table.
 "$bin"/python - "$work/bench_untuned_${sha}" "$ft/bench" <<'PY'

@@ -16,21 +16,14 @@ many frames of each command the first ``--max-frames`` frames (in ``finetune``'s
 """
 import argparse
 import csv
-import glob
 import json
 import os
 import sys
 
 import numpy as np
+from pace_diagnosis import label_runs as _runs  # the sibling script (models/zoo is on sys.path when run)
 
 NAMES = {2: "FOLLOW", 3: "LEFT", 4: "RIGHT", 5: "STRAIGHT"}
-
-
-def _runs(folders):
-    out = []
-    for f in folders:
-        out += sorted(os.path.dirname(p) for p in glob.glob(os.path.join(f, "**", "labels.csv"), recursive=True))
-    return out
 
 
 def cmd_commands(a):

@@ -28,7 +28,8 @@ import numpy as np
 BINS = [(0.0, 0.3), (0.3, 0.6), (0.6, 1.0), (1.0, 1.5), (1.5, 2.0), (2.0, 2.5), (2.5, 3.5)]
 
 
-def _runs(folders):
+def label_runs(folders):
+    """Every recorded run (a folder with labels.csv) below the given folders, sorted per folder."""
     out = []
     for f in folders:
         out += sorted(os.path.dirname(p) for p in glob.glob(os.path.join(f, "**", "labels.csv"), recursive=True))
@@ -37,7 +38,7 @@ def _runs(folders):
 
 def cmd_labels(a):
     rows = []
-    for r in _runs(a.runs):
+    for r in label_runs(a.runs):
         rows += [(float(x["speed_mps"]), float(x["throttle"]), float(x["brake"])) for x in csv.DictReader(open(r + "/labels.csv"))]
     v = np.array(rows)
     print("frames %d; speed < 0.3 m/s: %.1f%%, < 0.8 m/s: %.1f%%; gas label 0: %.1f%%; brake > 0: %.1f%%" % (
@@ -80,7 +81,7 @@ def cmd_data(a):
     cfg, pol = _policy(a.model)
     sweep_v = (0.0, 0.5, 1.0, 2.0, 3.0)
     rows = []
-    for r in _runs(a.runs):
+    for r in label_runs(a.runs):
         lab = list(csv.DictReader(open(r + "/labels.csv")))
         for x in lab[::5]:
             img = cv2.imread("%s/frames/%06d.jpg" % (r, int(x["frame"])))
@@ -90,7 +91,7 @@ def cmd_data(a):
             rows.append([v, float(x["throttle"]), p.gas, p.speed_pred_mps] + [pol.predict(t, s, c).gas for s in sweep_v])
     m = np.array(rows)
     print("frames %d (every 5th of %d runs); speed head mean %.2f m/s (labels' speed mean %.2f)" % (
-        len(m), len(_runs(a.runs)), m[:, 3].mean(), m[:, 0].mean()))
+        len(m), len(label_runs(a.runs)), m[:, 3].mean(), m[:, 0].mean()))
     print("gas at speed input " + ", ".join("%.1f" % s for s in sweep_v) + " m/s: "
           + ", ".join("%.3f" % g for g in m[:, 4:].mean(0)) + "; holding that speed takes "
           + ", ".join("%.3f" % (s / 8) for s in sweep_v))
