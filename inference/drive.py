@@ -63,7 +63,8 @@ class StepResult:
     frame_age_s: float
     telemetry_age_s: float
     command: Optional[Command]
-    prediction: Optional[Prediction]  # None when the policy did not run
+    # None when nothing reached post-processing; a route stop's synthetic brake (not the model's) otherwise
+    prediction: Optional[Prediction]
     requested: Controls
     applied: Controls  # after the safety layer
     sent: Controls  # what the link actually sent (engaged False = released)
@@ -74,6 +75,9 @@ class StepResult:
     fired: Tuple[str, ...] = ()
     stop: bool = False
     timings_s: Dict[str, float] = field(default_factory=dict)
+    # Whether the model ran on this step's frame. When it did not (route stop, goal, no model, no valid
+    # command, stale frame or stalled camera), ``reason`` says why.
+    policy_ran: bool = False
 
 
 @dataclass(frozen=True)
@@ -240,6 +244,7 @@ class DriveLoop:
         reason, cause = self._hold_reason(frame, stalled, inputs, now)
         cmd = self.route.command(tel, now) if self.route is not None else None
         stop = bool(cmd is not None and (cmd.stop or cmd.goal_reached))
+        ran = False
         if stop:
             pred, requested, reason = self._brake(cmd, reason, now)
         elif self.policy is None:
@@ -250,6 +255,7 @@ class DriveLoop:
             pred, requested = None, NEUTRAL
         else:
             pred, requested = self._drive(frame, new_frame, cmd, timings)
+            ran = True
         applied, reason, cause = self._safety(requested, inputs, reason, cause, timings)
         sent = self._send(applied, frame if new_frame and pred is not None else None, timings)
         timings["step"] = time.perf_counter() - t_start
@@ -257,7 +263,7 @@ class DriveLoop:
                             frame_age_s=timings["frame_age"], telemetry_age_s=inputs.telemetry_age_s, command=cmd,
                             prediction=pred, requested=requested, applied=applied, sent=sent, reason=reason,
                             cause=cause, fired=self.post.fired if pred is not None else (), stop=stop,
-                            timings_s=timings)
+                            timings_s=timings, policy_ran=ran)
         self._log(result, tel, frame)
         if frame is not None:
             self._last_frame_id = frame.frame_id
@@ -399,6 +405,7 @@ class DriveLoop:
                        "steer": _num(r.prediction.steer), "gas": _num(r.prediction.gas),
                        "brake": _num(r.prediction.brake), "speed_pred_mps": _num(r.prediction.speed_pred_mps, 3),
                        "branch": r.prediction.branch},
+                   "policy_ran": r.policy_ran,
                    "fired": list(r.fired), "requested": _controls_json(r.requested),
                    "applied": _controls_json(r.applied), "sent": _controls_json(r.sent), "reason": r.reason,
                    "ms": {k: _num(1e3 * v, 3) for k, v in r.timings_s.items()}}

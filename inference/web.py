@@ -417,6 +417,12 @@ class LiveView:
             "goal_reached": bool(cmd.goal_reached), "reason": cmd.reason}
         doc["controls"] = {k: {"steer": _num(c.steer), "throttle": _num(c.throttle), "engaged": bool(c.engaged)}
                            for k, c in (("requested", r.requested), ("applied", r.applied), ("sent", r.sent))}
+        # Whether the model ran on this step, and if not why. A route stop brakes through post-processing
+        # with a made-up Prediction: that is no model output, so ``raw``, the branches and the predicted
+        # speed are shown only for steps the model ran.
+        ran = r.policy_ran
+        doc["policy"] = {"ran": ran, "not_run_reason": None if ran else r.reason}
+        pred = pred if ran else None
         doc["raw"] = None if pred is None else {"steer": _num(pred.steer), "gas": _num(pred.gas),
                                                "brake": _num(pred.brake), "branch": int(pred.branch)}
         branches = getattr(pred, "branches", None) if pred is not None else None

@@ -14,7 +14,7 @@ from inference.config import load_vehicle_config
 from inference.drive import DriveLoop, DryRunLink, FixedCommand
 from inference.errors import UserError
 from inference.policy import Policy
-from inference.types import CommandCode, Frame
+from inference.types import Command, CommandCode, Frame
 from inference.web import LiveView, parse_address
 
 DATA = Path(__file__).resolve().parent.parent / "data"
@@ -123,6 +123,60 @@ def test_live_view_serves_the_loops_state_read_only_and_encodes_only_when_watche
     finally:
         view.close()
     assert loop.publish is None  # detached: the loop goes on without it
+
+
+class _StopThenGo:
+    """A command source that stops the truck for its first ``stops`` steps, the way ``AutopilotRoute`` does
+    while it re-reads the mission, then says LEFT."""
+
+    def __init__(self, stops):
+        self.stops = stops
+
+    def command(self, telemetry, now_ns):
+        if self.stops > 0:
+            self.stops -= 1
+            return Command(code=CommandCode.FOLLOW, t_mono_ns=now_ns, stop=True,
+                           reason="re-reading the autopilot's mission")
+        return Command(code=CommandCode.LEFT, t_mono_ns=now_ns)
+
+
+def _snapshot_after(loop, view, cam, clock, steps):
+    for _ in range(steps):
+        clock[0] += 50_000_000
+        cam.n, cam.t = cam.n + 1, clock[0] - 5_000_000
+        loop.step()
+    view.aggregate()
+    return view.state()
+
+
+@pytest.mark.parametrize("has_branches", [True, False])
+def test_snapshot_says_whether_the_policy_ran_and_why_not(has_branches):
+    cfg = load_vehicle_config("sim", [])
+    pol = Policy(DATA / "tiny_cil.onnx", cfg.policy)
+    if not has_branches:  # as a model whose graph lacks the output
+        pol.has_branches = False
+        pol._out_names = ["controls", "speed_pred"]
+    cam = _Camera()
+    clock = [10 ** 9]
+    link = DryRunLink(cfg, clock=lambda: clock[0], speed_mps=1.5)
+    loop = DriveLoop(cam, pol, _StopThenGo(2), link, clock=lambda: clock[0], config=cfg, status=lambda line: None)
+    view = LiveView(cfg, None, host="127.0.0.1", port=0)
+    view.attach(loop)
+    try:
+        # a route stop: the loop brakes through post-processing with a made-up Prediction, the model never runs
+        s = _snapshot_after(loop, view, cam, clock, 2)
+        assert loop.timings["inference"].count == 0
+        assert s["policy"] == {"ran": False, "not_run_reason": "route stop: re-reading the autopilot's mission"}
+        assert s["raw"] is None and s["branches"] is None and s["speed"]["predicted_mps"] is None
+        assert s["controls"]["requested"]["throttle"] <= 0.0  # it did brake
+        # the route clears: the model runs; its branches are there exactly when the model has that output
+        s = _snapshot_after(loop, view, cam, clock, 2)
+        assert loop.timings["inference"].count == 2
+        assert s["policy"] == {"ran": True, "not_run_reason": None}
+        assert s["raw"] is not None and s["raw"]["branch"] == CommandCode.LEFT.branch
+        assert (s["branches"] is not None) == has_branches
+    finally:
+        view.close()
 
 
 def test_a_failing_publish_never_stops_the_loop():

@@ -54,7 +54,9 @@ def _shown(browser):
     return browser.js("""
         const t = (id) => document.getElementById(id).textContent;
         const img = document.getElementById('frame');
+        const note = document.getElementById('branches-note');
         return {t: t('t-s'), frame: t('frame-id'), steps: t('steps'), speed: t('speed-measured'),
+                note: note ? note.textContent : null,
                 cmd: t('cmd-name'), dist: t('cmd-dist'), steer: t('steer-sent'), engaged: t('engaged'),
                 trail: +(document.getElementById('trail').dataset.n || 0),
                 img_w: img.naturalWidth, img_src: img.src,
@@ -70,13 +72,17 @@ def test_live_page_follows_the_drive(browser, live_drive, artefacts):
     browser.wait("return /^\\d+$/.test(document.getElementById('frame-id').textContent) && "
                  "document.getElementById('frame').naturalWidth > 0", 60)
     # A step in which the policy did not run (no valid route command yet, the mission being re-read, a held
-    # frame) shows "the policy did not run this step" instead of the branches: take the first snapshot in
-    # which it ran, read in one script so the page cannot redraw between the check and the read.
+    # frame) shows "the policy did not run this step (why)" instead of the branches: take the first snapshot
+    # in which it ran, read in one script so the page cannot redraw between the check and the read. The
+    # bundled model has a branches output, so no step may claim it has none.
     deadline = time.monotonic() + 60
     first = _shown(browser)
+    notes = [first["note"]]
     while not first["branches"] and time.monotonic() < deadline:
         time.sleep(0.1)
         first = _shown(browser)
+        notes.append(first["note"])
+    assert all(n is None or n.startswith("the policy did not run this step (") for n in notes), set(notes)
     # the page shows what the server says, and the server what the loop did
     state = json.loads(urllib.request.urlopen(url + "state.json", timeout=5).read())
     assert first["cmd"] == state["command"]["name"]
