@@ -53,7 +53,14 @@ def _finite(*xs: float) -> bool:
 
 
 def frame_stale(frame_age_s: float, limits: LimitsConfig, loop_period_s: float) -> bool:
-    """The one stale-frame rule: older than ``stale_frame_periods`` loop periods (or from the future)."""
+    """The one stale-frame rule: older than ``stale_frame_periods`` loop periods, or from the future.
+
+    Every camera source stamps a frame on the drive loop's own clock when it publishes it, before the loop
+    can read it (inference/camera.py, sitl/mjpeg.py; a source's own clock goes to ``Frame.t_source_ns``,
+    never into the age), so in normal operation the age is >= 0 exactly: no skew is tolerated. A negative
+    age means the frame and the loop disagree on the clock (a source stamping on another one); its age,
+    and so its freshness, is unknown, so it is held neutral like a stale one.
+    """
     return frame_age_s < 0 or frame_age_s > limits.stale_frame_periods * loop_period_s
 
 
@@ -98,6 +105,8 @@ def reason_text(reason: Optional[NeutralReason], inputs: SafetyInputs) -> str:
     if reason is None:
         return ""
     if reason is NeutralReason.STALE_FRAME:
+        if inputs.frame_age_s < 0:  # not old, but on another clock than the loop's (frame_stale)
+            return f"{reason.value}: from the future ({inputs.frame_age_s:.3f} s, camera clock ahead of the loop's)"
         return f"{reason.value} ({inputs.frame_age_s:.3f} s)"
     if reason is NeutralReason.STALE_TELEMETRY:
         return f"{reason.value} ({inputs.telemetry_age_s:.3f} s)"

@@ -12,6 +12,7 @@ from firmware_bridge.safety import (
     apply_safety,
     engagement_gate,
     frame_stale,
+    judge,
     neutral_cause,
     neutral_reason,
     reason_text,
@@ -104,6 +105,17 @@ def test_reason_text_carries_the_age():
 @pytest.mark.parametrize("mult, stale", [(-0.001, True), (0.0, False), (3.0, False), (3.001, True)])
 def test_frame_stale_boundary(mult, stale):
     assert frame_stale(mult * P, LIM, P) is stale
+
+
+@pytest.mark.parametrize("age_s", [-1e-9, -1e-6, -0.005, -10.0])
+def test_a_frame_from_the_future_is_stale_with_no_skew_tolerated(age_s):
+    # Every camera source stamps on the loop's clock, so a negative age is a clock disagreement, never
+    # rounding: even 1 ns ahead is held neutral, and the text says which way the clocks disagree.
+    assert frame_stale(age_s, LIM, P)
+    inp = inputs(frame_age_s=age_s)
+    assert judge(Controls(throttle=0.2, engaged=True), Controls(engaged=True), inp) == (NEUTRAL,
+                                                                                       NeutralReason.STALE_FRAME)
+    assert reason_text(NeutralReason.STALE_FRAME, inp).startswith("stale frame: from the future (-")
 
 
 def test_decoder_state_is_typed_a_misspelt_name_raises():

@@ -186,8 +186,9 @@ def test_stall_detection():
 class _Stream:
     """A tiny MJPEG server: multipart parts with X-Timestamp; optional Content-Length; can drop clients."""
 
-    def __init__(self, with_length=True, rate_hz=50.0):
+    def __init__(self, with_length=True, rate_hz=50.0, clock_ahead_s=0.0):
         self.with_length = with_length
+        self.clock_ahead_s = clock_ahead_s  # the sender's wall clock ahead of ours
         self.rate_hz = rate_hz
         self.served = 0
         self.connections = 0
@@ -207,7 +208,7 @@ class _Stream:
                 deadline = time.monotonic() + 10
                 while time.monotonic() < deadline and not outer.closing:
                     ok, jpg = cv2.imencode(".jpg", _img(outer.served))
-                    head = f"--frame\r\nContent-Type: image/jpeg\r\nX-Timestamp: {time.time():.6f}\r\n"
+                    head = f"--frame\r\nContent-Type: image/jpeg\r\nX-Timestamp: {time.time() + outer.clock_ahead_s:.6f}\r\n"
                     if outer.with_length:
                         head += f"Content-Length: {len(jpg)}\r\n"
                     try:
@@ -251,6 +252,29 @@ def test_mjpeg_stream_with_source_timestamps(with_length):
             assert 0 < f.t_source_ns <= f.t_mono_ns + 5_000_000
             assert f.t_mono_ns - f.t_source_ns < 2_000_000_000  # loose: the CPUs may be busy
         assert src.bad_parts == 0
+    finally:
+        srv.close()
+
+
+def test_a_sender_clock_ahead_never_makes_a_frame_from_the_future():
+    # The frame's age is judged on t_mono_ns, stamped on the loop's clock as the frame is published; a
+    # sender's clock (here 2 s ahead) reaches only t_source_ns. So firmware_bridge.safety.frame_stale can
+    # hold every negative age neutral without a skew allowance.
+    srv = _Stream(clock_ahead_s=2.0)
+    try:
+        with open_camera(srv.url, CFG) as src:
+            ages, ahead = [], []
+            last = -1
+            deadline = time.monotonic() + 5.0
+            while len(ages) < 10 and time.monotonic() < deadline:
+                f = src.wait_frame(last, 0.2)
+                if f is not None:
+                    ages.append(time.monotonic_ns() - f.t_mono_ns)
+                    ahead.append(f.t_source_ns - f.t_mono_ns)
+                    last = f.frame_id
+        assert len(ages) == 10
+        assert min(ages) >= 0
+        assert min(ahead) > 1_500_000_000  # the sender's stamp is kept, ahead, where it does no harm
     finally:
         srv.close()
 

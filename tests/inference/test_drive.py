@@ -98,6 +98,39 @@ def test_stale_frame_is_neutral_even_if_the_camera_claims_fine():
     assert r.reason == "stale frame (0.500 s)"  # the text for humans, from the enum and the age
 
 
+@pytest.mark.parametrize("ahead_s", [1e-9, 0.002, 0.5])
+def test_frame_from_the_future_is_held_neutral_and_never_reaches_the_policy(ahead_s):
+    # A frame stamped ahead of the loop's clock (a source on another clock; every real source stamps on the
+    # loop's, so this is never rounding): its age is unknown, so it is as stale, by any margin.
+    loop, cam, link, clock = make(probe("probe_cil"))
+    for _ in range(3):
+        clock.advance(0.05)
+        assert loop.step().policy_ran
+    runs = loop.timings["inference"].count
+    cam.age_s = -ahead_s
+    clock.advance(0.05)
+    r = loop.step()
+    assert not r.sent.engaged and link.pwm[-1] is None  # released to the radio
+    assert r.cause is NeutralReason.STALE_FRAME and not r.policy_ran and r.prediction is None
+    assert loop.timings["inference"].count == runs
+    assert r.reason.startswith("stale frame: from the future (-")
+    cam.age_s = 0.0  # stamped at exactly the loop's now: fresh
+    clock.advance(0.05)
+    assert loop.step().policy_ran
+
+
+def test_frame_from_the_future_resets_the_sequence_history():
+    loop, cam, link, clock = make(probe("probe_seq3"))
+    for _ in range(4):
+        clock.advance(0.05)
+        loop.step()
+    assert len(loop._seq) > 0
+    cam.age_s = -0.002
+    clock.advance(0.05)
+    assert not loop.step().policy_ran
+    assert len(loop._seq) == 0  # never mix frames across a clock disagreement
+
+
 def test_nan_model_sends_neutral():
     bright = lambda i: 0.2 if i < 10 else 0.9  # noqa: E731 - the probe is NaN above 0.5
     loop, cam, link, clock = make(probe("probe_nan_bright"), level_fn=bright)
