@@ -238,6 +238,10 @@ class LockstepEpisode:
         self.loop = DriveLoop(self.camera, policy, self.follower, self.link, clock=self.clock, config=cfg,
                               status=lambda line: log.debug("%s", line))
         self.traffic = self._traffic(seed, (x, y))
+        # The cars move from the first drive step on, as the expert's copy does from its start: the real
+        # firmware's prepare() (its EKF takes ~40 s of simulated time to use the GPS) must not let them drive
+        # on meanwhile, or its episode would not be the one the expert and our autopilot drove.
+        self._traffic_moving = False
         # The expert first, on its own copy of the traffic (same seed: the same cars in the same places).
         self.reference = (drive_reference(town, self.route, self.vehicle.params,
                                           speed_limit_mps=cfg.limits.speed_limit_mps,
@@ -268,7 +272,7 @@ class LockstepEpisode:
         """One autopilot step of simulated time (also what the link's blocking calls wait on)."""
         self.clock.advance(AUTOPILOT_DT_S)
         self.ap.step(AUTOPILOT_DT_S)
-        if self.traffic is not None:
+        if self.traffic is not None and self._traffic_moving:
             st = self.vehicle.state
             self.traffic.step(AUTOPILOT_DT_S, ego=(st.x_m, st.y_m, st.yaw_rad), ego_speed_mps=st.speed_mps)
         self.sim_s += AUTOPILOT_DT_S
@@ -278,6 +282,7 @@ class LockstepEpisode:
         pc = time.perf_counter
         tm = self.stage_s
         t0 = pc()
+        self._traffic_moving = True
         if self._sim_due_s < self.sim_s - self.drive_period_s:  # time went on outside (connect, arm): resync
             self._sim_due_s = self.sim_s
         self._sim_due_s += self.drive_period_s

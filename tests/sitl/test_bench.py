@@ -172,6 +172,24 @@ def test_expert_reference_sees_the_same_traffic_as_the_policy(town, cfg, rendere
     assert ep.reference.outcome in ("success", "collision")
 
 
+def test_traffic_waits_for_the_first_drive_step(town, cfg, renderer):
+    """The real firmware's prepare() spends ~40 s of simulated time before it arms (its EKF waits for the
+    GPS): the cars must still be where the expert's copy starts them when the drive begins."""
+    from sitl.bench import AUTOPILOT_DT_S
+
+    task = [t for t in make_tasks(town, "corl2017", 1, seed=0) if t.name == "navigation_dynamic"][0]
+    ep = LockstepEpisode(town, get_weather("clear_noon"), task, Policy(TINY, cfg.policy), cfg, renderer=renderer)
+    start = ep.traffic.poses()
+    ep.prepare()
+    for _ in range(int(40.0 / AUTOPILOT_DT_S)):  # what arm_when_ready does while the firmware's EKF settles
+        ep._advance_one()
+    assert ep.traffic.poses() == start == ep._traffic(0, ep.route.pose_at(0.0)[:2]).poses()
+    for _ in range(20):  # 1 s of driving
+        ep.drive_step()
+    moved = [math.hypot(a[0] - b[0], a[1] - b[1]) for a, b in zip(start, ep.traffic.poses())]
+    assert max(moved) > 0.5 and max(moved) < 1.05 * max(c.cruise_mps for c in ep.traffic.cars)
+
+
 def test_takeover_with_the_simulated_transmitter(town, cfg, renderer):
     """The human flips the autonomy switch off mid-run: the companion releases, the overrides lapse,
     and the truck coasts to a stop on the radio's neutral sticks."""
