@@ -20,7 +20,7 @@ Everything is the production code except the world: ``inference.drive.DriveLoop`
 planner, via the autopilot's telemetry), and ``firmware_bridge.link.VehicleLink`` over
 ``memory_pair()`` to ``SimAutopilot`` (the deploy .parm loaded, RC autonomy switch on, MANUAL). The camera
 is ``sitl.render.Renderer`` in-process through ``sitl.mjpeg.SimCamera`` (renders when a frame is due). One simulated clock drives all of it: per drive step
-(1 / camera fps) the autopilot and vehicle advance ``AUTOPILOT_DT_S`` at a time, then the link polls and ``DriveLoop.step()`` runs: no sleeps, no threads.
+(1 / camera fps) the autopilot and vehicle advance ``autopilot_dt_s`` (at most ``AUTOPILOT_DT_S``, a whole fraction of the period) at a time, then the link polls and ``DriveLoop.step()`` runs: no sleeps, no threads.
 
   sitl bench --model M.onnx --suite corl2017 --towns town1,town2 --weathers train --episodes-per-task 5 --out DIR
 """
@@ -48,9 +48,18 @@ from sitl.vehicle import BicycleModel, VehicleParams
 
 log = logging.getLogger(__name__)
 
-# The autopilot step: 50 Hz, ArduPilot Rover's default main loop rate (SCHED_LOOP_RATE 50); the vehicle
-# model sub-steps at 100 Hz inside it (VehicleParams.max_substep_s).
+# The autopilot step: at most 20 ms (50 Hz, ArduPilot Rover's default main loop rate, SCHED_LOOP_RATE 50), and
+# a whole fraction of the drive period (``autopilot_dt_s``: 1/60 s at 20 Hz), so that every drive step lands on
+# a camera frame. With 20 ms steps a 50 ms drive period alternated 40 and 60 ms steps, and in about half the
+# episodes (by the phase of the first frame) the 20 fps camera had a new frame only every other step: the
+# policy drove on 10 frames a second, each up to 100 ms old. The vehicle model sub-steps at 100 Hz inside
+# (VehicleParams.max_substep_s).
 AUTOPILOT_DT_S = 0.02
+
+
+def autopilot_dt_s(drive_period_s: float) -> float:
+    """The lockstep autopilot step for a drive period: the longest whole fraction of it of at most AUTOPILOT_DT_S."""
+    return drive_period_s / max(1, math.ceil(drive_period_s / AUTOPILOT_DT_S - 1e-9))
 SUITES: Dict[str, Tuple[str, ...]] = {"corl2017": ("straight", "one_turn", "navigation", "navigation_dynamic")}
 # Time limit: TIMEOUT_EXPERT_FACTOR x the expert's time on the same episode + TIMEOUT_EXTRA_S. A policy
 # must keep at least about half the teacher's pace to succeed: CARLA's CoRL 2017 limit (route at 10 km/h
@@ -196,12 +205,13 @@ class LockstepEpisode:
     def __init__(self, town, weather, task: Task, policy, cfg: VehicleConfig, *, renderer=None,
                  vehicle_params: Optional[VehicleParams] = None, time_limit_s: Optional[float] = None,
                  params_file: Optional[str] = None, seed: int = 0, ardupilot: Optional[str] = None,
-                 expert: bool = True) -> None:
+                 expert: bool = True, traffic_cars: Optional[int] = None) -> None:
         from sitl.mjpeg import SimCamera
         from sitl.render import CameraParams, Renderer  # heavy (texture build): only when an episode is made
         from sitl.world import to_inference_route
 
         self.town, self.weather, self.task, self.cfg = town, weather, task, cfg
+        self.traffic_cars = TRAFFIC_CARS if traffic_cars is None else traffic_cars  # navigation_dynamic's
         self.route = town.route(task.start, task.goal, cfg.route)
         self.clock = SimClock()
         self.vehicle = BicycleModel(vehicle_params or VehicleParams())
@@ -251,6 +261,7 @@ class LockstepEpisode:
         # One drive step is 1 / loop rate of simulated time (50 ms at 20 Hz = 2.5 autopilot steps): the
         # autopilot advances whole AUTOPILOT_DT_S steps while the drive loop's clock is ahead of it.
         self.drive_period_s = 1.0 / cfg.loop_rate_hz
+        self.autopilot_dt_s = autopilot_dt_s(self.drive_period_s)
         self._sim_due_s = 0.0
         # Wall time per stage of the closed loop (the drive step includes the camera's render).
         self.stage_s: Dict[str, float] = {"autopilot": 0.0, "link": 0.0, "drive_step": 0.0, "checks": 0.0}
@@ -261,17 +272,18 @@ class LockstepEpisode:
         t = self.task
         if t.name != "navigation_dynamic":
             return None
-        return Traffic(self.town, TRAFFIC_CARS, random.Random("traffic/%s/%s/%d" % (t.start, t.goal, seed)),
+        return Traffic(self.town, self.traffic_cars, random.Random("traffic/%s/%s/%d" % (t.start, t.goal, seed)),
                        start_xy, clear_m=TRAFFIC_CLEAR_M)
 
     def _advance_one(self) -> None:
         """One autopilot step of simulated time (also what the link's blocking calls wait on)."""
-        self.clock.advance(AUTOPILOT_DT_S)
-        self.ap.step(AUTOPILOT_DT_S)
+        dt = self.autopilot_dt_s
+        self.clock.advance(dt)
+        self.ap.step(dt)
         if self.traffic is not None:
             st = self.vehicle.state
-            self.traffic.step(AUTOPILOT_DT_S, ego=(st.x_m, st.y_m, st.yaw_rad), ego_speed_mps=st.speed_mps)
-        self.sim_s += AUTOPILOT_DT_S
+            self.traffic.step(dt, ego=(st.x_m, st.y_m, st.yaw_rad), ego_speed_mps=st.speed_mps)
+        self.sim_s += dt
 
     def drive_step(self):
         """One drive period: the autopilot and vehicle advance, the link polls, ``DriveLoop.step()`` runs."""

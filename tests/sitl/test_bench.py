@@ -331,7 +331,7 @@ def test_run_bench_tasks_filter_keeps_the_same_episodes():
 
 
 def test_a_drive_step_is_one_loop_period_of_simulated_time(town, cfg, renderer):
-    # 20 Hz = 2.5 autopilot steps of 20 ms: the autopilot alternates 2 and 3, never rounds the loop to 25 Hz.
+    # 20 Hz = 3 autopilot steps of 1/60 s (sitl.bench.autopilot_dt_s): the loop is never rounded to 25 Hz.
     task = make_tasks(town, "corl2017", 1, seed=0)[0]
     ep = LockstepEpisode(town, get_weather("clear_noon"), task, Policy(TINY, cfg.policy), cfg, renderer=renderer)
     ep.prepare()
@@ -339,6 +339,38 @@ def test_a_drive_step_is_one_loop_period_of_simulated_time(town, cfg, renderer):
     for _ in range(40):
         ep.drive_step()
     assert ep.sim_s - t0 == pytest.approx(40 / cfg.loop_rate_hz, abs=0.021)
+
+
+def test_autopilot_step_is_a_whole_fraction_of_the_drive_period():
+    from sitl.bench import AUTOPILOT_DT_S, autopilot_dt_s
+
+    assert autopilot_dt_s(0.05) == pytest.approx(1 / 60)
+    assert autopilot_dt_s(0.04) == pytest.approx(0.02) and autopilot_dt_s(0.1) == pytest.approx(0.02)
+    assert autopilot_dt_s(1 / 30) == pytest.approx(1 / 60) and autopilot_dt_s(0.01) == pytest.approx(0.01)
+    for p in (0.05, 1 / 30, 0.07, 0.1):
+        n = p / autopilot_dt_s(p)
+        assert autopilot_dt_s(p) <= AUTOPILOT_DT_S + 1e-12 and abs(n - round(n)) < 1e-9
+
+
+@pytest.mark.parametrize("shift", [0, 1, 2])
+def test_every_drive_step_sees_a_new_frame_whatever_the_start_phase(town, cfg, renderer, shift):
+    # The 20 fps camera and the 20 Hz loop: each step must get a frame of its own, whatever the phase of
+    # the first frame against the autopilot steps. With 20 ms autopilot steps (40/60 ms drive steps) the
+    # camera was due only every other step in some phases: the policy drove on 10 frames a second.
+    task = make_tasks(town, "corl2017", 1, seed=0)[0]
+    ep = LockstepEpisode(town, get_weather("clear_noon"), task, Policy(TINY, cfg.policy), cfg, renderer=renderer)
+    ep.prepare()
+    for _ in range(shift):
+        ep._advance_one()
+    ep.drive_step()
+    ids, ages = [], []
+    for _ in range(30):
+        ep.drive_step()
+        f = ep.camera.latest()
+        ids.append(f.frame_id)
+        ages.append((ep.clock() - f.t_mono_ns) / 1e9)
+    assert len(set(ids)) == 30
+    assert max(ages) < ep.autopilot_dt_s + 1e-6
 
 
 def test_lockstep_feeds_a_sequence_model_its_history_at_the_trained_spacing(town, cfg, renderer):
