@@ -23,7 +23,7 @@ import math
 import random
 import time
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Set, Tuple
 
 import numpy as np
 
@@ -77,6 +77,19 @@ def add_collect_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cover", action="store_true",
                    help="balance the town's manoeuvres (intersection, approach, command) rather than only the "
                         "commands: every turn of the town gets driven, the rare ones too")
+    p.add_argument("--policy", default="",
+                   help="MODEL.onnx: on-policy data (DAgger, sitl/dagger.py): the model drives the benchmark's "
+                        "closed loop and every frame it saw is labelled by the expert; no noise injection")
+    p.add_argument("--expert-share", type=float, default=0.0,
+                   help="with --policy: share of the time (spells of 1-3 s) the expert drives instead (DAgger's "
+                        "beta); default %(default)s")
+    p.add_argument("--takeover-lateral", type=float, default=0.4,
+                   help="with --policy: the expert takes over beyond this many metres off the lane centre and "
+                        "hands back within a third of it (0 = never; the episode then ends off the road); "
+                        "default %(default)s")
+    p.add_argument("--skip-bench-routes", type=int, default=0, metavar="N",
+                   help="never drive a start/goal pair of sitl bench's corl2017 suite with --episodes-per-task up "
+                        "to N (seed 0), so the benchmark's routes stay out of the data; default 0 = off")
     p.add_argument("--through", default="",
                    help="comma list of intersections NODE or NODE:COMMAND (e.g. F,J or F:RIGHT); every route takes "
                         "one of them; default any")
@@ -103,7 +116,8 @@ def _wanted(node: str, command: str, through: Sequence[str]) -> bool:
     return node in through or "%s:%s" % (node, command) in through
 
 
-def _pick_route(town: Town, rng: np.random.Generator, counts: Dict[str, int], through: Sequence[str] = ()) -> Route:
+def _pick_route(town: Town, rng: np.random.Generator, counts: Dict[str, int], through: Sequence[str] = (),
+                avoid: Set[Tuple[str, str]] = frozenset()) -> Route:
     """A random route of at least MIN_ROUTE_M through an intersection (one of ``through`` if given); of
     ROUTE_CANDIDATES such routes the one with the most of the manoeuvre collected least so far (shortest
     paths in a grid favour some turns; the branches of the model need each command)."""
@@ -111,6 +125,8 @@ def _pick_route(town: Town, rng: np.random.Generator, counts: Dict[str, int], th
     found: List[Route] = []
     for _ in range(2000 if through else 200):
         a, b = rng.choice(names, 2, replace=False)
+        if (str(a), str(b)) in avoid:
+            continue
         r = town.route(str(a), str(b))
         if through and not any(_wanted(m.node, m.command.name, through) for m in r.manoeuvres):
             continue
@@ -141,13 +157,13 @@ class ManoeuvreCover:
     places hardly ever take some turns (in town1, 10 of 2,450 place pairs turn right at F from the
     diagonal road), and a model never shown a turn cannot drive it."""
 
-    def __init__(self, town: Town, through: Sequence[str] = ()) -> None:
+    def __init__(self, town: Town, through: Sequence[str] = (), avoid: Set[Tuple[str, str]] = frozenset()) -> None:
         self.by_key: Dict[Tuple[str, int, str], List[Tuple[str, str]]] = {}
         self.keys_of: Dict[Tuple[str, str], List[Tuple[str, int, str]]] = {}
         names = sorted(town.places)
         for a in names:
             for b in names:
-                if a == b:
+                if a == b or (a, b) in avoid:
                     continue
                 try:
                     r = town.route(a, b)
@@ -242,6 +258,30 @@ def drive_episode(town: Town, route: Route, renderer: Renderer, writer, rng: np.
             "progress_m": expert.s_m, "max_lateral_m": max_lat, "sim_s": vehicle.state.t_s}
 
 
+def bench_pairs(town: Town, per_task: int) -> Set[Tuple[str, str]]:
+    """The start/goal pairs ``sitl bench`` drives in ``town`` (corl2017 suite, seed 0) with
+    --episodes-per-task 1 .. ``per_task``: ``--skip-bench-routes`` keeps them out of the data."""
+    if per_task <= 0:
+        return set()
+    from sitl.bench import make_tasks
+
+    return {(t.start, t.goal) for n in range(1, per_task + 1) for t in make_tasks(town, "corl2017", n, 0)}
+
+
+def _check_policy_args(args: argparse.Namespace) -> None:
+    """``--policy``: the model exists; the expert-only options are not given with it."""
+    path = Path(args.policy).expanduser()
+    if not path.is_file():
+        raise UserError("--policy %s: no such model file: give an exported .onnx model" % args.policy)
+    if not (0.0 <= args.expert_share < 1.0):
+        raise UserError("--expert-share %g: give 0 (the policy always drives) .. below 1" % args.expert_share)
+    if not (0.0 <= args.takeover_lateral <= 1.0):
+        raise UserError("--takeover-lateral %g: give 0 (never) .. 1 m" % args.takeover_lateral)
+    if args.fps or args.end_radius or args.speed_noise_fraction:
+        raise UserError("--policy: the closed loop runs at the vehicle config's camera rate to the goal, without "
+                        "speed noise: drop --fps, --end-radius and --speed-noise-fraction")
+
+
 def _run_name(out: Path, town: str, weather: str, seed: int, episode: int) -> Path:
     base = "%s_%s_s%d_e%03d" % (town, weather, seed, episode)
     p = out / base
@@ -274,7 +314,12 @@ def main_collect(args: argparse.Namespace) -> int:
         raise UserError("--through %s: give intersections of %s (%s), each optionally :LEFT, :RIGHT or :STRAIGHT"
                         % (",".join(unknown), town.name, ",".join(sorted(town.intersections))))
     weathers = parse_weathers(args.weathers)
-    cfg = load_vehicle_config(args.vehicle, getattr(args, "overrides", []) or [])
+    policy = str(getattr(args, "policy", "") or "")
+    overrides = list(getattr(args, "overrides", []) or [])
+    if policy:
+        _check_policy_args(args)
+        overrides = ['policy.providers=["CPUExecutionProvider"]'] + overrides  # as sitl bench runs it here
+    cfg = load_vehicle_config(args.vehicle, overrides)
     fps = args.fps or cfg.camera.fps
     if not (0.5 <= fps <= 100.0):
         raise UserError("--fps %g: give 0.5 .. 100 frames per second" % fps)
@@ -293,23 +338,34 @@ def main_collect(args: argparse.Namespace) -> int:
         raise UserError("%s: exists and is not a folder: give --out a folder" % out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(args.seed)
-    cover = ManoeuvreCover(town, through) if args.cover else None
+    avoid = bench_pairs(town, int(getattr(args, "skip_bench_routes", 0) or 0))
+    cover = ManoeuvreCover(town, through, avoid) if args.cover else None
     renderers: Dict[str, Renderer] = {}
     camera_meta = dict(cam.as_dict(), crop_top=cfg.camera.crop_top, crop_bottom=cfg.camera.crop_bottom, fps=fps,
                        source="sitl")
     totals: List[Tuple[str, Dict]] = []
     manoeuvres: Dict[str, int] = {}
     t0 = time.perf_counter()
+
+    def pick() -> Route:
+        if cover is not None:
+            r = cover.pick(town, rng)
+            for m in r.manoeuvres:
+                manoeuvres[m.command.name] = manoeuvres.get(m.command.name, 0) + 1
+            return r
+        return _pick_route(town, rng, manoeuvres, through, avoid)
+
+    if policy:
+        from sitl.dagger import collect_on_policy, summary_line
+
+        totals = collect_on_policy(args, town, weathers, cfg, expert_cfg, out, pick, camera_meta, _run_name)
+        print(summary_line(totals, time.perf_counter() - t0, out))
+        return 0
     for ep in range(args.episodes):
         weather = weathers[ep % len(weathers)]
         if weather.name not in renderers:
             renderers[weather.name] = Renderer(town, weather, cam)
-        if cover is not None:
-            route = cover.pick(town, rng)
-            for m in route.manoeuvres:
-                manoeuvres[m.command.name] = manoeuvres.get(m.command.name, 0) + 1
-        else:
-            route = _pick_route(town, rng, manoeuvres, through)
+        route = pick()
         traffic = None
         if args.traffic:
             x0, y0, _ = route.pose_at(0.0)
