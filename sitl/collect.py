@@ -58,6 +58,9 @@ def add_collect_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames-per-episode", type=int, default=0, help="stop an episode after N frames (0 = at the goal)")
     p.add_argument("--fps", type=float, default=0.0, help="frames per second of simulated time (0 = the vehicle config's camera fps)")
     p.add_argument("--vehicle", default="sim", help="vehicle config for camera size, crop and speed limit; default %(default)s")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one value of the vehicle config, e.g. with --policy --set "
+                        "postprocess.speed_track=false (repeatable)")
     p.add_argument("--noise-fraction", type=float, default=ExpertConfig.noise_fraction,
                    help="share of time with injected steering noise (0 = none); default %(default)s")
     p.add_argument("--speed-noise-fraction", type=float, default=ExpertConfig.speed_noise_fraction,

@@ -157,7 +157,8 @@ def collect_on_policy(args, town, weathers, cfg: VehicleConfig, expert_cfg: Expe
                 "expert": {"noise_fraction": 0.0, "fps": pcfg.camera.fps, "cruise_mps": [expert_cfg.cruise_min_mps,
                                                                                          expert_cfg.cruise_max_mps]},
                 "driver": {"policy": str(args.policy), "sha256_12": sha, "expert_share": args.expert_share,
-                           "takeover_lateral_m": args.takeover_lateral},
+                           "takeover_lateral_m": args.takeover_lateral,
+                           "overrides": list(getattr(args, "overrides", []) or [])},
                 "traffic": args.traffic}
         with RunWriter(run_name(out, town.name, weather.name, args.seed, ep_i), camera=camera_meta,
                        vehicle=pcfg.name, extra_meta=meta, jpeg_quality=args.jpeg_quality) as writer:
