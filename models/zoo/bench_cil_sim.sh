@@ -4,6 +4,7 @@
 # (models/zoo/cil_sim/bench_town3.{json,md}), with the shipped sim configuration.
 #
 #   models/zoo/bench_cil_sim.sh [WORK_DIR]      (default data/bench_cil_sim)
+#   MODEL=cand.onnx OUT=WORK_DIR/tables models/zoo/bench_cil_sim.sh WORK_DIR   (a candidate model; tables there)
 #
 # The 216 episodes run as 9 processes (town x a pair of weathers) side by side, to use a shared machine's
 # cores; each process draws the same start/goal pairs and traffic seeds as one whole run would (make_tasks
@@ -13,17 +14,19 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 work=${1:-data/bench_cil_sim}
 bin=${BIN:-.venv/bin}
-mkdir -p "$work"
+model=${MODEL:-models/zoo/cil_sim.onnx}
+out=${OUT:-models/zoo/cil_sim}
+mkdir -p "$work" "$out"
 pids=()
 for town in town1 town2 town3; do
   for pair in clear_noon,wet_noon hard_rain_noon,clear_sunset wet_cloudy_noon,soft_rain_sunset; do
     d="$work/${town}_${pair%%,*}"
     [ -f "$d/bench.json" ] && continue
-    nice -n 10 "$bin/sitl" bench --model models/zoo/cil_sim.onnx --suite corl2017 --towns "$town" --weathers "$pair" \
+    nice -n 10 "$bin/sitl" bench --model "$model" --suite corl2017 --towns "$town" --weathers "$pair" \
       --episodes-per-task 3 --out "$d" > "$work/${town}_${pair%%,*}.log" 2>&1 &
     pids+=($!)
   done
 done
 for p in "${pids[@]}"; do wait "$p"; done
-"$bin/python" models/zoo/bench_tables.py --out models/zoo/cil_sim/bench_corl2017 "$work"/town[12]_*/bench.json
-"$bin/python" models/zoo/bench_tables.py --out models/zoo/cil_sim/bench_town3 "$work"/town3_*/bench.json
+"$bin/python" models/zoo/bench_tables.py --out "$out/bench_corl2017" "$work"/town[12]_*/bench.json
+"$bin/python" models/zoo/bench_tables.py --out "$out/bench_town3" "$work"/town3_*/bench.json
