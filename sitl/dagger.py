@@ -151,6 +151,8 @@ def collect_on_policy(args, town, weathers, cfg: VehicleConfig, expert_cfg: Expe
                     tuple(m.command.name for m in route.manoeuvres))
         rec = _RecordingRenderer(renderers[weather.name])
         trng = random.Random("collect-policy/%d/%d" % (args.seed, ep_i))
+        expert_seed = trng.randrange(1 << 30)
+        lead = bool(args.traffic) and trng.random() < args.lead_cars  # a slower car ahead on the route
         meta = {"town": town.name, "weather": weather.name, "episode": ep_i, "seed": args.seed,
                 "route": {"start": route.start.name, "goal": route.goal.name, "length_m": round(route.length_m, 2),
                           "commands": list(task.commands)},
@@ -159,12 +161,12 @@ def collect_on_policy(args, town, weathers, cfg: VehicleConfig, expert_cfg: Expe
                 "driver": {"policy": str(args.policy), "sha256_12": sha, "expert_share": args.expert_share,
                            "takeover_lateral_m": args.takeover_lateral,
                            "overrides": list(getattr(args, "overrides", []) or [])},
-                "traffic": args.traffic}
+                "traffic": args.traffic, "lead_car": lead}
         with RunWriter(run_name(out, town.name, weather.name, args.seed, ep_i), camera=camera_meta,
                        vehicle=pcfg.name, extra_meta=meta, jpeg_quality=args.jpeg_quality) as writer:
             expert = Expert(route, VehicleParams(), ExpertConfig(
                 noise_fraction=0.0, cruise_min_mps=expert_cfg.cruise_min_mps, cruise_max_mps=expert_cfg.cruise_max_mps,
-                lateral_accel_mps2=expert_cfg.lateral_accel_mps2), rng=np.random.default_rng(trng.randrange(1 << 30)),
+                lateral_accel_mps2=expert_cfg.lateral_accel_mps2), rng=np.random.default_rng(expert_seed),
                 speed_limit_mps=pcfg.limits.speed_limit_mps, noise=False)
             rule = _TakeoverRule(args.expert_share, args.takeover_lateral, trng)
             dp = DaggerPolicy(policy, expert, writer, rec, town, rule, dt)
@@ -173,7 +175,7 @@ def collect_on_policy(args, town, weathers, cfg: VehicleConfig, expert_cfg: Expe
                                  expert=False, traffic_cars=args.traffic or None, time_limit_s=limit)
             rec.state_fn = lambda ep=ep: ep.vehicle.state
             dp.traffic = ep.traffic
-            if ep.traffic is not None and trng.random() < args.lead_cars:
+            if ep.traffic is not None and lead:
                 v = trng.uniform(0.5, 1.2)  # sitl.collect's LEAD_CAR_MPS: slower than the policy's cruise
                 ep.traffic.cars.append(Car(ep.route, trng.uniform(5.0, 9.0), v, v))
             res = ep.run()

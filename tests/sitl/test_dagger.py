@@ -91,3 +91,14 @@ def test_skip_bench_routes_keeps_the_benchmark_pairs_out():
         r = _pick_route(town, rng, {}, (), avoid)
         assert (r.start.name, r.goal.name) not in avoid
     assert bench_pairs(town, 0) == set()
+
+
+def test_traffic_and_a_lead_car_are_recorded(tmp_path, capsys):
+    out = tmp_path / "traffic"
+    rc = main_collect(args("--policy", str(TINY), "--town", "town1", "--weathers", "clear_noon", "--episodes", "1",
+                           "--seed", "5", "--out", str(out), "--traffic", "3", "--lead-cars", "1",
+                           "--frames-per-episode", "40"))
+    assert rc == 0
+    run = RunReader(find_runs([out])[0])
+    assert run.meta["traffic"] == 3 and run.meta["lead_car"] is True
+    assert "car ahead" in capsys.readouterr().out
