@@ -20,6 +20,7 @@
 #   REHEARSE=auto       finetune --rehearse (auto = the set beside the model; none = plain fine-tuning)
 #   RATIO=0.5           finetune --rehearse-ratio
 #   EXTRA=""            more finetune options, e.g. EXTRA="--freeze perception" or EXTRA="--lr 2e-5"
+#   MODEL=models/zoo/cil_sim.onnx   the model to fine-tune (a candidate: give REHEARSE a rehearsal set too)
 #
 #   PICK=command models/zoo/finetune_highcam.sh                 700 frames picked by command (4 episodes)
 #   PICK=command COVER=8 models/zoo/finetune_highcam.sh         ... from 11 episodes
@@ -40,7 +41,7 @@ epochs=${EPOCHS:-10}
 rehearse=${REHEARSE:-auto}
 ratio=${RATIO:-0.5}
 extra=${EXTRA:-}
-model=models/zoo/cil_sim.onnx
+model=${MODEL:-models/zoo/cil_sim.onnx}
 highcam=deploy/vehicles/sim_highcam.toml
 bench_args=(--towns town1 --weathers clear_noon,wet_noon --episodes-per-task 3)
 mkdir -p "$work"
@@ -95,7 +96,7 @@ bench_both "$model" "$work/bench_untuned_${sha}_" untuned
 # 3. Fine-tune: 700 labelled frames (--max-frames 700, picked by PICK), the fine-tuning defaults (lr 5e-5,
 #    batch 32), steering-first loss, rehearsal (RATIO of every batch from the bundled model's rehearsal set,
 #    balanced by command).
-tag="${pick}_c${cover}_r${rehearse}_${ratio}_e${epochs}${extra:+_$(echo "$extra" | tr -cs 'a-zA-Z0-9.\n' '_')}"
+tag="${pick}_c${cover}_r$(basename "$rehearse")_${ratio}_e${epochs}${extra:+_$(echo "$extra" | tr -cs 'a-zA-Z0-9.\n' '_')}"
 ft="$work/ft_${sha}_$tag"
 if [ ! -f "$ft/model.onnx" ]; then
   rm -rf "$ft"
