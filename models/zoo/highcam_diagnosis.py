@@ -11,7 +11,8 @@ against the expert's label, per command: steer MAE, mean signed steer (label and
 speed head against the recorded speed. ``episode``: the lockstep benchmark's episode (same task list,
 seed and traffic as ``sitl bench --episodes-per-task 3``), with per step the command, the progress
 along the route, the lateral offset, the speed, the speed head and the steer the model asked for and
-sent; it prints the steps around each intersection and where the episode ended. ``commands``: how
+sent, and the expert's steer label at the same state (no noise, the reference cruise; the gap to the car
+ahead with traffic); it prints the steps around each intersection and where the episode ended. ``commands``: how
 many frames of each command the first ``--max-frames`` frames (in ``finetune``'s reading order) hold.
 """
 import argparse
@@ -91,6 +92,7 @@ def cmd_frames(a):
 def cmd_episode(a):
     from inference.policy import Policy
     from sitl.bench import LockstepEpisode, make_tasks
+    from sitl.expert import Expert, ExpertConfig, reference_cruise_mps
     from sitl.weather import get_weather
     from sitl.world import load_town
 
@@ -104,16 +106,25 @@ def cmd_episode(a):
             a.task, a.start, a.goal, ", ".join("%s %s->%s" % (t.name, t.start, t.goal) for t in tasks)))
     task = tasks[idx[0]]
     rec = []
+    held = {}  # the episode and the expert that labels its states (made below)
 
     class Recorder:
         meta = pol.meta
 
         def predict(self, x, v, c):
             p = pol.predict(x, v, c)
-            rec.append((int(c), p.steer, p.gas, p.brake, p.speed_pred_mps))
+            ep, ex = held["ep"], held["expert"]
+            st = ep.vehicle.state
+            gap = ep.traffic.gap_ahead_m((st.x_m, st.y_m, st.yaw_rad)) if ep.traffic is not None else None
+            label = ex.act(st, 1.0 / cfg.loop_rate_hz, gap_ahead_m=gap).steer
+            rec.append((int(c), p.steer, p.gas, p.brake, p.speed_pred_mps, label))
             return p
 
     ep = LockstepEpisode(town, get_weather(a.weather), task, Recorder(), cfg, seed=a.seed + idx[0])
+    cruise = reference_cruise_mps(cfg.limits.speed_limit_mps)
+    held["ep"] = ep
+    held["expert"] = Expert(ep.route, ep.vehicle.params, ExpertConfig(noise_fraction=0.0, cruise_min_mps=cruise,
+                                                                      cruise_max_mps=cruise), noise=False)
     res = ep.run()
     tr = ep.trace
     route = ep.route
@@ -126,16 +137,16 @@ def cmd_episode(a):
     print("%s %s %s -> %s (%s), %s: %s at %.1f of %.1f m after %.1f s sim, %.2f m/s (expert %s s)" % (
         a.model, task.name, task.start, task.goal, "/".join(task.commands), a.vehicle, res.outcome, res.progress_m,
         res.route_length_m, res.sim_s, res.mean_speed_mps, res.expert_time_s))
-    print("step | s m | lateral m | speed | command | model steer | sent steer | gas | speed head")
+    print("step | s m | lateral m | speed | command | model steer | sent steer | expert's label | gas | speed head")
     last = None
     for i in range(n):
         c = rec[i][0]
         near_end = i >= n - a.tail
         if c != 2 or near_end or c != last:
             if i % a.every == 0 or near_end or c != last:
-                print("%d | %.1f | %+.2f | %.2f | %s | %+.3f | %+.3f | %.3f | %.2f" % (
-                    i, prog[i], lat[i], tr["speed"][i], NAMES.get(c, c), rec[i][1], tr["steer"][i], rec[i][2],
-                    rec[i][4]))
+                print("%d | %.1f | %+.2f | %.2f | %s | %+.3f | %+.3f | %+.3f | %.3f | %.2f" % (
+                    i, prog[i], lat[i], tr["speed"][i], NAMES.get(c, c), rec[i][1], tr["steer"][i], rec[i][5],
+                    rec[i][2], rec[i][4]))
         last = c
     turn = [i for i in range(n) if rec[i][0] in (3, 4, 5)]
     if turn:
