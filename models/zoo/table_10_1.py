@@ -5,6 +5,8 @@ successful episodes (expert time / policy time; "-" without a success) and the s
 (policy route progress per second / the expert's mean speed on the same episodes).
 
   .venv/bin/python models/zoo/table_10_1.py cil_sim=bench_cil/bench.json supercam=bench_sc/bench.json [...]
+  .venv/bin/python models/zoo/table_10_1.py --weathers clear_noon,wet_cloudy_noon \\
+      cil_sim=models/zoo/cil_sim/bench_corl2017.json,models/zoo/cil_sim/bench_town3.json supercam=...
   .venv/bin/python models/zoo/table_10_1.py --out models/zoo/supercam/table_10_1.md \\
       cil_sim='models/zoo/supercam/bench/cil_*.json' supercam_lstm_attn_sim='models/zoo/supercam/bench/sc_*.json'
 
@@ -107,8 +109,14 @@ def main(argv: List[str]) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("models", nargs="+", help="NAME=REPORT.json[,REPORT2.json] or NAME='GLOB'")
     p.add_argument("--out", help="also write the table (and the failure summary) to this markdown file")
+    p.add_argument("--weathers", default="",
+                   help="comma list: keep only these weathers' episodes (e.g. a full run of record's "
+                        "clear_noon,wet_cloudy_noon); default all")
     args = p.parse_args(argv)
     models = load(args.models)
+    keep = {w.strip() for w in args.weathers.split(",") if w.strip()}
+    if keep:
+        models = {k: [e for e in v if e["weather"] in keep] for k, v in models.items()}
     text = table(models) + "\n\n" + summary(models) + "\n"
     sys.stdout.write(text)
     if args.out:

@@ -51,3 +51,16 @@ def test_a_missing_report_is_one_clear_error(tmp_path):
         assert "no bench report matches" in str(exc)
     else:
         raise AssertionError("expected SystemExit")
+
+
+def test_weathers_keeps_only_those_episodes_of_a_full_run(tmp_path, capsys):
+    t = _module()
+    _write(tmp_path / "run.json", [_ep("straight", "town1", "clear_noon", "A", True, 0.9, 1.8),
+                                   _ep("straight", "town1", "wet_noon", "A", False, None, 1.0, "offroad"),
+                                   _ep("straight", "town1", "wet_cloudy_noon", "A", True, 0.7, 1.4)])
+    assert t.main(["--weathers", "clear_noon,wet_cloudy_noon", "cil=%s" % (tmp_path / "run.json")]) == 0
+    text = capsys.readouterr().out
+    rows = {line.split("|")[2].strip(): line for line in text.splitlines() if line.startswith("| cil |")}
+    assert "100% (1/1) · 0.90 / 0.90" in rows["straight"]  # T1W1 holds clear_noon only, not wet_noon's failure
+    assert "100% (1/1) · 0.70 / 0.70" in rows["straight"]  # T1W2: wet_cloudy_noon
+    assert "offroad" not in text
