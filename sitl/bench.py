@@ -57,9 +57,18 @@ log = logging.getLogger(__name__)
 AUTOPILOT_DT_S = 0.02
 
 
-def autopilot_dt_s(drive_period_s: float) -> float:
-    """The lockstep autopilot step for a drive period: the longest whole fraction of it of at most AUTOPILOT_DT_S."""
-    return drive_period_s / max(1, math.ceil(drive_period_s / AUTOPILOT_DT_S - 1e-9))
+def autopilot_dt_s(drive_period_s: float, quantum_s: float = 0.0) -> float:
+    """The lockstep autopilot step for a drive period: the longest whole fraction of it of at most
+    AUTOPILOT_DT_S that is also a whole number of ``quantum_s`` (the real firmware advances in whole physics
+    frames, 5 ms at its 200 Hz: a 1/60 s step would run 4 frames, 20 ms, and its world 1.2x the clock)."""
+    n = max(1, math.ceil(drive_period_s / AUTOPILOT_DT_S - 1e-9))
+    if quantum_s <= 0.0:
+        return drive_period_s / n
+    for k in range(n, n + 1000):
+        q = drive_period_s / k / quantum_s
+        if abs(q - round(q)) < 1e-6 and round(q) >= 1:
+            return drive_period_s / k
+    return quantum_s
 SUITES: Dict[str, Tuple[str, ...]] = {"corl2017": ("straight", "one_turn", "navigation", "navigation_dynamic")}
 # Time limit: TIMEOUT_EXPERT_FACTOR x the expert's time on the same episode + TIMEOUT_EXTRA_S. A policy
 # must keep at least about half the teacher's pace to succeed: CARLA's CoRL 2017 limit (route at 10 km/h
@@ -219,8 +228,11 @@ class LockstepEpisode:
         self.vehicle.reset(x, y, yaw)
         parm = params_file if params_file is not None else (str(default_parm_file()) if default_parm_file() else None)
         self.firmware = None  # --ardupilot: the real firmware (sitl.ardupilot) in the autopilot's place
+        frame_s = 0.0  # the autopilot's own time step, if it has one (the firmware's physics frame)
         if ardupilot:
-            from sitl.ardupilot import FirmwareAutopilot
+            from sitl.ardupilot import PHYSICS_RATE_HZ, FirmwareAutopilot
+
+            frame_s = 1.0 / PHYSICS_RATE_HZ
 
             self.ap = self.firmware = FirmwareAutopilot(Path(ardupilot), self.vehicle, town,
                                                         Path(parm) if parm else None, channels=cfg.channels,
@@ -265,7 +277,7 @@ class LockstepEpisode:
         # One drive step is 1 / loop rate of simulated time (50 ms at 20 Hz = 2.5 autopilot steps): the
         # autopilot advances whole AUTOPILOT_DT_S steps while the drive loop's clock is ahead of it.
         self.drive_period_s = 1.0 / cfg.loop_rate_hz
-        self.autopilot_dt_s = autopilot_dt_s(self.drive_period_s)
+        self.autopilot_dt_s = autopilot_dt_s(self.drive_period_s, frame_s)
         self._sim_due_s = 0.0
         # Wall time per stage of the closed loop (the drive step includes the camera's render).
         self.stage_s: Dict[str, float] = {"autopilot": 0.0, "link": 0.0, "drive_step": 0.0, "checks": 0.0}
@@ -282,8 +294,14 @@ class LockstepEpisode:
     def _advance_one(self) -> None:
         """One autopilot step of simulated time (also what the link's blocking calls wait on)."""
         dt = self.autopilot_dt_s
-        self.clock.advance(dt)
-        self.ap.step(dt)
+        if self.firmware is not None:  # it runs whole physics frames: count the time it really advanced
+            before = self.firmware.sim_s
+            self.ap.step(dt)
+            dt = max(self.firmware.sim_s - before, 0.0)
+            self.clock.advance(dt)
+        else:
+            self.clock.advance(dt)
+            self.ap.step(dt)
         if self.traffic is not None and self._traffic_moving:
             st = self.vehicle.state
             self.traffic.step(dt, ego=(st.x_m, st.y_m, st.yaw_rad), ego_speed_mps=st.speed_mps)

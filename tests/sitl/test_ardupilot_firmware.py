@@ -207,3 +207,34 @@ def test_bench_episode_drives_engaged_in_lockstep_with_the_firmware():
     (e,) = rep.episodes
     assert e.outcome in ("timeout", "success") and e.engaged_steps > 0.8 * e.steps
     assert e.progress_m > 2.0 and e.sim_s == pytest.approx(12.0, abs=0.1)
+
+
+def test_bench_clock_and_the_firmware_clock_advance_together():
+    """The lockstep clock counts the time the firmware really ran: it advances in whole 5 ms physics
+    frames, so a step that is not a whole number of them (1/60 s ran 4 frames) made its world run 1.2x the
+    benchmark's clock (every speed and pace 1.2x too high)."""
+    from inference.config import load_vehicle_config
+    from inference.policy import Policy
+    from sitl.bench import LockstepEpisode, make_tasks
+    from sitl.weather import get_weather
+    from sitl.world import load_town
+
+    model = ROOT / "models" / "zoo" / "cil_sim.onnx"
+    if not model.is_file():
+        pytest.skip("no bundled model (models/zoo/cil_sim.onnx)")
+    cfg = load_vehicle_config("sim", ['policy.providers=["CPUExecutionProvider"]'])
+    town = load_town("town1")
+    task = [t for t in make_tasks(town, "corl2017", 1, 0) if t.name == "straight"][0]
+    ep = LockstepEpisode(town, get_weather("clear_noon"), task, Policy(str(model), cfg.policy), cfg,
+                         ardupilot=str(BIN), expert=False)
+    try:
+        ep.prepare()
+        fw0, ep0, clock0 = ep.firmware.sim_s, ep.sim_s, ep.clock()
+        for _ in range(40):  # 2 s of driving
+            ep.drive_step()
+        assert ep.firmware.sim_s - fw0 == pytest.approx(ep.sim_s - ep0, abs=0.006)
+        assert (ep.clock() - clock0) / 1e9 == pytest.approx(ep.sim_s - ep0, abs=0.006)
+        assert ep.sim_s - ep0 == pytest.approx(2.0, abs=0.02)
+    finally:
+        ep.link.close()
+        ep.firmware.stop()

@@ -368,6 +368,11 @@ def test_autopilot_step_is_a_whole_fraction_of_the_drive_period():
     for p in (0.05, 1 / 30, 0.07, 0.1):
         n = p / autopilot_dt_s(p)
         assert autopilot_dt_s(p) <= AUTOPILOT_DT_S + 1e-12 and abs(n - round(n)) < 1e-9
+    # The real firmware advances in whole 5 ms physics frames: the step must be a whole number of them too
+    # (1/60 s would run 4 frames = 20 ms, and the firmware's world would run 1.2x the lockstep clock).
+    assert autopilot_dt_s(0.05, 0.005) == pytest.approx(0.01)
+    assert autopilot_dt_s(0.04, 0.005) == pytest.approx(0.02)
+    assert autopilot_dt_s(1 / 30, 0.005) == pytest.approx(0.005)  # 33.3 ms holds no whole number of frames
 
 
 @pytest.mark.parametrize("shift", [0, 1, 2])
