@@ -32,7 +32,7 @@ from inference.config import load_vehicle_config
 from inference.recording import LabelRow, RunWriter
 from sitl.expert import Expert, ExpertConfig
 from sitl.render import CameraParams, Renderer
-from sitl.traffic import Car, Traffic
+from sitl.traffic import LEAD_CAR_MPS, Car, Traffic
 from sitl.vehicle import BicycleModel, VehicleParams
 from sitl.weather import parse_weathers
 from sitl.world import Route, Town, load_town
@@ -41,7 +41,6 @@ log = logging.getLogger(__name__)
 
 PHYSICS_DT_S = 0.01  # 100 Hz, the rate issue 7 asks the vehicle to be stepped at
 COLLISION_M = 0.6  # sitl.bench's: centres closer than this touch
-LEAD_CAR_MPS = (0.5, 1.2)  # slower than the expert's cruise (1.2-2.8 m/s): it catches up and follows
 MIN_ROUTE_M = 30.0  # shorter routes are mostly start-up; every route also crosses an intersection
 # A 1/5 truck at the expert's slowest cruise (1.2 m/s) needs 0.83 s/m; 2x margin before "timeout".
 TIMEOUT_S_PER_M = 1.7

@@ -26,6 +26,7 @@ import hashlib
 import logging
 import math
 import random
+from dataclasses import replace
 from pathlib import Path
 from typing import Dict, List, Tuple
 
@@ -35,7 +36,7 @@ from inference.config import VehicleConfig
 from inference.recording import LabelRow, RunWriter
 from inference.types import CommandCode, Prediction
 from sitl.expert import Expert, ExpertConfig
-from sitl.traffic import Car
+from sitl.traffic import LEAD_CAR_MPS, Car
 from sitl.vehicle import VehicleParams
 
 log = logging.getLogger(__name__)
@@ -133,14 +134,15 @@ def collect_on_policy(args, town, weathers, cfg: VehicleConfig, expert_cfg: Expe
     from sitl.bench import LockstepEpisode, Task
     from sitl.render import CameraParams, Renderer
 
-    pcfg = cfg  # loaded with the CPU execution provider by main_collect, as sitl bench runs the model here
-    policy = Policy(args.policy, pcfg.policy)
+    # cfg: loaded with the CPU execution provider by main_collect, as sitl bench runs the model here
+    policy = Policy(args.policy, cfg.policy)
     policy.warmup()
     sha = _sha12(args.policy)
-    cam = CameraParams.from_config(pcfg.camera)
+    cam = CameraParams.from_config(cfg.camera)
+    label_cfg = replace(expert_cfg, noise_fraction=0.0, speed_noise_fraction=0.0)  # labels only, no noise
     renderers: Dict[str, Renderer] = {}
     totals: List[Tuple[str, Dict]] = []
-    dt = 1.0 / pcfg.loop_rate_hz
+    dt = 1.0 / cfg.loop_rate_hz
     for ep_i in range(args.episodes):
         weather = weathers[ep_i % len(weathers)]
         if weather.name not in renderers:
@@ -156,27 +158,25 @@ def collect_on_policy(args, town, weathers, cfg: VehicleConfig, expert_cfg: Expe
         meta = {"town": town.name, "weather": weather.name, "episode": ep_i, "seed": args.seed,
                 "route": {"start": route.start.name, "goal": route.goal.name, "length_m": round(route.length_m, 2),
                           "commands": list(task.commands)},
-                "expert": {"noise_fraction": 0.0, "fps": pcfg.camera.fps, "cruise_mps": [expert_cfg.cruise_min_mps,
+                "expert": {"noise_fraction": 0.0, "fps": cfg.camera.fps, "cruise_mps": [expert_cfg.cruise_min_mps,
                                                                                          expert_cfg.cruise_max_mps]},
                 "driver": {"policy": str(args.policy), "sha256_12": sha, "expert_share": args.expert_share,
                            "takeover_lateral_m": args.takeover_lateral,
                            "overrides": list(getattr(args, "overrides", []) or [])},
                 "traffic": args.traffic, "lead_car": lead}
         with RunWriter(run_name(out, town.name, weather.name, args.seed, ep_i), camera=camera_meta,
-                       vehicle=pcfg.name, extra_meta=meta, jpeg_quality=args.jpeg_quality) as writer:
-            expert = Expert(route, VehicleParams(), ExpertConfig(
-                noise_fraction=0.0, cruise_min_mps=expert_cfg.cruise_min_mps, cruise_max_mps=expert_cfg.cruise_max_mps,
-                lateral_accel_mps2=expert_cfg.lateral_accel_mps2), rng=np.random.default_rng(expert_seed),
-                speed_limit_mps=pcfg.limits.speed_limit_mps, noise=False)
+                       vehicle=cfg.name, extra_meta=meta, jpeg_quality=args.jpeg_quality) as writer:
+            expert = Expert(route, VehicleParams(), label_cfg, rng=np.random.default_rng(expert_seed),
+                            speed_limit_mps=cfg.limits.speed_limit_mps, noise=False)
             rule = _TakeoverRule(args.expert_share, args.takeover_lateral, trng)
             dp = DaggerPolicy(policy, expert, writer, rec, town, rule, dt)
-            limit = args.frames_per_episode / pcfg.loop_rate_hz if args.frames_per_episode else None
-            ep = LockstepEpisode(town, weather, task, dp, pcfg, renderer=rec, seed=args.seed * 1000 + ep_i,
+            limit = args.frames_per_episode / cfg.loop_rate_hz if args.frames_per_episode else None
+            ep = LockstepEpisode(town, weather, task, dp, cfg, renderer=rec, seed=args.seed * 1000 + ep_i,
                                  expert=False, traffic_cars=args.traffic or None, time_limit_s=limit)
             rec.state_fn = lambda ep=ep: ep.vehicle.state
             dp.traffic = ep.traffic
             if ep.traffic is not None and lead:
-                v = trng.uniform(0.5, 1.2)  # sitl.collect's LEAD_CAR_MPS: slower than the policy's cruise
+                v = trng.uniform(*LEAD_CAR_MPS)  # slower than the policy's cruise
                 ep.traffic.cars.append(Car(ep.route, trng.uniform(5.0, 9.0), v, v))
             res = ep.run()
             path = writer.path

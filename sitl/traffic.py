@@ -25,6 +25,8 @@ from sitl.world import LANE_WIDTH_M
 
 # Cruise speeds: a light town at the ego's pace (the expert cruises 1.2-2.5 m/s).
 CRUISE_MPS = (1.0, 2.0)
+# A lead car (sitl collect --lead-cars): slower than the truck's cruise (1.2-2.8 m/s), so it catches up and follows.
+LEAD_CAR_MPS = (0.5, 1.2)
 # What a car (or the expert) looks at: agents whose centre is ahead within LOOK_AHEAD_M and within a
 # corridor of half-width CORRIDOR_HALF_M (+ CORRIDOR_GROWTH per metre ahead, for curves) of its heading.
 # The opposite lane's centre is LANE_WIDTH_M to the left, outside the corridor at every distance looked at.
