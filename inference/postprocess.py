@@ -13,7 +13,11 @@ CIL reference agent), run once per drive-loop step. Each rule is switchable in `
 4a. turn speed (with speed tracking, off unless ``speed_track_turn_mps`` > 0): in a LEFT/RIGHT branch, above
    min(``speed_track_turn_mps``, the speed head) the speed law's gas (or brake, when negative) replaces a
    larger gas (issue 18: the bundled model under-steers in turns at the expert's cruise);
-4b. anti-stall: measured speed below ``stall_speed_mps`` while the speed head predicts more than
+4b. slowing down (with speed tracking, off unless ``speed_track_slow_margin_mps`` > 0): measured speed more
+   than the margin above the speed head's (in any branch) -> the speed law's gas or brake aimed at the speed
+   head replaces a larger throttle (issue 18: the gas and brake branches do not brake for a car ahead, the
+   speed head does slow for it);
+4c. anti-stall: measured speed below ``stall_speed_mps`` while the speed head predicts more than
    ``stall_pred_speed_mps`` -> add ``stall_gas`` and drop the brake (thesis 5.4 "fake stopping"; the CIL
    agent does this at < 2 m/s measured vs > 3 m/s predicted, scaled here for a 3 m/s truck);
 5. no gas above ``limits.speed_limit_mps`` (thesis 5.8.2), after anti-stall so the limit always wins;
@@ -84,11 +88,13 @@ class PostProcessor:
             if floor > gas:
                 gas = floor
                 fired.append("speed_track")
-        if turn and speed_mps > target:
+        slow = (pp.speed_track and pp.speed_track_slow_margin_mps > 0.0 and math.isfinite(target)
+                and speed_mps > target + pp.speed_track_slow_margin_mps)
+        if (turn and speed_mps > target) or slow:
             u = pp.speed_track_gas_per_mps * target + pp.speed_track_kp * (target - speed_mps)
             if u < gas - brake:
                 gas, brake = _clamp(u, 0.0, 1.0), _clamp(-u, 0.0, 1.0)
-                fired.append("turn_speed")
+                fired.append("slow_down" if slow else "turn_speed")
         if (pp.anti_stall and math.isfinite(pred_speed) and speed_mps < pp.stall_speed_mps
                 and pred_speed > pp.stall_pred_speed_mps):
             gas = min(1.0, gas + pp.stall_gas)

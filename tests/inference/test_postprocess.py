@@ -113,3 +113,32 @@ def test_turn_speed_is_off_without_speed_tracking_or_at_zero():
         p = PostProcessor(pp, LIM)
         assert p.apply(Prediction(gas=0.25, speed_pred_mps=2.0, branch=1), 2.0).throttle == pytest.approx(0.25)
         assert "turn_speed" not in p.fired
+
+
+@pytest.mark.parametrize("branch,v,pred_v,gas,brake,throttle,fired", [
+    # a car ahead: 1.9 m/s measured, the speed head says 1.0: the law brakes, 0.125 + 0.5 x (1.0 - 1.9) = -0.325
+    (0, 1.9, 1.0, 0.2, 0.0, -0.325, ("slow_down",)),
+    # in any branch, STRAIGHT and RIGHT too
+    (3, 1.9, 1.0, 0.2, 0.0, -0.325, ("slow_down",)),
+    (2, 1.9, 1.0, 0.2, 0.0, -0.325, ("slow_down",)),
+    # a small slow-down: the law's gas, 0.2 + 0.5 x (1.6 - 2.0) = 0.0, replaces the model's 0.25
+    (0, 2.0, 1.6, 0.25, 0.0, 0.0, ("slow_down",)),
+    # within the margin (0.3): untouched
+    (0, 1.9, 1.7, 0.2, 0.0, 0.2, ()),
+    # the model brakes harder than the law: its brake stays
+    (0, 1.9, 1.0, 0.0, 0.6, -0.6, ()),
+])
+def test_slow_down_lets_the_speed_head_brake(branch, v, pred_v, gas, brake, throttle, fired):
+    pp = dataclasses.replace(PP, speed_track=True, speed_track_slow_margin_mps=0.3, anti_stall=False)
+    p = PostProcessor(pp, LIM)
+    c = p.apply(Prediction(gas=gas, brake=brake, speed_pred_mps=pred_v, branch=branch), v)
+    assert c.throttle == pytest.approx(throttle)
+    assert p.fired == fired
+
+
+def test_slow_down_is_off_without_speed_tracking_or_at_zero_margin():
+    for pp in (dataclasses.replace(PP, speed_track_slow_margin_mps=0.3),
+               dataclasses.replace(PP, speed_track=True, speed_track_slow_margin_mps=0.0)):
+        p = PostProcessor(pp, LIM)
+        assert p.apply(Prediction(gas=0.2, speed_pred_mps=1.0, branch=0), 1.9).throttle == pytest.approx(0.2)
+        assert "slow_down" not in p.fired
