@@ -32,7 +32,7 @@ from inference.config import load_vehicle_config
 from inference.recording import LabelRow, RunWriter
 from sitl.expert import Expert, ExpertConfig
 from sitl.render import CameraParams, Renderer
-from sitl.traffic import LEAD_CAR_MPS, Car, Traffic
+from sitl.traffic import Traffic, add_lead_car
 from sitl.vehicle import BicycleModel, VehicleParams
 from sitl.weather import parse_weathers
 from sitl.world import Route, Town, load_town
@@ -45,6 +45,7 @@ MIN_ROUTE_M = 30.0  # shorter routes are mostly start-up; every route also cross
 # A 1/5 truck at the expert's slowest cruise (1.2 m/s) needs 0.83 s/m; 2x margin before "timeout".
 TIMEOUT_S_PER_M = 1.7
 ROUTE_CANDIDATES = 6  # random routes drawn per episode to balance the commands (see _pick_route)
+LEAD_AHEAD_M = (4.0, 8.0)  # --lead-cars: how far ahead of the start on the truck's route (sitl.traffic.add_lead_car)
 
 
 def add_collect_args(p: argparse.ArgumentParser) -> None:
@@ -374,8 +375,7 @@ def main_collect(args: argparse.Namespace) -> int:
             trng = random.Random("collect/%d/%d" % (args.seed, ep))
             traffic = Traffic(town, args.traffic, trng, (x0, y0))
             if trng.random() < args.lead_cars:  # a slower car 4-8 m ahead on the truck's own route
-                v = trng.uniform(*LEAD_CAR_MPS)
-                traffic.cars.append(Car(route, trng.uniform(4.0, 8.0), v, v))
+                add_lead_car(traffic, route, trng, ahead_m=LEAD_AHEAD_M)
         meta = {"town": town.name, "weather": weather.name, "episode": ep, "seed": args.seed,
                 "route": {"start": route.start.name, "goal": route.goal.name, "length_m": round(route.length_m, 2),
                           "commands": [m.command.name for m in route.manoeuvres]},

@@ -36,7 +36,7 @@ from inference.config import VehicleConfig
 from inference.recording import LabelRow, RunWriter
 from inference.types import CommandCode, Prediction
 from sitl.expert import Expert, ExpertConfig
-from sitl.traffic import LEAD_CAR_MPS, Car
+from sitl.traffic import add_lead_car
 from sitl.vehicle import VehicleParams
 
 log = logging.getLogger(__name__)
@@ -175,9 +175,8 @@ def collect_on_policy(args, town, weathers, cfg: VehicleConfig, expert_cfg: Expe
                                  expert=False, traffic_cars=args.traffic or None, time_limit_s=limit)
             rec.state_fn = lambda ep=ep: ep.vehicle.state
             dp.traffic = ep.traffic
-            if ep.traffic is not None and lead:
-                v = trng.uniform(*LEAD_CAR_MPS)  # slower than the policy's cruise
-                ep.traffic.cars.append(Car(ep.route, trng.uniform(5.0, 9.0), v, v))
+            if ep.traffic is not None and lead:  # slower than the policy's cruise, 5-9 m ahead on its route
+                add_lead_car(ep.traffic, ep.route, trng, ahead_m=(5.0, 9.0))
             res = ep.run()
             path = writer.path
         summary = {"frames": dp.frames, "expert_frames": dp.expert_frames, "takeovers": rule.takeovers,

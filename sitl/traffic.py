@@ -12,6 +12,9 @@ last one ended. Cars react the way CARLA's autopilot cars do in the CoRL 2017 be
 
 The same corridor test (:func:`blocking_gap_m`) is what ``sitl collect``'s expert uses to brake for the car
 ahead of it, so the recorded data shows the behaviour the benchmark asks for.
+
+A lead car (:func:`add_lead_car`: ``sitl collect --lead-cars``, DAgger's, ``sitl bench``'s follow suite) is
+one more car on the truck's own route, a little ahead of its start and slower than the truck's cruise.
 """
 import math
 import random
@@ -109,6 +112,24 @@ def crossing(me: Pose, other: Pose) -> bool:
     x, y, yaw = me
     ahead = (other[0] - x) * math.cos(yaw) + (other[1] - y) * math.sin(yaw)
     return ahead > 0.0 and abs(math.cos(other[2] - yaw)) < 0.7
+
+
+def add_lead_car(traffic: "Traffic", route, rng: random.Random, ahead_m: Tuple[float, float],
+                 speed_mps: Tuple[float, float] = LEAD_CAR_MPS) -> Car:
+    """Append a lead car to ``traffic``: on ``route`` (the truck's own), ``ahead_m`` (drawn uniformly) ahead of
+    its start, cruising at a speed drawn from ``speed_mps`` (slower than the truck's), so the truck catches
+    up and has to follow it. ``rng`` draws the speed, then the distance (in that order: ``sitl collect``'s
+    data for a seed depends on it). Cars keep 2 * STOP_GAP_M between them at placement (``Traffic``): a
+    random car that close to the lead car is dropped (the list order of the others is kept). With the
+    default 12 m clearance from the truck's start and a lead car at most 9 m ahead (collect, DAgger) none
+    ever is; ``sitl bench``'s follow suite places it 10-20 m ahead, where one can be."""
+    v = rng.uniform(*speed_mps)
+    lead = Car(route, rng.uniform(*ahead_m), v, v)
+    x, y, _ = lead.pose()
+    traffic.cars = [c for c, (cx, cy, _) in zip(traffic.cars, traffic.poses())
+                    if math.hypot(cx - x, cy - y) >= 2.0 * STOP_GAP_M]
+    traffic.cars.append(lead)
+    return lead
 
 
 class Traffic:
