@@ -3,7 +3,8 @@
 Role: measure a policy the way Codevilla et al. (2017) / the source thesis (section 9.1) do in CARLA:
 episodes from a start to a goal, given turn commands by a topological planner; tasks ``straight``,
 ``one_turn``, ``navigation`` and ``navigation_dynamic`` (with other cars driving their lanes, which stop behind the truck and
-yield to it: ``sitl.traffic``); success =
+yield to it: ``sitl.traffic``), and in the ``follow`` suite ``navigation_follow`` (navigation_dynamic's traffic plus a
+slower lead car on the truck's own route 10-20 m ahead of its start: catch up, then follow it); success =
 the goal reached within the time limit without leaving the road (or hitting a car: without contact
 physics a collision ends the episode). Per task / town / weather success table (markdown and JSON) with off-road and timeout counts,
 and the real-time factor (simulated seconds per wall second).
@@ -43,7 +44,7 @@ from inference.types import CommandCode
 from sitl.autopilot import SimAutopilot, SimClock
 from sitl.expert import ReferenceRun, drive_reference
 from sitl.params import default_parm_file
-from sitl.traffic import Traffic
+from sitl.traffic import Traffic, add_lead_car
 from sitl.vehicle import BicycleModel, VehicleParams
 
 log = logging.getLogger(__name__)
@@ -69,7 +70,11 @@ def autopilot_dt_s(drive_period_s: float, quantum_s: float = 0.0) -> float:
         if abs(q - round(q)) < 1e-6 and round(q) >= 1:
             return drive_period_s / k
     return quantum_s
-SUITES: Dict[str, Tuple[str, ...]] = {"corl2017": ("straight", "one_turn", "navigation", "navigation_dynamic")}
+# follow: navigation routes with the traffic of navigation_dynamic plus a slower car on the truck's own route
+# just ahead of its start (FOLLOW_LEAD_AHEAD_M): what the random traffic of navigation_dynamic almost never
+# makes, a car to catch up with and follow (brake, keep the gap, stop when it stops) for the whole route.
+SUITES: Dict[str, Tuple[str, ...]] = {"corl2017": ("straight", "one_turn", "navigation", "navigation_dynamic"),
+                                      "follow": ("navigation_follow",)}
 # Time limit: TIMEOUT_EXPERT_FACTOR x the expert's time on the same episode + TIMEOUT_EXTRA_S. A policy
 # must keep at least about half the teacher's pace to succeed: CARLA's CoRL 2017 limit (route at 10 km/h
 # + 10 s) is likewise 2-3x what its autopilot needs at 20-30 km/h. The 10 s absorb the start (the expert
@@ -84,12 +89,15 @@ GOAL_RADIUS_M = 2.0
 # Task shapes (route length between, in metres): a straight is a stretch of road without a turn, the CoRL
 # "one turn" has exactly one, navigation two or more.
 TASK_LENGTH_M = {"straight": (12.0, 80.0), "one_turn": (15.0, 120.0), "navigation": (30.0, 400.0),
-                 "navigation_dynamic": (30.0, 400.0)}
+                 "navigation_dynamic": (30.0, 400.0), "navigation_follow": (30.0, 400.0)}
 # navigation_dynamic (CoRL 2017's "navigation with dynamic obstacles"): other 1/5 cars driving their own
 # lanes. How many, and how fast: a light town at the ego's pace (the expert cruises 1.2-2.5 m/s).
 TRAFFIC_CARS = 6
 # Cars do not spawn nearer than this to the ego's start (they must not start in its way).
 TRAFFIC_CLEAR_M = 12.0
+# navigation_follow's lead car: this far (drawn uniformly) along the truck's route ahead of its start, at a
+# speed drawn from sitl.traffic.LEAD_CAR_MPS: the truck starts at cruise and then has to slow and follow.
+FOLLOW_LEAD_AHEAD_M = (10.0, 20.0)
 # Two 1/5 cars (0.9 x 0.36 m bodies, sitl.render.car_prisms; the X-Maxx 0.6 m wide) touch when their
 # centres are closer than about half a car length plus the other's half width.
 COLLISION_M = 0.6
@@ -99,7 +107,7 @@ _PAIR_ATTEMPTS = 400
 
 @dataclass(frozen=True)
 class Task:
-    name: str  # straight | one_turn | navigation
+    name: str  # straight | one_turn | navigation | navigation_dynamic | navigation_follow
     town: str
     start: str
     goal: str
@@ -150,6 +158,25 @@ def _mean(xs: Sequence[Optional[float]], nd: int = 3) -> Optional[float]:
 
 def _turns(route) -> int:
     return sum(1 for c in route.commands if c in (CommandCode.LEFT, CommandCode.RIGHT))
+
+
+def episode_traffic(town, task: Task, route, seed: int, cars: int = TRAFFIC_CARS) -> Optional[Traffic]:
+    """The other cars of an episode as they start (None for the tasks without traffic): ``cars`` random ones
+    for navigation_dynamic and navigation_follow, and for navigation_follow a lead car on ``route`` (the
+    truck's) FOLLOW_LEAD_AHEAD_M ahead of its start (``sitl.traffic.add_lead_car``, from the same seeded
+    rng). Every call with the same arguments gives the same cars: the expert's reference run gets its own
+    copy of exactly the policy's traffic. In navigation_follow the cars also wait for the truck coming the
+    other way across their path (``Traffic(yield_oncoming=True)``: without it the expert, the reference,
+    collides where a car goes on through a junction the truck turns left across); navigation_dynamic's
+    cars behave as they did for its runs of record."""
+    if task.name not in ("navigation_dynamic", "navigation_follow"):
+        return None
+    rng = random.Random("traffic/%s/%s/%d" % (task.start, task.goal, seed))
+    follow = task.name == "navigation_follow"
+    traffic = Traffic(town, cars, rng, route.pose_at(0.0)[:2], clear_m=TRAFFIC_CLEAR_M, yield_oncoming=follow)
+    if follow:
+        add_lead_car(traffic, route, rng, ahead_m=FOLLOW_LEAD_AHEAD_M)
+    return traffic
 
 
 def make_tasks(town, suite: str = "corl2017", per_task: int = 5, seed: int = 0) -> List[Task]:
@@ -220,7 +247,7 @@ class LockstepEpisode:
         from sitl.world import to_inference_route
 
         self.town, self.weather, self.task, self.cfg = town, weather, task, cfg
-        self.traffic_cars = TRAFFIC_CARS if traffic_cars is None else traffic_cars  # navigation_dynamic's
+        self.traffic_cars = TRAFFIC_CARS if traffic_cars is None else traffic_cars  # random cars, with traffic
         self.route = town.route(task.start, task.goal, cfg.route)
         self.clock = SimClock()
         self.vehicle = BicycleModel(vehicle_params or VehicleParams())
@@ -285,11 +312,9 @@ class LockstepEpisode:
         self.trace: Dict[str, List] = {"path": [], "codes": [], "engaged": [], "speed": [], "steer": []}
 
     def _traffic(self, seed: int, start_xy: Tuple[float, float]) -> Optional[Traffic]:
-        t = self.task
-        if t.name != "navigation_dynamic":
-            return None
-        return Traffic(self.town, self.traffic_cars, random.Random("traffic/%s/%s/%d" % (t.start, t.goal, seed)),
-                       start_xy, clear_m=TRAFFIC_CLEAR_M)
+        """The episode's traffic as it starts (``episode_traffic`` on this episode's route, which starts at
+        ``start_xy``): a fresh copy on every call."""
+        return episode_traffic(self.town, self.task, self.route, seed, self.traffic_cars)
 
     def _advance_one(self) -> None:
         """One autopilot step of simulated time (also what the link's blocking calls wait on)."""

@@ -107,11 +107,13 @@ def straight_ahead(pose: Pose, speed_mps: float) -> np.ndarray:
     return np.stack([x + d * math.cos(yaw), y + d * math.sin(yaw)], axis=1)
 
 
-def crossing(me: Pose, other: Pose) -> bool:
-    """``other`` is ahead of ``me`` and crosses its way (neither following nor oncoming)."""
+def crossing(me: Pose, other: Pose, oncoming: bool = False) -> bool:
+    """``other`` is ahead of ``me`` and crosses its way (neither following nor oncoming); with ``oncoming``,
+    or comes the other way."""
     x, y, yaw = me
     ahead = (other[0] - x) * math.cos(yaw) + (other[1] - y) * math.sin(yaw)
-    return ahead > 0.0 and abs(math.cos(other[2] - yaw)) < 0.7
+    c = math.cos(other[2] - yaw)
+    return ahead > 0.0 and (c < 0.7 if oncoming else abs(c) < 0.7)
 
 
 def add_lead_car(traffic: "Traffic", route, rng: random.Random, ahead_m: Tuple[float, float],
@@ -133,11 +135,19 @@ def add_lead_car(traffic: "Traffic", route, rng: random.Random, ahead_m: Tuple[f
 
 
 class Traffic:
-    """``n`` cars on random planner routes of ``town``, none starting within ``clear_m`` of ``avoid_xy``."""
+    """``n`` cars on random planner routes of ``town``, none starting within ``clear_m`` of ``avoid_xy``.
+
+    ``yield_oncoming``: a car also waits for the truck coming the other way where their paths would meet
+    (the same CONFLICT_M test as for crossing agents). Without it (navigation_dynamic, collect: their runs
+    of record were made so) a truck turning left across the oncoming lane at a junction, where the car
+    goes on towards the road the truck leaves, is taken for one in its own lane until they nearly touch:
+    neither waits (the expert does not brake for oncoming cars), and they collide. ``sitl bench``'s follow
+    suite turns it on."""
 
     def __init__(self, town, n: int, rng: random.Random, avoid_xy: Tuple[float, float], clear_m: float = 12.0,
-                 attempts: int = 400) -> None:
+                 attempts: int = 400, yield_oncoming: bool = False) -> None:
         self.town, self.rng = town, rng
+        self.yield_oncoming = yield_oncoming
         self.cars: List[Car] = []
         names = sorted(town.places)
         for _ in range(attempts):
@@ -189,7 +199,8 @@ class Traffic:
         others += [(poses[j], j) for j in range(i)]
         mine = None
         for pose, j in others:
-            if math.hypot(pose[0] - me[0], pose[1] - me[1]) > CONFLICT_RANGE_M or not crossing(me, pose):
+            if math.hypot(pose[0] - me[0], pose[1] - me[1]) > CONFLICT_RANGE_M or \
+                    not crossing(me, pose, oncoming=j is None and self.yield_oncoming):
                 continue
             if mine is None:  # as if it went on at (at least half) its cruise speed
                 car = self.cars[i]
