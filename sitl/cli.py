@@ -98,7 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="closed-loop CoRL 2017 benchmark of a model (lockstep, simulated clock)")
     b.add_argument("--model", required=True, help="exported ONNX policy")
-    b.add_argument("--suite", default="corl2017")
+    b.add_argument("--suite", default="corl2017",
+                   help="corl2017 (straight, one_turn, navigation, navigation_dynamic) or follow (navigation_follow: "
+                        "behind a slower lead car); default %(default)s")
     b.add_argument("--towns", default="town1", help="comma list of towns; default %(default)s")
     b.add_argument("--weathers", default="train", help="comma list, or train / test / all; default %(default)s")
     b.add_argument("--tasks", default="", help="comma list of the suite's tasks to run; default all")
