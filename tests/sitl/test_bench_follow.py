@@ -12,8 +12,17 @@ import pytest
 
 from inference.config import load_vehicle_config
 from inference.policy import Policy
-from sitl.bench import (COLLISION_M, FOLLOW_LEAD_AHEAD_M, GOAL_RADIUS_M, SUITES, TASK_LENGTH_M, TRAFFIC_CARS,
-                        LockstepEpisode, episode_traffic, make_tasks)
+from sitl.bench import (
+    COLLISION_M,
+    FOLLOW_LEAD_AHEAD_M,
+    GOAL_RADIUS_M,
+    SUITES,
+    TASK_LENGTH_M,
+    TRAFFIC_CARS,
+    LockstepEpisode,
+    episode_traffic,
+    make_tasks,
+)
 from sitl.expert import ReferenceRun, drive_reference, reference_cruise_mps
 from sitl.traffic import LEAD_CAR_MPS, LOOK_AHEAD_M, STOP_GAP_M, Car, Traffic, add_lead_car, blocking_gap_m
 from sitl.vehicle import VehicleParams
