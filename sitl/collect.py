@@ -45,7 +45,7 @@ MIN_ROUTE_M = 30.0  # shorter routes are mostly start-up; every route also cross
 # A 1/5 truck at the expert's slowest cruise (1.2 m/s) needs 0.83 s/m; 2x margin before "timeout".
 TIMEOUT_S_PER_M = 1.7
 ROUTE_CANDIDATES = 6  # random routes drawn per episode to balance the commands (see _pick_route)
-LEAD_AHEAD_M = (4.0, 8.0)  # --lead-cars: how far ahead of the start on the truck's route (sitl.traffic.add_lead_car)
+LEAD_AHEAD_M = (4.0, 8.0)  # --lead-cars: metres ahead of the start on the truck's route (add_lead_car)
 
 
 def add_collect_args(p: argparse.ArgumentParser) -> None:
