@@ -12,6 +12,9 @@ last one ended. Cars react the way CARLA's autopilot cars do in the CoRL 2017 be
 
 The same corridor test (:func:`blocking_gap_m`) is what ``sitl collect``'s expert uses to brake for the car
 ahead of it, so the recorded data shows the behaviour the benchmark asks for.
+
+A lead car (:func:`add_lead_car`: ``sitl collect --lead-cars``, DAgger's, ``sitl bench``'s follow suite) is
+one more car on the truck's own route, a little ahead of its start and slower than the truck's cruise.
 """
 import math
 import random
@@ -104,19 +107,47 @@ def straight_ahead(pose: Pose, speed_mps: float) -> np.ndarray:
     return np.stack([x + d * math.cos(yaw), y + d * math.sin(yaw)], axis=1)
 
 
-def crossing(me: Pose, other: Pose) -> bool:
-    """``other`` is ahead of ``me`` and crosses its way (neither following nor oncoming)."""
+def crossing(me: Pose, other: Pose, oncoming: bool = False) -> bool:
+    """``other`` is ahead of ``me`` and crosses its way (neither following nor oncoming); with ``oncoming``,
+    or comes the other way."""
     x, y, yaw = me
     ahead = (other[0] - x) * math.cos(yaw) + (other[1] - y) * math.sin(yaw)
-    return ahead > 0.0 and abs(math.cos(other[2] - yaw)) < 0.7
+    c = math.cos(other[2] - yaw)
+    return ahead > 0.0 and (c < 0.7 if oncoming else abs(c) < 0.7)
+
+
+def add_lead_car(traffic: "Traffic", route, rng: random.Random, ahead_m: Tuple[float, float],
+                 speed_mps: Tuple[float, float] = LEAD_CAR_MPS) -> Car:
+    """Append a lead car to ``traffic``: on ``route`` (the truck's own), ``ahead_m`` (drawn uniformly) ahead of
+    its start, cruising at a speed drawn from ``speed_mps`` (slower than the truck's), so the truck catches
+    up and has to follow it. ``rng`` draws the speed, then the distance (in that order: ``sitl collect``'s
+    data for a seed depends on it). Cars keep 2 * STOP_GAP_M between them at placement (``Traffic``): a
+    random car that close to the lead car is dropped (the list order of the others is kept). With the
+    default 12 m clearance from the truck's start and a lead car at most 9 m ahead (collect, DAgger) none
+    ever is; ``sitl bench``'s follow suite places it 10-20 m ahead, where one can be."""
+    v = rng.uniform(*speed_mps)
+    lead = Car(route, rng.uniform(*ahead_m), v, v)
+    x, y, _ = lead.pose()
+    traffic.cars = [c for c, (cx, cy, _) in zip(traffic.cars, traffic.poses())
+                    if math.hypot(cx - x, cy - y) >= 2.0 * STOP_GAP_M]
+    traffic.cars.append(lead)
+    return lead
 
 
 class Traffic:
-    """``n`` cars on random planner routes of ``town``, none starting within ``clear_m`` of ``avoid_xy``."""
+    """``n`` cars on random planner routes of ``town``, none starting within ``clear_m`` of ``avoid_xy``.
+
+    ``yield_oncoming``: a car also waits for the truck coming the other way where their paths would meet
+    (the same CONFLICT_M test as for crossing agents). Without it (navigation_dynamic, collect: their runs
+    of record were made so) a truck turning left across the oncoming lane at a junction, where the car
+    goes on towards the road the truck leaves, is taken for one in its own lane until they nearly touch:
+    neither waits (the expert does not brake for oncoming cars), and they collide. ``sitl bench``'s follow
+    suite turns it on."""
 
     def __init__(self, town, n: int, rng: random.Random, avoid_xy: Tuple[float, float], clear_m: float = 12.0,
-                 attempts: int = 400) -> None:
+                 attempts: int = 400, yield_oncoming: bool = False) -> None:
         self.town, self.rng = town, rng
+        self.yield_oncoming = yield_oncoming
         self.cars: List[Car] = []
         names = sorted(town.places)
         for _ in range(attempts):
@@ -168,7 +199,8 @@ class Traffic:
         others += [(poses[j], j) for j in range(i)]
         mine = None
         for pose, j in others:
-            if math.hypot(pose[0] - me[0], pose[1] - me[1]) > CONFLICT_RANGE_M or not crossing(me, pose):
+            if math.hypot(pose[0] - me[0], pose[1] - me[1]) > CONFLICT_RANGE_M or \
+                    not crossing(me, pose, oncoming=j is None and self.yield_oncoming):
                 continue
             if mine is None:  # as if it went on at (at least half) its cruise speed
                 car = self.cars[i]
