@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Rebuild the bundled model models/zoo/cil_sim.onnx with the project's own pipeline only:
 # sitl collect (expert + noise injection, town1, the four training weathers) -> finetune --arch cil from
-# scratch -> four continuation stages -> export (done by finetune). Retrain whenever the renderer, the
+# scratch -> five continuation stages -> export (done by finetune). Retrain whenever the renderer, the
 # camera config (deploy/vehicles/sim.toml) or the model contract changes. See models/zoo/README.md.
 #
-#   models/zoo/train_cil_sim.sh [WORK_DIR]      (default data/zoo; about 60 min on 2 free CPU cores)
+#   models/zoo/train_cil_sim.sh [WORK_DIR]      (default data/zoo; about 85 min on 2 free CPU cores)
 #
 # Issue 18: these weights alone drive at about 0.55 m/s (pace 0.28 against the expert); the expert's pace
 # comes from deploy/vehicles/sim.toml's postprocess.speed_track, not from a retrained model (the data fix,
@@ -66,9 +66,21 @@ PY
 done
 $bin/finetune --data "${data[@]}" --init "$work/stage4/ckpt.pt" --batch-size 32 --lr 1e-4 --epochs 1 \
   --loss-weights steer=0.6,gas=0.35,brake=0.05 "${arch_sets[@]}" --threads auto --seed 1 --no-progress --out "$work/stage5"
-cp "$work/stage5/model.onnx" models/zoo/cil_sim.onnx
+# Stage 6 (issue 18): following a car. The stage-5 model drove into a slower car ahead at cruise speed (its
+# speed head did not change with the car, and the gas and brake branches follow the speed input). 120 short
+# episodes (12 s at 10 fps) with six reacting cars, 75% of them starting behind a slower car 4-8 m ahead on
+# the truck's own route, so most hold an approach and a slow-down; benchmark start/goal pairs skipped. Then
+# two epochs on all seven collections (the old data keeps the steering where it was; a rehearsal-only run,
+# finetune's default, made the RIGHT turns worse), with a larger speed-head share: postprocess.slow_down
+# (deploy/vehicles/sim.toml) brakes on the speed head's prediction.
+[ -d "$work/town1_lead" ] || $bin/sitl collect --town town1 --weathers train --episodes 120 --fps 10 --traffic 6 --lead-cars 0.75 \
+  --frames-per-episode 120 --skip-bench-routes 3 --out "$work/town1_lead" --seed 41
+data+=("$work/town1_lead")
+$bin/finetune --data "${data[@]}" --init "$work/stage5/model.onnx" --rehearse none --batch-size 32 --lr 1e-4 --epochs 2 \
+  --loss-weights steer=0.6,gas=0.35,brake=0.05,speed=0.15 "${arch_sets[@]}" --threads 2 --seed 1 --no-progress --out "$work/stage6"
+cp "$work/stage6/model.onnx" models/zoo/cil_sim.onnx
 # The rehearsal set shipped beside the model (finetune --rehearse auto): a command-balanced sample of the
-# stage-5 training runs and of the runs stage 5 held out (the same split: same --data order, fraction 0.2, seed 1).
+# stage-6 training runs and of the runs stage 6 held out (the same split: same --data order, fraction 0.2, seed 1).
 rm -rf models/zoo/cil_sim/rehearsal
 $bin/finetune rehearsal-set --model models/zoo/cil_sim.onnx --data "${data[@]}" --val-fraction 0.2 --seed 1 \
   --out models/zoo/cil_sim/rehearsal
