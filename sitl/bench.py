@@ -286,7 +286,7 @@ class LockstepEpisode:
         self.follower = RouteFollower(to_inference_route(self.route), cfg.route)
         self.loop = DriveLoop(self.camera, policy, self.follower, self.link, clock=self.clock, config=cfg,
                               status=lambda line: log.debug("%s", line))
-        self.traffic = self._traffic(seed, (x, y))
+        self.traffic = self._traffic(seed)
         # The cars move from the first drive step on, as the expert's copy does from its start: the real
         # firmware's prepare() (its EKF takes ~40 s of simulated time to use the GPS) must not let them drive
         # on meanwhile, or its episode would not be the one the expert and our autopilot drove.
@@ -294,7 +294,7 @@ class LockstepEpisode:
         # The expert first, on its own copy of the traffic (same seed: the same cars in the same places).
         self.reference = (drive_reference(town, self.route, self.vehicle.params,
                                           speed_limit_mps=cfg.limits.speed_limit_mps,
-                                          throttle_cap=cfg.limits.throttle_cap, traffic=self._traffic(seed, (x, y)),
+                                          throttle_cap=cfg.limits.throttle_cap, traffic=self._traffic(seed),
                                           control_dt_s=1.0 / cfg.loop_rate_hz, goal_radius_m=GOAL_RADIUS_M,
                                           collision_m=COLLISION_M) if expert else None)
         self.time_limit_s = time_limit_s if time_limit_s is not None else time_limit_for(self.route.length_m,
@@ -311,9 +311,9 @@ class LockstepEpisode:
         # The episode's trajectory for the report page (inference.report): one row per drive step.
         self.trace: Dict[str, List] = {"path": [], "codes": [], "engaged": [], "speed": [], "steer": []}
 
-    def _traffic(self, seed: int, start_xy: Tuple[float, float]) -> Optional[Traffic]:
-        """The episode's traffic as it starts (``episode_traffic`` on this episode's route, which starts at
-        ``start_xy``): a fresh copy on every call."""
+    def _traffic(self, seed: int) -> Optional[Traffic]:
+        """The episode's traffic as it starts (``episode_traffic`` on this episode's route): a fresh copy on
+        every call."""
         return episode_traffic(self.town, self.task, self.route, seed, self.traffic_cars)
 
     def _advance_one(self) -> None:

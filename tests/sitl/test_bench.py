@@ -167,7 +167,7 @@ def test_expert_reference_drives_the_episode_without_the_camera_and_sets_the_tim
 def test_expert_reference_sees_the_same_traffic_as_the_policy(town, cfg, renderer):
     task = [t for t in make_tasks(town, "corl2017", 1, seed=0) if t.name == "navigation_dynamic"][0]
     ep = LockstepEpisode(town, get_weather("clear_noon"), task, Policy(TINY, cfg.policy), cfg, renderer=renderer)
-    again = ep._traffic(0, ep.route.pose_at(0.0)[:2])
+    again = ep._traffic(0)
     assert again.poses() == ep.traffic.poses()  # the expert's copy starts exactly as the policy's cars do
     assert ep.reference.outcome in ("success", "collision")
 
@@ -183,7 +183,7 @@ def test_traffic_waits_for_the_first_drive_step(town, cfg, renderer):
     ep.prepare()
     for _ in range(int(40.0 / AUTOPILOT_DT_S)):  # what arm_when_ready does while the firmware's EKF settles
         ep._advance_one()
-    assert ep.traffic.poses() == start == ep._traffic(0, ep.route.pose_at(0.0)[:2]).poses()
+    assert ep.traffic.poses() == start == ep._traffic(0).poses()
     for _ in range(20):  # 1 s of driving
         ep.drive_step()
     moved = [math.hypot(a[0] - b[0], a[1] - b[1]) for a, b in zip(start, ep.traffic.poses())]

@@ -116,7 +116,7 @@ def test_follow_episode_has_a_slower_lead_car_ahead_identical_for_the_expert(tow
         # The expert drove its own copy, which started exactly as the policy's traffic does.
         snap, lead_route = seen[-1]
         assert len(seen) == i + 1 and snap == _snapshot(ep.traffic) and lead_route is ep.route
-        assert snap == _snapshot(ep._traffic(i, ep.route.pose_at(0.0)[:2]))  # and every copy is the same
+        assert snap == _snapshot(ep._traffic(i))  # and every copy is the same
 
 
 class _Watch:
