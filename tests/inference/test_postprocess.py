@@ -89,6 +89,12 @@ def test_steer_lowpass():
     assert [unfiltered.apply(Prediction(steer=s), 1.0).steer for s in (0.0, 1.0)] == [0.0, 1.0]
 
 
+def _speed_rule(v, *, pred, **pp_overrides):
+    """Throttle and fired rules of one step with speed tracking on (no anti-stall) and ``pp_overrides``."""
+    p = PostProcessor(dataclasses.replace(PP, speed_track=True, anti_stall=False, **pp_overrides), LIM)
+    return p.apply(pred, v).throttle, p.fired
+
+
 @pytest.mark.parametrize("branch,v,gas,throttle,fired", [
     # LEFT at 2 m/s, turn speed 1.2: the law 0.125 x 1.2 + 0.5 x (1.2 - 2.0) = -0.25, a brake
     (1, 2.0, 0.25, -0.25, ("turn_speed",)),
@@ -100,11 +106,9 @@ def test_steer_lowpass():
     (1, 1.0, 0.14, 0.25, ("speed_track",)),
 ])
 def test_turn_speed_aims_the_speed_law_at_the_turn_speed(branch, v, gas, throttle, fired):
-    pp = dataclasses.replace(PP, speed_track=True, speed_track_turn_mps=1.2, anti_stall=False)
-    p = PostProcessor(pp, LIM)
-    c = p.apply(Prediction(gas=gas, speed_pred_mps=2.0, branch=branch), v)
-    assert c.throttle == pytest.approx(throttle)
-    assert p.fired == fired
+    out, rules = _speed_rule(v, pred=Prediction(gas=gas, speed_pred_mps=2.0, branch=branch), speed_track_turn_mps=1.2)
+    assert out == pytest.approx(throttle)
+    assert rules == fired
 
 
 def test_turn_speed_is_off_without_speed_tracking_or_at_zero():
@@ -129,11 +133,10 @@ def test_turn_speed_is_off_without_speed_tracking_or_at_zero():
     (0, 1.9, 1.0, 0.0, 0.6, -0.6, ()),
 ])
 def test_slow_down_lets_the_speed_head_brake(branch, v, pred_v, gas, brake, throttle, fired):
-    pp = dataclasses.replace(PP, speed_track=True, speed_track_slow_margin_mps=0.3, anti_stall=False)
-    p = PostProcessor(pp, LIM)
-    c = p.apply(Prediction(gas=gas, brake=brake, speed_pred_mps=pred_v, branch=branch), v)
-    assert c.throttle == pytest.approx(throttle)
-    assert p.fired == fired
+    out, rules = _speed_rule(v, pred=Prediction(gas=gas, brake=brake, speed_pred_mps=pred_v, branch=branch),
+                             speed_track_slow_margin_mps=0.3)
+    assert out == pytest.approx(throttle)
+    assert rules == fired
 
 
 def test_slow_down_is_off_without_speed_tracking_or_at_zero_margin():
