@@ -89,9 +89,32 @@ def cmd_frames(a):
                 s[:, 3].mean(), s[:, 4].mean(), s[:, 5].mean(), s[:, 6].mean()))
 
 
+def add_episode_args(p, task_default=None):
+    """The arguments that name one benchmark episode (``--task`` is required without a default)."""
+    p.add_argument("model")
+    p.add_argument("--task", required=task_default is None, default=task_default)
+    p.add_argument("--start", required=True)
+    p.add_argument("--goal", required=True)
+    p.add_argument("--town", default="town1")
+    p.add_argument("--weather", default="clear_noon")
+    p.add_argument("--episodes-per-task", type=int, default=3)
+
+
+def find_task(town, a, suite="corl2017", seed=0):
+    """(index, task) of ``a``'s task / start / goal in the benchmark's ``suite`` list for ``town``."""
+    from sitl.bench import make_tasks
+
+    tasks = make_tasks(town, suite, a.episodes_per_task, seed)
+    idx = [i for i, t in enumerate(tasks) if (t.name, t.start, t.goal) == (a.task, a.start, a.goal)]
+    if not idx:
+        raise SystemExit("no %s task %s -> %s in the %s list: %s" % (
+            a.task, a.start, a.goal, suite, ", ".join("%s %s->%s" % (t.name, t.start, t.goal) for t in tasks)))
+    return idx[0], tasks[idx[0]]
+
+
 def cmd_episode(a):
     from inference.policy import Policy
-    from sitl.bench import LockstepEpisode, make_tasks
+    from sitl.bench import LockstepEpisode
     from sitl.expert import Expert, ExpertConfig, reference_cruise_mps
     from sitl.weather import get_weather
     from sitl.world import load_town
@@ -99,12 +122,7 @@ def cmd_episode(a):
     cfg = _vehicle_cfg(a.vehicle)
     pol = Policy(a.model, cfg.policy)
     town = load_town(a.town)
-    tasks = make_tasks(town, "corl2017", a.episodes_per_task, a.seed)
-    idx = [i for i, t in enumerate(tasks) if (t.name, t.start, t.goal) == (a.task, a.start, a.goal)]
-    if not idx:
-        raise SystemExit("no %s task %s -> %s in the bench's list: %s" % (
-            a.task, a.start, a.goal, ", ".join("%s %s->%s" % (t.name, t.start, t.goal) for t in tasks)))
-    task = tasks[idx[0]]
+    i, task = find_task(town, a, seed=a.seed)
     rec = []
     held = {}  # the episode and the expert that labels its states (made below)
 
@@ -120,7 +138,7 @@ def cmd_episode(a):
             rec.append((int(c), p.steer, p.gas, p.brake, p.speed_pred_mps, label))
             return p
 
-    ep = LockstepEpisode(town, get_weather(a.weather), task, Recorder(), cfg, seed=a.seed + idx[0])
+    ep = LockstepEpisode(town, get_weather(a.weather), task, Recorder(), cfg, seed=a.seed + i)
     cruise = reference_cruise_mps(cfg.limits.speed_limit_mps)
     held["ep"] = ep
     held["expert"] = Expert(ep.route, ep.vehicle.params, ExpertConfig(noise_fraction=0.0, cruise_min_mps=cruise,
@@ -163,14 +181,8 @@ def main(argv=None):
     f.add_argument("models", nargs="+")
     f.add_argument("--runs", nargs="+", required=True)
     e = sub.add_parser("episode")
-    e.add_argument("model")
-    e.add_argument("--task", required=True)
-    e.add_argument("--start", required=True)
-    e.add_argument("--goal", required=True)
+    add_episode_args(e)
     e.add_argument("--vehicle", default="sim_highcam")
-    e.add_argument("--town", default="town1")
-    e.add_argument("--weather", default="clear_noon")
-    e.add_argument("--episodes-per-task", type=int, default=3)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--every", type=int, default=5, help="print every Nth step at an intersection")
     e.add_argument("--tail", type=int, default=20, help="print the last N steps")

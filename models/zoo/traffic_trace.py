@@ -14,35 +14,30 @@ import argparse
 import math
 import sys
 
+from highcam_diagnosis import (  # the sibling script (models/zoo is on sys.path when run)
+    add_episode_args,
+    find_task,
+)
+
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("model")
-    p.add_argument("--town", default="town1")
-    p.add_argument("--start", required=True)
-    p.add_argument("--goal", required=True)
-    p.add_argument("--weather", default="clear_noon")
+    add_episode_args(p, task_default="navigation_dynamic")
     p.add_argument("--suite", default="corl2017")
-    p.add_argument("--task", default="navigation_dynamic")
-    p.add_argument("--episodes-per-task", type=int, default=3)
     p.add_argument("--tail", type=int, default=60, help="print the last N drive steps")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     a = p.parse_args(argv)
 
     from inference.config import load_vehicle_config
     from inference.policy import Policy
-    from sitl.bench import LockstepEpisode, make_tasks
+    from sitl.bench import LockstepEpisode
     from sitl.weather import get_weather
     from sitl.world import load_town
 
     cfg = load_vehicle_config("sim", ['policy.providers=["CPUExecutionProvider"]'] + a.set)
     pol = Policy(a.model, cfg.policy)
     town = load_town(a.town)
-    tasks = make_tasks(town, a.suite, a.episodes_per_task, 0)
-    idx = [i for i, t in enumerate(tasks) if (t.name, t.start, t.goal) == (a.task, a.start, a.goal)]
-    if not idx:
-        raise SystemExit("no %s task %s -> %s in the %s list: %s" % (
-            a.task, a.start, a.goal, a.suite, ", ".join("%s %s->%s" % (t.name, t.start, t.goal) for t in tasks)))
+    i, task = find_task(town, a, a.suite)
     rec, held = [], {}
 
     class Recorder:
@@ -65,7 +60,7 @@ def main(argv=None):
             rec.append((ep.sim_s, int(c), st.speed_mps, pr.steer, pr.gas, pr.brake, pr.speed_pred_mps, near, gap))
             return pr
 
-    ep = LockstepEpisode(town, get_weather(a.weather), tasks[idx[0]], Recorder(), cfg, seed=idx[0])
+    ep = LockstepEpisode(town, get_weather(a.weather), task, Recorder(), cfg, seed=i)
     held["ep"] = ep
     res = ep.run()
     print("%s %s %s -> %s (%s): %s at %.1f of %.1f m after %.1f s; the expert: %s in %s s" % (
