@@ -100,7 +100,8 @@ class PostprocessConfig:
     # Slowing down (issue 18): where the speed head predicts at least this much below the measured speed (a car
     # ahead, a curve), the speed law's gas or brake aimed at the speed head replaces a larger throttle, in any
     # branch. The gas and brake branches of a behaviour-cloned model follow the speed input and hardly brake
-    # (brake is 5% of the loss and rare in the data); the image-only speed head sees the car. 0 = off.
+    # (brake is 5% of the loss and rare in the data); the image-only speed head can learn to see the car (the
+    # bundled model's hardly does: models/zoo/README.md, "Following a car"). 0 = off.
     speed_track_slow_margin_mps: float = spec(0.0, min=0.0, max=10.0,
                                               help="speed law brakes when measured exceeds the speed head by this (0 = off)")
     # Below this measured speed a negative throttle would put the ESC into reverse, not brake; 0.2 m/s is

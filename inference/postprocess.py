@@ -15,8 +15,8 @@ CIL reference agent), run once per drive-loop step. Each rule is switchable in `
    larger gas (issue 18: the bundled model under-steers in turns at the expert's cruise);
 4b. slowing down (with speed tracking, off unless ``speed_track_slow_margin_mps`` > 0): measured speed more
    than the margin above the speed head's (in any branch) -> the speed law's gas or brake aimed at the speed
-   head replaces a larger throttle (issue 18: the gas and brake branches do not brake for a car ahead, the
-   speed head does slow for it);
+   head replaces a larger throttle (issue 18: the gas and brake branches do not brake for a car ahead; a
+   speed head trained on lead-car data can slow for it, models/zoo/README.md "Following a car");
 4c. anti-stall: measured speed below ``stall_speed_mps`` while the speed head predicts more than
    ``stall_pred_speed_mps`` -> add ``stall_gas`` and drop the brake (thesis 5.4 "fake stopping"; the CIL
    agent does this at < 2 m/s measured vs > 3 m/s predicted, scaled here for a 3 m/s truck);
