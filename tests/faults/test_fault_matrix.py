@@ -96,7 +96,13 @@ def test_autopilot_restart(rig, armed):
         assert not [o for o in rig.ep.since(t_fault + rel) if o.t < t_back and o.engaged]
     else:
         assert back is None, "engaged a disarmed autopilot"
-    assert rig.link.stats().reconnects == 1
+    # The count is the link's, not a time bound: on a loaded CI machine the first datagram of the new
+    # autopilot can be processed after the 2 s window, so wait for it (the bounds above are the timed part).
+    deadline = time.monotonic() + 5.0
+    while rig.link.stats().reconnects == 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert rig.link.stats().reconnects == 1, (rig.link.stats(), rig.ep.frames_out, rig.ep.port,
+                                              getattr(rig.transport, "foreign_dropped", None))
     record("autopilot restart, comes back %s (new UDP port)" % ("armed" if armed else "disarmed"),
            release_s=rel, reengage_s=back if armed else "never (disarmed)")
 
