@@ -105,10 +105,10 @@ def test_sequence_samples_take_history_at_the_spacing_in_seconds(two_runs):
 
 
 def test_init_weights_copies_a_cils_weights_into_a_supercam(tmp_path, two_runs):
+    from finetune.train import copy_matching_weights
     from models.checkpoint import save_checkpoint
     from models.fixtures import TINY
     from models.registry import build_model
-    from finetune.train import copy_matching_weights
 
     cil = build_model("cil", **TINY["cil"])
     save_checkpoint(tmp_path / "cil.pt", cil)

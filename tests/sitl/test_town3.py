@@ -6,13 +6,12 @@ import math
 
 import numpy as np
 import pytest
+from test_expert import drive
 
 from sitl.bench import make_tasks
 from sitl.render import KERB, KERB_RED, MARKING, MARKING_YELLOW, Renderer, roadside_objects, town_texture
 from sitl.weather import WEATHERS
 from sitl.world import load_town
-
-from test_expert import drive
 
 
 @pytest.fixture(scope="module")

@@ -6,11 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from test_expert import drive
 
 from sitl.collect import ManoeuvreCover
 from sitl.world import load_town
-
-from test_expert import drive
 
 
 @pytest.fixture(scope="module")
