@@ -2,11 +2,11 @@
 width, kerbs, markings, surface colours and roadside objects, tighter and wider curves, and junction types
 town1 lacks (a Y fork, a staggered crossing). It must load, be connected, be drivable by the expert and
 produce CoRL tasks; its frames must not look like town1's."""
-import math
 
 import numpy as np
 import pytest
 from test_expert import drive
+from town_checks import assert_every_place_reaches_every_other, leave_angles
 
 from sitl.bench import make_tasks
 from sitl.render import KERB, KERB_RED, MARKING, MARKING_YELLOW, Renderer, roadside_objects, town_texture
@@ -48,36 +48,21 @@ def test_geometry_differs_from_town1(town3):
 def test_junction_types_town1_lacks(town3):
     """A Y fork (both branches leave at ~45 deg: one LEFT, one RIGHT, no straight on) and a staggered
     crossing (two T-junctions 8 m apart with their side roads on opposite sides)."""
-    def leave_angles(node):
-        p = town3.nodes[node]
-        out = []
-        for r in town3.roads:
-            for end, pts in ((r.a, r.centre), (r.b, r.centre[::-1])):
-                if end == node:
-                    v = pts[40] - p  # 4 m out along the road
-                    out.append(math.degrees(math.atan2(v[1], v[0])))
-        return sorted(out)
-
-    fork = leave_angles("Y")  # stem south (-90), branches at 135 and 45
+    fork = leave_angles(town3, "Y")  # stem south (-90), branches at 135 and 45
     assert fork == pytest.approx([-90.0, 45.0, 135.0], abs=3.0)
     assert town3.route(*town3.routes["fork_left"]).commands[0].name == "LEFT"
     assert town3.route(*town3.routes["default"]).commands[0].name == "RIGHT"
     d, e = town3.nodes["D"], town3.nodes["E"]
     assert float(np.hypot(*(e - d))) == pytest.approx(8.0)
-    assert leave_angles("D") == pytest.approx([-90.0, 0.0, 180.0], abs=3)  # D's side road goes south
-    assert leave_angles("E") == pytest.approx([0.0, 90.0, 180.0], abs=3)  # E's goes north
+    assert leave_angles(town3, "D") == pytest.approx([-90.0, 0.0, 180.0], abs=3)  # D's side road goes south
+    assert leave_angles(town3, "E") == pytest.approx([0.0, 90.0, 180.0], abs=3)  # E's goes north
     staggered = town3.route(*town3.routes["staggered"])
     assert [m.node for m in staggered.manoeuvres] == ["D", "E"]
     assert staggered.manoeuvres[1].s_wp_m - staggered.manoeuvres[0].s_wp_m < 12.0  # within lead + exit
 
 
 def test_connected_every_place_to_every_other(town3):
-    names = sorted(town3.places)
-    for a in names:
-        for b in names:
-            if a != b:
-                r = town3.route(a, b)
-                assert r.length_m > 0 and town3.on_road(*r.path[len(r.path) // 2])
+    assert_every_place_reaches_every_other(town3)
 
 
 def test_expert_reaches_goals_on_the_road_with_noise(town3):

@@ -2,11 +2,10 @@
 (two Y forks, 35 and 60 deg off the stem, whose arms curve into the fork and into T-junctions). It must
 load, be connected, produce a LEFT and a RIGHT at each fork from every approach, and be drivable by the
 expert through every fork manoeuvre; town3 stays held out (nothing of its looks or lane width here)."""
-import math
-
 import numpy as np
 import pytest
 from test_expert import drive
+from town_checks import assert_every_place_reaches_every_other, leave_angles
 
 from sitl.collect import ManoeuvreCover
 from sitl.world import load_town
@@ -15,18 +14,6 @@ from sitl.world import load_town
 @pytest.fixture(scope="module")
 def town4():
     return load_town("town4")
-
-
-def leave_angles(town, node):
-    """Directions (deg, 0 = east, counter-clockwise) in which the roads leave ``node``, 4 m out."""
-    p = town.nodes[node]
-    out = []
-    for r in town.roads:
-        for end, pts in ((r.a, r.centre), (r.b, r.centre[::-1])):
-            if end == node:
-                v = pts[40] - p
-                out.append(math.degrees(math.atan2(v[1], v[0])))
-    return sorted(out)
 
 
 def test_forks_at_35_and_60_degrees_with_town1_looks(town4):
@@ -52,12 +39,7 @@ def test_each_fork_gives_left_and_right_from_every_approach(town4):
 
 
 def test_connected_every_place_to_every_other(town4):
-    names = sorted(town4.places)
-    for a in names:
-        for b in names:
-            if a != b:
-                r = town4.route(a, b)
-                assert r.length_m > 0 and town4.on_road(*r.path[len(r.path) // 2])
+    assert_every_place_reaches_every_other(town4)
 
 
 def test_expert_drives_every_fork_manoeuvre_on_the_road_with_noise(town4):
