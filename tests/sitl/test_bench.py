@@ -419,3 +419,23 @@ def test_lockstep_feeds_a_sequence_model_its_history_at_the_trained_spacing(town
     ep.run()
     assert len(seen) > 20
     assert seen[-1] == [-0.3, -0.2, -0.1, 0.0]  # not the last four frames (-0.15, -0.1, -0.05, 0)
+
+
+@pytest.mark.parametrize("acceptance_m, outcome", [(2.3, "success"), (3.5, "stopped")])
+def test_the_drive_loops_own_goal_stop_counts_only_near_the_goal(town, renderer, acceptance_m, outcome):
+    """The drive loop stops the truck at the goal on its GPS estimate (route.acceptance_radius_m); the bench
+    counts such a stop as success within GOAL_RADIUS_M + GOAL_STOP_SLACK_M of the true goal, else "stopped"."""
+    from sitl.bench import GOAL_RADIUS_M, GOAL_STOP_SLACK_M
+
+    assert GOAL_RADIUS_M < acceptance_m <= GOAL_RADIUS_M + GOAL_STOP_SLACK_M or acceptance_m > GOAL_RADIUS_M + 1.0
+    cfg = load_vehicle_config("sim", ['policy.providers=["CPUExecutionProvider"]',
+                                      "route.acceptance_radius_m=%g" % acceptance_m])
+    task = [t for t in make_tasks(town, "corl2017", 1, seed=0) if t.name == "one_turn"][0]
+    ref = []
+    oracle = OraclePolicy(Policy(TINY, cfg.policy).meta, ref)
+    ep = LockstepEpisode(town, get_weather("clear_noon"), task, oracle, cfg, renderer=renderer)
+    ref.append(ep)
+    res = ep.run()
+    assert ep.loop.stop_reason == "goal reached"  # the loop's route stopped it before the bench's 2 m
+    assert res.outcome == outcome, res
+    assert res.route_length_m - res.progress_m > GOAL_RADIUS_M  # stopped outside the bench's own radius
