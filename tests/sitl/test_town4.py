@@ -1,4 +1,4 @@
-"""town4, the second training town: town1's looks and lane geometry with the junction angles town1 lacks
+"""town4, a town for training data: town1's looks and lane geometry with the junction angles town1 lacks
 (two Y forks, 35 and 60 deg off the stem, whose arms curve into the fork and into T-junctions). It must
 load, be connected, produce a LEFT and a RIGHT at each fork from every approach, and be drivable by the
 expert through every fork manoeuvre; town3 stays held out (nothing of its looks or lane width here)."""
