@@ -399,7 +399,8 @@ class LockstepEpisode:
             st = self.vehicle.state
             self._trace(r, st)
             s_hint, lateral = self.route.project(st.x_m, st.y_m, s_hint)
-            if math.hypot(st.x_m - goal[0], st.y_m - goal[1]) <= GOAL_RADIUS_M:
+            to_goal_m = math.hypot(st.x_m - goal[0], st.y_m - goal[1])
+            if to_goal_m <= GOAL_RADIUS_M:
                 outcome = "success"
                 break
             # Within half a lane of the lane centre is on the asphalt for sure; only then is the town's
@@ -411,8 +412,8 @@ class LockstepEpisode:
                 outcome = "collision"  # no contact physics here: a collision ends the episode as a failure
                 break
             if self.loop.stop_reason:
-                at_goal = math.hypot(st.x_m - goal[0], st.y_m - goal[1]) <= GOAL_RADIUS_M + GOAL_STOP_SLACK_M
-                outcome = "success" if at_goal and self.loop.stop_reason == "goal reached" else "stopped"
+                at_goal = self.follower.status.state == "goal" and to_goal_m <= GOAL_RADIUS_M + GOAL_STOP_SLACK_M
+                outcome = "success" if at_goal else "stopped"
                 break
             tm["checks"] += pc() - t3
         self.loop.finish()
