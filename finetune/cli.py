@@ -37,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="finetune", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", nargs="+", help="recorded-run folders (or folders of runs) and/or CARLA .h5 files/folders")
     p.add_argument("--val-data", nargs="+", default=[], help="validation runs (default: hold out whole runs of --data)")
+    p.add_argument("--steer-only", nargs="+", default=[], metavar="PATH",
+                   help="runs of --data under these folders train the steering alone: their gas, brake and speed "
+                        "labels get no loss (junction geometry recorded under other traffic than the rest)")
     p.add_argument("--init", help="start from this model.onnx or ckpt.pt (fine-tuning)")
     p.add_argument("--arch", help="train this architecture from scratch instead of --init (cil, supercam3d, ...)")
     p.add_argument("--init-weights", metavar="MODEL",
@@ -166,7 +169,7 @@ def _train_main(argv: List[str]) -> int:
         data=tuple(args.data), out=args.out, init=args.init or "", arch=args.arch or "", width=args.width,
         init_weights=args.init_weights or "", frame_spacing_s=args.frame_spacing,
         arch_overrides=parse_arch_sets(args.arch_set),
-        val_data=tuple(args.val_data), epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+        val_data=tuple(args.val_data), steer_only=tuple(args.steer_only), epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         patience=args.patience, loss_weights=args.loss_weights or "", freeze=args.freeze, balance=args.balance,
         augment=args.augment or "", perturbed=args.perturbed, recipe=args.recipe, loss=args.loss or "",
         batching=args.batching or "", rehearse=args.rehearse, rehearse_ratio=args.rehearse_ratio,

@@ -6,6 +6,11 @@ sample. Per sample:
     loss = w_branch * (w_steer |steer - steer*| + w_gas |gas - gas*| + w_brake |brake - brake*|)
          + w_speed * |speed_pred - speed*| / speed_norm_mps
 
+An optional per-sample term mask (columns steer, gas, brake, speed; 1 = train that term) drops terms for
+some samples: the steer term of perturbed rows (``--perturbed drop-steer``), or everything but steer for
+steer-only data (``--steer-only``: junction geometry recorded under other traffic, whose gas, brake and speed
+labels would shift the speed behaviour).
+
 Speed is compared in the model's normalised units (m/s / ``speed_norm_mps``, as coiltraine does with its
 SPEED_FACTOR) so that a 1 m/s error does not outweigh the controls, which live in [-1, 1] / [0, 1].
 
@@ -72,13 +77,13 @@ def select_branch(branches: torch.Tensor, command: torch.Tensor) -> torch.Tensor
 
 def branch_masked_loss(branches: torch.Tensor, speed_pred: torch.Tensor, controls: torch.Tensor,
                        speed_mps: torch.Tensor, command: torch.Tensor, weights: LossWeights,
-                       speed_norm_mps: float, steer_mask: Optional[torch.Tensor] = None,
+                       speed_norm_mps: float, term_mask: Optional[torch.Tensor] = None,
                        kind: str = "l1") -> Dict[str, torch.Tensor]:
     """Per-sample and mean loss terms.
 
     branches (B,4,3), speed_pred (B,1) m/s, controls (B,3) targets steer/gas/brake, speed_mps (B,),
-    command (B,) codes, steer_mask (B,) 1 = train steer on this sample (0 drops only the steer term,
-    e.g. for perturbed rows when the user asks for it), kind l1 | mse. Returns {"loss": scalar, "per_sample": (B,),
+    command (B,) codes, term_mask (B,4) per sample and term (steer, gas, brake, speed) 1 = train it, 0 = drop
+    it (None = all 1), kind l1 | mse. Returns {"loss": scalar, "per_sample": (B,),
     "branch": scalar, "speed": scalar}.
     """
     if kind not in LOSS_KINDS:
@@ -86,10 +91,14 @@ def branch_masked_loss(branches: torch.Tensor, speed_pred: torch.Tensor, control
     pred = select_branch(branches, command)  # (B,3)
     diff = pred - controls
     err = diff * diff if kind == "mse" else diff.abs()  # (B,3)
-    steer_err = err[:, 0] if steer_mask is None else err[:, 0] * steer_mask
-    branch_term = weights.steer * steer_err + weights.gas * err[:, 1] + weights.brake * err[:, 2]  # (B,)
     sdiff = (speed_pred.view(-1) - speed_mps.view(-1)) / float(speed_norm_mps)  # (B,) normalised units
     speed_term = sdiff * sdiff if kind == "mse" else sdiff.abs()
+    if term_mask is not None:
+        if term_mask.shape != (err.shape[0], 4):
+            raise ValueError("term_mask must be (B, 4), got %s" % (tuple(term_mask.shape),))
+        err = err * term_mask[:, :3]
+        speed_term = speed_term * term_mask[:, 3]
+    branch_term = weights.steer * err[:, 0] + weights.gas * err[:, 1] + weights.brake * err[:, 2]  # (B,)
     per_sample = weights.branch * branch_term + weights.speed * speed_term
     return {"loss": per_sample.mean(), "per_sample": per_sample,
             "branch": branch_term.mean(), "speed": speed_term.mean()}

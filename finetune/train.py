@@ -82,6 +82,8 @@ class TrainConfig:
     width: float = 1.0  # width multiplier for --arch
     arch_overrides: Tuple[Tuple[str, Any], ...] = ()  # further config overrides for --arch (tests: tiny FCs)
     val_data: Tuple[str, ...] = ()  # explicit validation runs instead of a split
+    # runs of --data under these paths train the steer term only (finetune.loss: gas, brake, speed dropped)
+    steer_only: Tuple[str, ...] = ()
     epochs: Optional[int] = None
     batch_size: Optional[int] = None
     lr: Optional[float] = None
@@ -438,16 +440,48 @@ def set_train(module: nn.Module, frozen: Sequence[nn.Module]) -> None:
 
 # -- batches ---------------------------------------------------------------------------------------------------
 
+def steer_only_runs(refs: Sequence[Any], paths: Sequence[str]) -> frozenset:
+    """Names of the runs in ``refs`` that lie under one of ``paths`` (``--steer-only``); each path must hold
+    at least one run of --data, so a typo cannot silently train everything on every term."""
+    roots = [Path(p).expanduser().resolve() for p in paths]
+    found = set()
+    for root, text in zip(roots, paths):
+        hit = {r.name for r in refs if r.kind == "run" and _is_under(Path(r.name).resolve(), root)}
+        if not hit:
+            raise UserError("--steer-only %s: no run of --data lies under it: give a folder that is also in --data"
+                            % text)
+        found |= hit
+    return frozenset(found)
+
+
+def _is_under(path: Path, root: Path) -> bool:
+    return path == root or root in path.parents
+
+
+def training_term_mask(frames: FrameSet, cfg: "TrainConfig", steer_only: frozenset = frozenset()) -> np.ndarray:
+    """(N, 4) loss-term mask (steer, gas, brake, speed) of the training frames: perturbed rows lose their steer
+    term under ``--perturbed drop-steer``; frames of ``steer_only`` runs keep only the steer term."""
+    mask = np.ones((len(frames), 4), np.float32)
+    if cfg.perturbed == "drop-steer":
+        mask[frames.perturbed, 0] = 0.0
+    if steer_only:
+        flagged = np.array([g in steer_only for g in frames.groups], bool)
+        if flagged.size:
+            mask[flagged[frames.group], 1:] = 0.0
+    return mask
+
+
 class Samples(torch.utils.data.Dataset):
-    """Position -> (uint8 image (H,W,3) or (T,H,W,3), controls, speed, command, steer mask), augmented."""
+    """Position -> (uint8 image (H,W,3) or (T,H,W,3), controls, speed, command, term mask (4,)), augmented.
+    The term mask (steer, gas, brake, speed; finetune.loss) says which loss terms the frame trains."""
 
     def __init__(self, frames: FrameSet, sequence_length: int, augmenter=None, rgb: bool = True,
-                 steer_mask: Optional[np.ndarray] = None, spacing_s: float = 0.0):
+                 term_mask: Optional[np.ndarray] = None, spacing_s: float = 0.0):
         self.f = frames
         self.T = int(sequence_length)
         self.augmenter = augmenter
         self.rgb = rgb
-        self.steer_mask = np.ones(len(frames), np.float32) if steer_mask is None else steer_mask
+        self.term_mask = np.ones((len(frames), 4), np.float32) if term_mask is None else term_mask
         # Index of each frame's group start: sequence history never crosses into another run; until T
         # frames exist the oldest is repeated, as inference.preprocess.FrameBuffer does on the truck.
         g = frames.group
@@ -498,7 +532,7 @@ class Samples(torch.utils.data.Dataset):
         i = int(i)
         return (torch.from_numpy(np.ascontiguousarray(self.image(i))), torch.from_numpy(self.f.controls[i]),
                 torch.tensor(self.f.speed_mps[i]), torch.tensor(self.f.command[i]),
-                torch.tensor(self.steer_mask[i]))
+                torch.from_numpy(self.term_mask[i]))
 
 
 class ThreadTuner:
@@ -854,6 +888,7 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
     refs = scan_groups(cfg.data, on_bad=cfg.on_bad)
     if not refs:
         raise UserError("no runs or CARLA files in %s: check --data" % ", ".join(cfg.data))
+    steer_only = steer_only_runs(refs, cfg.steer_only) if cfg.steer_only else frozenset()
     sharded = dist_.world > 1 and not cfg.split_block
     max_frames = cfg.max_frames // dist_.world if (cfg.max_frames and sharded) else cfg.max_frames
     if cfg.val_data or not cfg.split_block:
@@ -923,9 +958,12 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
         # 0's weights, so every rank starts from the same model.
         bias_init = init_output_biases(module, train_set, meta.speed_norm_mps)
         log.info("output biases initialised to the training means %s", bias_init)
-    steer_mask = np.where(train_set.perturbed & (cfg.perturbed == "drop-steer"), 0.0, 1.0).astype(np.float32)
+    term_mask = training_term_mask(train_set, cfg, steer_only)
+    if steer_only:
+        log.info("steer-only: %d runs, %d of %d training frames train the steer term alone (--steer-only %s)",
+                 len(steer_only), int((term_mask[:, 1] == 0).sum()), len(term_mask), " ".join(cfg.steer_only))
     augmenter = build_augmenter(cfg.augment, seed=cfg.seed * 1000 + dist_.rank)
-    samples = Samples(train_set, meta.sequence_length, augmenter, meta.channel_order == "RGB", steer_mask, spacing)
+    samples = Samples(train_set, meta.sequence_length, augmenter, meta.channel_order == "RGB", term_mask, spacing)
     scaler = Scaler(meta)
     if dist_.main:
         for line in train_summary.lines():
@@ -981,7 +1019,7 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
         bar = tqdm(loader, desc="epoch %d/%d" % (epoch, cfg.epochs), disable=not (cfg.progress and dist_.main),
                    leave=False, unit="batch")
         t_fetch = time.perf_counter()
-        for img, ctl, spd, cmd, smask in bar:
+        for img, ctl, spd, cmd, tmask in bar:
             t_step = time.perf_counter()
             timing["batch_wait_s"] += t_step - t_fetch
             threads = tuner.next()
@@ -990,7 +1028,7 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
                 _, branches, speed_pred = net(scaler(img), spd.view(-1, 1), cmd)  # (B,3) (B,4,3) (B,1)
             out_l = branch_masked_loss(branches.float(), speed_pred.float(), ctl, spd, cmd, weights,
-                                       meta.speed_norm_mps, smask, cfg.loss)
+                                       meta.speed_norm_mps, tmask, cfg.loss)
             opt.zero_grad(set_to_none=True)
             out_l["loss"].backward()
             opt.step()

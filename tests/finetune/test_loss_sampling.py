@@ -31,9 +31,25 @@ def test_thesis_weights_and_steer_mask():
     full = branch_masked_loss(branches, torch.zeros(1, 1), t, torch.zeros(1), torch.tensor([2]), THESIS, 10.0)
     assert full["loss"].item() == pytest.approx(0.95 * 0.45)
     masked = branch_masked_loss(branches, torch.zeros(1, 1), t, torch.zeros(1), torch.tensor([2]), THESIS, 10.0,
-                                steer_mask=torch.zeros(1))
+                                term_mask=torch.tensor([[0.0, 1.0, 1.0, 1.0]]))
     assert masked["loss"].item() == 0.0
     assert select_branch(torch.arange(24.0).view(2, 4, 3), torch.tensor([2, 5])).tolist() == [[0, 1, 2], [21, 22, 23]]
+
+
+def test_a_steer_only_sample_trains_its_steer_term_alone():
+    """--steer-only data: gas, brake and the speed head get no loss from the sample, steer its full share."""
+    branches = torch.zeros(2, 4, 3)
+    target = torch.tensor([[0.5, 0.4, 0.2], [0.5, 0.4, 0.2]])
+    speed = torch.tensor([3.0, 3.0])  # the speed head predicts 0: an error of 3 m/s
+    mask = torch.tensor([[1.0, 1.0, 1.0, 1.0], [1.0, 0.0, 0.0, 0.0]])
+    out = branch_masked_loss(branches, torch.zeros(2, 1), target, speed, torch.tensor([2, 2]), COILTRAINE, 10.0,
+                             term_mask=mask)["per_sample"]
+    w = COILTRAINE
+    assert out[0].item() == pytest.approx(w.branch * (w.steer * 0.5 + w.gas * 0.4 + w.brake * 0.2) + w.speed * 0.3)
+    assert out[1].item() == pytest.approx(w.branch * w.steer * 0.5)
+    with pytest.raises(ValueError, match="term_mask"):
+        branch_masked_loss(branches, torch.zeros(2, 1), target, speed, torch.tensor([2, 2]), COILTRAINE, 10.0,
+                           term_mask=torch.ones(2))
 
 
 def test_split_is_by_group_never_by_frame():

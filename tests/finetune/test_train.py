@@ -234,3 +234,52 @@ def test_max_frames_by_command_fine_tunes_on_the_balanced_pick(trained, runs, tm
     assert picked["train_summary"]["per_command"] == {"FOLLOW": 6, "LEFT": 6, "RIGHT": 6, "STRAIGHT": 6}
     assert picked["config"]["max_frames_by"] == "command"
     assert picked["train_summary"]["groups"] == 2  # evenly spaced: both runs give frames
+
+
+def test_steer_only_data_trains_the_steering_and_leaves_gas_brake_and_speed_head(trained, runs, tmp_path):
+    """--steer-only: with every run steer-only, only the steer rows of the branches' output layers and the
+    layers before them move; the gas and brake rows and the whole speed head keep the initial weights."""
+    src, _ = trained
+    report = train(TrainConfig(data=(str(runs),), steer_only=(str(runs / "r1"), str(runs / "r0"), str(runs / "r2")),
+                               out=str(tmp_path / "so"), init=str(src / "model.onnx"), epochs=1, lr=1e-3,
+                               progress=False, val_fraction=0.3, threads=1, export=False))
+    assert report["config"]["steer_only"] == (str(runs / "r1"), str(runs / "r0"), str(runs / "r2"))
+    from models.checkpoint import load_checkpoint
+    from models.onnx_load import load_from_onnx
+
+    before, _ = load_from_onnx(src / "model.onnx")
+    after, _ = load_checkpoint(tmp_path / "so" / "ckpt.pt")
+    sb, sa = before.state_dict(), after.state_dict()
+    for name in sb:
+        if name.startswith("speed_head."):
+            assert torch.equal(sb[name], sa[name]), name
+    out_layers = [n for n in sb if n.startswith("branches.heads.") and sb[n].shape[0] == 3]  # (3, n) and (3,)
+    assert len(out_layers) == 8  # weight and bias of each of the four branches
+    for name in out_layers:
+        assert torch.equal(sb[name][1:], sa[name][1:]), name  # gas and brake rows
+    assert any(not torch.equal(sb[n][0], sa[n][0]) for n in out_layers)  # steer rows learnt
+
+
+def test_steer_only_runs_mask_only_their_frames_and_a_path_outside_data_is_refused(runs, tmp_path, capsys):
+    from finetune.data import load_groups, scan_groups
+    from finetune.train import model_metadata, steer_only_runs, training_term_mask
+    from inference.errors import UserError
+    from models.cil import CIL, CILConfig
+
+    refs = scan_groups([str(runs)])
+    picked = steer_only_runs(refs, [str(runs / "r1")])
+    assert picked == {str(runs / "r1")}
+    meta = model_metadata(CIL(CILConfig(**dict(TINY))))
+    frames = load_groups(refs, meta)
+    mask = training_term_mask(frames, TrainConfig(data=(str(runs),), out=""), picked)
+    in_r1 = np.array([frames.groups[g] == str(runs / "r1") for g in frames.group])
+    assert in_r1.sum() == 40 and mask[in_r1].tolist() == [[1.0, 0.0, 0.0, 0.0]] * 40
+    assert (mask[~in_r1] == 1.0).all()
+    drop = training_term_mask(frames, TrainConfig(data=(str(runs),), out="", perturbed="drop-steer"), picked)
+    assert (drop[frames.perturbed, 0] == 0).all() and (drop[~frames.perturbed, 0] == 1).all()
+    with pytest.raises(UserError, match="--steer-only .*elsewhere: no run of --data lies under it"):
+        steer_only_runs(refs, [str(tmp_path / "elsewhere")])
+    assert cli_main(["--data", str(runs), "--steer-only", str(tmp_path / "elsewhere"), "--out", str(tmp_path / "x")]
+                    + TINY_CLI) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no run of --data lies under it" in err[0] and not (tmp_path / "x").exists()
