@@ -208,7 +208,7 @@ def _industrial_objects(town: Town, rng, half_road: float, add_if_free) -> List[
         h = np.arctan2(*np.gradient(pts, axis=0).T[::-1])
         s = road.s
         for side in (1.0, -1.0):
-            def at(u: float, off: float):
+            def at(u: float, off: float, s=s, pts=pts, h=h, side=side):  # bound now (ruff B023)
                 i = int(np.searchsorted(s, u))
                 return pts[i, 0] - side * off * math.sin(h[i]), pts[i, 1] + side * off * math.cos(h[i]), float(h[i])
 
