@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Rebuild the bundled model models/zoo/cil_sim.onnx with the project's own pipeline only:
 # sitl collect (expert + noise injection, town1, the four training weathers) -> finetune --arch cil from
-# scratch -> five continuation stages -> export (done by finetune). Retrain whenever the renderer, the
+# scratch -> six continuation stages (no stage 7: tried, not shipped) -> export (done by finetune). Retrain whenever the renderer, the
 # camera config (deploy/vehicles/sim.toml) or the model contract changes. See models/zoo/README.md.
 #
-#   models/zoo/train_cil_sim.sh [WORK_DIR]      (default data/zoo; about 85 min on 2 free CPU cores)
+#   models/zoo/train_cil_sim.sh [WORK_DIR]      (default data/zoo; about 95 min on 2 free CPU cores)
 #
 # Issue 18: these weights alone drive at about 0.55 m/s (pace 0.28 against the expert); the expert's pace
 # comes from deploy/vehicles/sim.toml's postprocess.speed_track, not from a retrained model (the data fix,
@@ -78,9 +78,24 @@ $bin/finetune --data "${data[@]}" --init "$work/stage4/ckpt.pt" --batch-size 32 
 data+=("$work/town1_lead")
 $bin/finetune --data "${data[@]}" --init "$work/stage5/model.onnx" --rehearse none --batch-size 32 --lr 1e-4 --epochs 2 \
   --loss-weights steer=0.6,gas=0.35,brake=0.05,speed=0.15 "${arch_sets[@]}" --threads 2 --seed 1 --no-progress --out "$work/stage6"
-cp "$work/stage6/model.onnx" models/zoo/cil_sim.onnx
+# Stage 8 (issue 18): town3's Y fork. town1 has no fork; town4 (town1's looks, two Y forks at 35 and 60 degrees)
+# does. Its runs train the steering only (--steer-only: town4's traffic is not town1's, and its gas labels
+# moved the speed behaviour in stage 7), and the image pathway and speed head stay as stage 6 left them
+# (--freeze perception+speed): unfrozen, the same data also sped the model up (stage 8 without the freeze,
+# pace 1.01) and it met town1's and town2's cars at other moments. One epoch (5 min at 429 frames/s).
+# (Stage 7 / 7b, tried and not shipped, are in models/zoo/README.md, "Junction variety".)
+[ -d "$work/town4_forks" ] || $bin/sitl collect --town town4 --weathers train --episodes 40 --fps 10 --cover --through P,Q \
+  --traffic 2 --out "$work/town4_forks" --seed 61
+[ -d "$work/town4_cover" ] || $bin/sitl collect --town town4 --weathers train --episodes 12 --fps 10 --cover --traffic 2 \
+  --out "$work/town4_cover" --seed 62
+data+=("$work/town4_forks" "$work/town4_cover")
+$bin/finetune --data "${data[@]}" --steer-only "$work/town4_forks" "$work/town4_cover" --freeze perception+speed \
+  --init "$work/stage6/model.onnx" --rehearse none --batch-size 32 --lr 1e-4 --epochs 1 \
+  --loss-weights steer=0.6,gas=0.35,brake=0.05,speed=0.15 "${arch_sets[@]}" --threads 2 --seed 1 --no-progress --out "$work/stage8"
+cp "$work/stage8/model.onnx" models/zoo/cil_sim.onnx
 # The rehearsal set shipped beside the model (finetune --rehearse auto): a command-balanced sample of the
-# stage-6 training runs and of the runs stage 6 held out (the same split: same --data order, fraction 0.2, seed 1).
+# stage-8 training runs and of the runs stage 8 held out (the same split: same --data order, fraction 0.2, seed 1).
+# Its town4 frames train every term in a later fine-tune (they are the expert's labels in 2-car traffic).
 rm -rf models/zoo/cil_sim/rehearsal
 $bin/finetune rehearsal-set --model models/zoo/cil_sim.onnx --data "${data[@]}" --val-fraction 0.2 --seed 1 \
   --out models/zoo/cil_sim/rehearsal
