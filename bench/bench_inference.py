@@ -213,7 +213,8 @@ def _measure(cfg, model_path: Path, port: int, duration_s: float, realtime: bool
         link.close()
         ap.terminate()
         ap.wait(10)
-    driven = [(dt, r) for dt, r in samples if r.prediction is not None]
+    # Steps where the model ran (a route-stop brake step carries a Prediction too, with no inference in it).
+    driven = [(dt, r) for dt, r in samples if r.policy_ran]
     engaged = sum(1 for _, r in samples if r.sent.engaged)
     overhead = [dt - r.prediction.inference_s for dt, r in driven]
     latency = [r.timings_s["latency"] for _, r in driven if "latency" in r.timings_s]

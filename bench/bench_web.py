@@ -94,9 +94,10 @@ def run(segment_s: float = None) -> List[dict]:
             def timed_step():
                 t = time.perf_counter()
                 r = inner()
-                if r.prediction is not None:
-                    arms[current["arm"]].append(time.perf_counter() - t - r.prediction.inference_s)
-                    per_segment.setdefault(current["seg"], []).append(time.perf_counter() - t - r.prediction.inference_s)
+                if r.policy_ran:  # a route-stop brake step carries a Prediction too, with no inference in it
+                    overhead = time.perf_counter() - t - r.prediction.inference_s
+                    arms[current["arm"]].append(overhead)
+                    per_segment.setdefault(current["seg"], []).append(overhead)
                 return r
 
             loop.step = timed_step
