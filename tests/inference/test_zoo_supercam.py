@@ -18,7 +18,10 @@ def test_bundled_supercam_declares_four_frames_a_tenth_of_a_second_apart():
     pol = Policy(MODEL, PolicyConfig(providers=("CPUExecutionProvider",), warmup_runs=1, intra_op_threads=1))
     m = pol.meta
     assert (m.architecture, m.layout, m.sequence_length, m.frame_spacing_s) == ("supercam_lstm_attn", "NTCHW", 4, 0.1)
-    assert m.provenance["init_model"].startswith("weights:models/zoo/cil_sim.onnx")
+    # Trained first from the cil's weights (models/zoo/train_supercam_sim.py), then continued from itself
+    # (stage 8, finetune --init; models/zoo/README.md): the provenance names the step that made this file.
+    assert m.provenance["init_model"].startswith(("weights:models/zoo/cil_sim.onnx",
+                                                  "models/zoo/supercam_lstm_attn_sim.onnx"))
     rng = np.random.default_rng(0)
     x = rng.random((4, 3, 88, 200), dtype=np.float32)
     p = pol.predict(x, 1.5, CommandCode.FOLLOW)
