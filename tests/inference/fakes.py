@@ -23,6 +23,29 @@ class FakeClock:
         self.t += int(s * 1e9)
 
 
+class StillCamera:
+    """A FrameSource (inference/interfaces.py) whose one frame the test sets through ``n`` (frame id and grey
+    level) and ``t`` (its time stamp); every call returns it. For the live-view tests, which step the loop by hand."""
+
+    uri, ended, error = "test", False, ""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.t = 0
+
+    def latest(self) -> Frame:
+        return Frame(np.full((240, 320, 3), self.n % 255, np.uint8), self.t, self.n)
+
+    def wait_frame(self, after_id, timeout_s) -> Frame:
+        return self.latest()
+
+    def stalled(self) -> bool:
+        return False
+
+    def stats(self) -> dict:
+        return {"frames": self.n}
+
+
 class FakeCamera:
     """Each ``latest()`` is a new frame (unless ``stall``) whose brightness ``level_fn(i)`` gives (0..1).
     Implements ``inference.interfaces.FrameSource`` in full, like every camera the drive loop is given.

@@ -9,37 +9,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fakes import StillCamera
 
 from inference.config import load_vehicle_config
 from inference.drive import DriveLoop, DryRunLink, FixedCommand
 from inference.errors import UserError
 from inference.policy import Policy
-from inference.types import Command, CommandCode, Frame
+from inference.types import Command, CommandCode
 from inference.web import LiveView, parse_address
 
 DATA = Path(__file__).resolve().parent.parent / "data"
-
-
-class _Camera:
-    """A FrameSource (inference/interfaces.py) whose frame the test sets through ``n`` and ``t``."""
-
-    uri, ended, error = "test", False, ""
-
-    def __init__(self):
-        self.n = 0
-        self.t = 0
-
-    def latest(self):
-        return Frame(np.full((240, 320, 3), self.n % 255, np.uint8), self.t, self.n)
-
-    def wait_frame(self, after_id, timeout_s):
-        return self.latest()
-
-    def stalled(self):
-        return False
-
-    def stats(self):
-        return {"frames": self.n}
 
 
 def _get(url):
@@ -81,7 +60,7 @@ def test_policy_without_a_branches_output_still_drives(monkeypatch):
 def test_live_view_serves_the_loops_state_read_only_and_encodes_only_when_watched():
     cfg = load_vehicle_config("sim", [])
     pol = Policy(DATA / "tiny_cil.onnx", cfg.policy)
-    cam = _Camera()
+    cam = StillCamera()
     clock = [10 ** 9]
     link = DryRunLink(cfg, clock=lambda: clock[0], speed_mps=1.5)
     loop = DriveLoop(cam, pol, FixedCommand("LEFT"), link, clock=lambda: clock[0], config=cfg,
@@ -156,7 +135,7 @@ def test_snapshot_says_whether_the_policy_ran_and_why_not(has_branches):
     if not has_branches:  # as a model whose graph lacks the output
         pol.has_branches = False
         pol._out_names = ["controls", "speed_pred"]
-    cam = _Camera()
+    cam = StillCamera()
     clock = [10 ** 9]
     link = DryRunLink(cfg, clock=lambda: clock[0], speed_mps=1.5)
     loop = DriveLoop(cam, pol, _StopThenGo(2), link, clock=lambda: clock[0], config=cfg, status=lambda line: None)
@@ -181,7 +160,7 @@ def test_snapshot_says_whether_the_policy_ran_and_why_not(has_branches):
 
 def test_a_failing_publish_never_stops_the_loop():
     cfg = load_vehicle_config("sim", [])
-    cam = _Camera()
+    cam = StillCamera()
     loop = DriveLoop(cam, None, FixedCommand("FOLLOW"), DryRunLink(cfg), config=cfg, status=lambda line: None)
 
     def boom(*a):

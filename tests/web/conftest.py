@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parent.parent / "inference"))  # fakes.py, shared with those tests
 
 from browser import Browser, find_chromium  # noqa: E402
 

@@ -3,13 +3,13 @@ tiny test model, a dry-run link, a simulated clock): what it says on a route sto
 run, on a step the policy ran, and for a model without a branches output."""
 from pathlib import Path
 
-import numpy as np
 import pytest
+from fakes import StillCamera  # tests/inference/fakes.py (tests/web/conftest.py puts it on the path)
 
 from inference.config import load_vehicle_config
 from inference.drive import DriveLoop, DryRunLink
 from inference.policy import Policy
-from inference.types import Command, CommandCode, Frame
+from inference.types import Command, CommandCode
 from inference.web import LiveView
 
 DATA = Path(__file__).resolve().parent.parent / "data"
@@ -21,25 +21,6 @@ PANEL = """const box = document.getElementById('branches');
            return {steps: document.getElementById('steps').textContent, note: note ? note.textContent : null,
                    branches: [...box.querySelectorAll('.branch .name span')].map((e) => e.textContent),
                    active: [...box.querySelectorAll('.branch.active')].map((e) => e.id)};"""
-
-
-class _Camera:
-    uri, ended, error = "test", False, ""
-
-    def __init__(self):
-        self.n, self.t = 0, 0
-
-    def latest(self):
-        return Frame(np.full((240, 320, 3), self.n % 255, np.uint8), self.t, self.n)
-
-    def wait_frame(self, after_id, timeout_s):
-        return self.latest()
-
-    def stalled(self):
-        return False
-
-    def stats(self):
-        return {"frames": self.n}
 
 
 class _StopThenLeft:
@@ -63,7 +44,7 @@ def drive(request):
     if not getattr(request, "param", True):  # as a model whose graph lacks the branches output
         pol.has_branches = False
         pol._out_names = ["controls", "speed_pred"]
-    cam, clock = _Camera(), [10 ** 9]
+    cam, clock = StillCamera(), [10 ** 9]
     loop = DriveLoop(cam, pol, _StopThenLeft(3), DryRunLink(cfg, clock=lambda: clock[0], speed_mps=1.0),
                      clock=lambda: clock[0], config=cfg, status=lambda line: None)
     view = LiveView(cfg, None, host="127.0.0.1", port=0, title="branches test")
