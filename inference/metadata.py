@@ -10,16 +10,24 @@ Forward contract for every architecture:
   outputs  controls   [B,3]   steer, gas, brake of the branch the command selects
            branches   [B,4,3] all four branches
            speed_pred [B,1]   predicted speed, m/s
+
+Parsing is strict, because a model is input a user (or an attacker) can hand the truck: every field has its
+type, range and finiteness checked at load, the keys the runtime configures itself from must be present
+(``REQUIRED_KEYS``: a model never drives on a default it was perhaps not trained with), and anything wrong
+ends in one ``UserError`` line naming the field and the fix. ``output_ranges`` says the range of each output
+(``OUTPUT_RANGE_KEYS``); exports before that field get the contract's (``default_output_ranges``).
 """
 import json
+import math
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Dict, List, Mapping, Tuple
+from typing import Any, Callable, Dict, List, Mapping, Tuple
 
 from firmware_bridge.errors import UserError
 from inference.types import CommandCode
 
 METADATA_KEY = "branchpilot"
 SCHEMA_VERSION = 1
+FIX = "re-export the model with export-onnx"
 
 DEFAULT_COMMAND_CODES = {c.name: int(c) for c in CommandCode}
 DEFAULT_BRANCH_MAP = {str(int(c)): c.branch for c in CommandCode}
@@ -28,6 +36,41 @@ DEFAULT_OUTPUTS = {
     "branches": "[B,4,3] steer, gas, brake of every branch, branch index = command code - 2",
     "speed_pred": "[B,1] speed the scene calls for, m/s",
 }
+INPUT_NAMES = ("image", "speed", "command")
+OUTPUT_NAMES = ("controls", "branches", "speed_pred")
+NEEDED_OUTPUTS = ("controls", "speed_pred")  # what the drive loop reads; "branches" is optional
+
+# Keys the runtime configures preprocessing and the command -> branch mapping from: a model lacking one is
+# refused (issue 27: a model without branch_map, command_codes or value_scale drove on the defaults).
+# Optional, with a documented default for older exports: frame_spacing_s (0 = consecutive frames),
+# output_ranges (the contract's), outputs (descriptions), provenance, schema_version (1).
+REQUIRED_KEYS = ("architecture", "arch_config", "input_height", "input_width", "channels", "channel_order",
+                 "layout", "sequence_length", "value_scale", "mean", "std", "speed_norm_mps", "command_codes",
+                 "branch_map", "input_names", "output_names", "precision")
+
+# Bounds against nonsense, far from any real model (88x200, T <= 8): a hostile document must not make the
+# runtime allocate gigabytes at warm-up (T x 3 x H x W floats, at most 128 MiB) or loop over a huge history.
+MAX_INPUT_SIDE = 2048
+MAX_SEQUENCE_LENGTH = 64
+MAX_IMAGE_ELEMENTS = 2 ** 25
+MAX_FRAME_SPACING_S = 10.0
+SPEED_NORM_RANGE_MPS = (0.01, 100.0)
+MAX_SPEED_PRED_MPS = 100.0  # a declared speed-head range beyond this is no vehicle's (the truck: ~25 m/s)
+# Preprocessing is ``pixel * value_scale / std - mean / std`` in float32 for pixels 0..255: each gain and
+# every result must stay a normal, finite float32 with room to spare (1.2e-38 .. 3.4e38).
+SCALE_BOUNDS = (1e-30, 1e30)
+
+# The range of each output, as the contract fixes it (models/common.py: steer = tanh, gas and brake =
+# sigmoid); the speed head is linear in units of speed_norm_mps, so its range is [0, speed_norm_mps].
+OUTPUT_RANGE_KEYS = ("steer", "gas", "brake", "speed_pred_mps")
+CONTROL_RANGES = {"steer": (-1.0, 1.0), "gas": (0.0, 1.0), "brake": (0.0, 1.0)}
+
+
+def default_output_ranges(speed_norm_mps: Any) -> Dict[str, Tuple[float, float]]:
+    """The contract's output ranges for a model with this speed normalisation."""
+    ranges = dict(CONTROL_RANGES)
+    ranges["speed_pred_mps"] = (0.0, _as_float(speed_norm_mps))
+    return ranges
 
 
 @dataclass(frozen=True)
@@ -50,13 +93,21 @@ class ModelMetadata:
     speed_norm_mps: float = 10.0  # speed input is divided by this inside the model
     command_codes: Dict[str, int] = field(default_factory=lambda: dict(DEFAULT_COMMAND_CODES))
     branch_map: Dict[str, int] = field(default_factory=lambda: dict(DEFAULT_BRANCH_MAP))
-    input_names: Tuple[str, ...] = ("image", "speed", "command")
-    output_names: Tuple[str, ...] = ("controls", "branches", "speed_pred")
+    input_names: Tuple[str, ...] = INPUT_NAMES
+    output_names: Tuple[str, ...] = OUTPUT_NAMES
     outputs: Dict[str, str] = field(default_factory=lambda: dict(DEFAULT_OUTPUTS))
+    # (low, high) of each output in OUTPUT_RANGE_KEYS: steer, gas, brake, speed_pred_mps (m/s). An output
+    # outside its range by more than a margin is a fault, like NaN. Empty (the default, and every export
+    # before this field) = default_output_ranges(speed_norm_mps), filled in at construction.
+    output_ranges: Dict[str, Tuple[float, float]] = field(default_factory=dict)
     precision: str = "fp32"  # "fp32", "fp16", "int8"
     # data_hash, init_model, epochs, frames, git_commit, created (ISO 8601), tool versions ...
     provenance: Dict[str, Any] = field(default_factory=dict)
     schema_version: int = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        if not self.output_ranges:
+            object.__setattr__(self, "output_ranges", default_output_ranges(self.speed_norm_mps))
 
     @property
     def image_shape(self) -> Tuple[int, ...]:
@@ -71,61 +122,47 @@ class ModelMetadata:
     def from_json(cls, text: str, where: str = "model") -> "ModelMetadata":
         try:
             data = json.loads(text)
-        except ValueError as exc:
-            raise UserError("%s: metadata %r is not valid JSON (%s): re-export the model with export-onnx"
-                            % (where, METADATA_KEY, exc)) from None
+        except (ValueError, TypeError, RecursionError) as exc:
+            why = str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__
+            raise UserError("%s: metadata %r is not valid JSON (%s): %s" % (where, METADATA_KEY, why, FIX)) from None
         return cls.from_dict(data, where)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], where: str = "model") -> "ModelMetadata":
         if not isinstance(data, Mapping):
-            raise UserError("%s: metadata is not a JSON object: re-export the model with export-onnx" % where)
-        known = {f.name: f for f in fields(cls)}
-        required = [n for n in ("architecture", "arch_config") if n not in data]
-        if required:
-            raise UserError("%s: metadata lacks %s: re-export the model with export-onnx"
-                            % (where, ", ".join(required)))
-        version = data.get("schema_version", SCHEMA_VERSION)
-        if not isinstance(version, int) or version > SCHEMA_VERSION:
-            raise UserError("%s: metadata schema_version %r is newer than this runtime understands (%d): "
-                            "update branchpilot" % (where, version, SCHEMA_VERSION))
+            raise UserError("%s: metadata is not a JSON object: %s" % (where, FIX))
+        problem, fix = _problem(data)
+        if problem:
+            raise UserError("%s: metadata %s: %s" % (where, problem, fix))
+        missing = [n for n in REQUIRED_KEYS if n not in data]
+        if missing:
+            raise UserError("%s: metadata lacks %s (a model must declare them, the runtime does not guess): %s"
+                            % (where, ", ".join(missing), FIX))
         # Add-only evolution: unknown keys from a newer minor export are ignored, not fatal.
+        known = {f.name for f in fields(cls)}
         kwargs = {k: v for k, v in data.items() if k in known}
-        for name in ("mean", "std", "input_names", "output_names"):
+        for name in ("mean", "std"):
+            kwargs[name] = tuple(float(v) for v in kwargs[name])
+        for name in ("input_names", "output_names"):
+            kwargs[name] = tuple(kwargs[name])
+        for name in ("value_scale", "speed_norm_mps", "frame_spacing_s"):
             if name in kwargs:
-                kwargs[name] = tuple(kwargs[name])
+                kwargs[name] = float(kwargs[name])
+        for name in ("arch_config", "command_codes", "branch_map", "outputs", "provenance"):
+            if name in kwargs:
+                kwargs[name] = dict(kwargs[name])
+        if "output_ranges" in kwargs:
+            kwargs["output_ranges"] = {k: (float(kwargs["output_ranges"][k][0]), float(kwargs["output_ranges"][k][1]))
+                                       for k in OUTPUT_RANGE_KEYS}
         meta = cls(**kwargs)
         meta.validate(where)
         return meta
 
     def validate(self, where: str = "model") -> None:
-        def bad(what: str) -> UserError:
-            return UserError("%s: metadata %s: re-export the model with export-onnx" % (where, what))
-
-        if self.layout not in ("NCHW", "NTCHW"):
-            raise bad("layout is %r, expected NCHW or NTCHW" % self.layout)
-        if self.layout == "NCHW" and self.sequence_length != 1:
-            raise bad("sequence_length %d with single-frame layout NCHW" % self.sequence_length)
-        if self.sequence_length < 1:
-            raise bad("sequence_length %d < 1" % self.sequence_length)
-        if not (isinstance(self.frame_spacing_s, (int, float)) and 0.0 <= self.frame_spacing_s < 10.0):
-            raise bad("frame_spacing_s %r, expected seconds in [0, 10)" % (self.frame_spacing_s,))
-        if self.layout == "NCHW" and self.frame_spacing_s != 0:
-            raise bad("frame_spacing_s %r with single-frame layout NCHW" % (self.frame_spacing_s,))
-        if self.channel_order not in ("RGB", "BGR"):
-            raise bad("channel_order %r, expected RGB or BGR" % self.channel_order)
-        if self.channels != 3 or len(self.mean) != 3 or len(self.std) != 3:
-            raise bad("expects 3 channels with 3 mean and std values")
-        if self.input_height <= 0 or self.input_width <= 0:
-            raise bad("input size %dx%d" % (self.input_width, self.input_height))
-        if not self.speed_norm_mps > 0:
-            raise bad("speed_norm_mps %r must be > 0" % self.speed_norm_mps)
-        if self.precision not in ("fp32", "fp16", "int8"):
-            raise bad("precision %r" % self.precision)
-        expected = {str(int(c)): c.branch for c in CommandCode}
-        if {str(k): v for k, v in self.branch_map.items()} != expected:
-            raise bad("branch_map %r differs from the pinned FOLLOW=2->0, LEFT=3->1, RIGHT=4->2, STRAIGHT=5->3"
-                      % (self.branch_map,))
+        """UserError naming the first field that breaks the contract (types, ranges, finiteness)."""
+        problem, fix = _problem({f.name: getattr(self, f.name) for f in fields(self)})
+        if problem:
+            raise UserError("%s: metadata %s: %s" % (where, problem, fix))
 
     def branch_of(self, code: int) -> int:
         return int(self.branch_map[str(int(code))])
@@ -135,3 +172,173 @@ def missing_io(meta: ModelMetadata, input_names: List[str], output_names: List[s
     """Names the metadata promises that the graph lacks."""
     have = set(input_names) | set(output_names)
     return [n for n in tuple(meta.input_names) + tuple(meta.output_names) if n not in have]
+
+
+# -- checks ----------------------------------------------------------------------------------------------------
+# Each takes the raw value (as JSON gives it, or as the dataclass holds it) and returns what is wrong or "".
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _as_float(v: Any) -> float:
+    """``v`` as a float; NaN when it is not a number (bools are not) or does not fit one."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return math.nan
+    try:
+        return float(v)
+    except OverflowError:
+        return math.nan
+
+
+def _finite(v: Any) -> bool:
+    return math.isfinite(_as_float(v))
+
+
+def _int_in(name: str, v: Any, lo: int, hi: int) -> str:
+    if not (_is_int(v) and lo <= v <= hi):
+        return "%s is %s, expected an integer in [%d, %d]" % (name, _show(v), lo, hi)
+    return ""
+
+
+def _one_of(name: str, v: Any, allowed: Tuple[str, ...]) -> str:
+    if not (isinstance(v, str) and v in allowed):
+        return "%s is %s, expected one of %s" % (name, _show(v), ", ".join(allowed))
+    return ""
+
+
+def _per_channel(name: str, v: Any, positive: bool) -> str:
+    want = "3 finite numbers > 0 (one per channel)" if positive else "3 finite numbers (one per channel)"
+    if not isinstance(v, (list, tuple)) or len(v) != 3:
+        return "%s is %s, expected %s" % (name, _show(v), want)
+    for x in v:
+        if not _finite(x) or (positive and not _as_float(x) > 0):
+            return "%s is %s, expected %s" % (name, _show(v), want)
+    return ""
+
+
+def _pinned_map(name: str, v: Any, pinned: Dict[str, int], what: str) -> str:
+    if not isinstance(v, Mapping) or not all(_is_int(x) for x in v.values()) \
+            or {str(k): x for k, x in v.items()} != pinned or len(v) != len(pinned):
+        return "%s %s differs from the pinned %s" % (name, _show(v), what)
+    return ""
+
+
+def _names(name: str, v: Any, allowed: Tuple[str, ...], needed: Tuple[str, ...]) -> str:
+    if not isinstance(v, (list, tuple)) or not all(isinstance(x, str) for x in v) or len(set(v)) != len(v):
+        return "%s is %s, expected a list of distinct names" % (name, _show(v))
+    unknown = [x for x in v if x not in allowed]
+    lacking = [x for x in needed if x not in v]
+    if unknown or lacking:
+        return "%s is %s, expected %s%s" % (name, _show(v), ", ".join(needed),
+                                            "" if needed == allowed else " (and optionally the rest of %s)"
+                                            % ", ".join(allowed))
+    return ""
+
+
+def _ranges(v: Any) -> str:
+    if not isinstance(v, Mapping):
+        return "output_ranges is %s, expected an object of (low, high) per output" % _show(v)
+    lacking = [k for k in OUTPUT_RANGE_KEYS if k not in v]
+    if lacking:
+        return "output_ranges lacks %s" % ", ".join(lacking)
+    for k in OUTPUT_RANGE_KEYS:
+        r = v[k]
+        if not (isinstance(r, (list, tuple)) and len(r) == 2 and _finite(r[0]) and _finite(r[1])
+                and _as_float(r[0]) < _as_float(r[1])):
+            return "output_ranges %s is %s, expected finite [low, high] with low < high" % (k, _show(r))
+        lo, hi = _as_float(r[0]), _as_float(r[1])
+        bound = CONTROL_RANGES.get(k, (0.0, MAX_SPEED_PRED_MPS))
+        if lo < bound[0] or hi > bound[1]:
+            return ("output_ranges %s is %s, outside the contract's [%g, %g] (the drive loop would accept "
+                    "outputs no vehicle can use)" % (k, _show(r), bound[0], bound[1]))
+    return ""
+
+
+def _scaling(value_scale: Any, mean: Any, std: Any) -> str:
+    """The float32 affine of preprocessing, ``pixel * value_scale / std - mean / std`` for pixels 0..255, stays
+    finite and nonzero (value_scale, mean and std are already checked one by one)."""
+    lo, hi = SCALE_BOUNDS
+    try:
+        for m, s in zip(mean, std):
+            gain = float(value_scale) / float(s)
+            offset = float(m) / float(s)
+            if not (lo <= gain <= hi and abs(offset) <= hi and abs(255.0 * gain - offset) <= hi):
+                return ("scaling value_scale %s, mean %s, std %s maps pixels to zero or beyond float32 "
+                        "(value_scale / std must lie in [%g, %g])" % (_show(value_scale), _show(mean), _show(std), lo, hi))
+    except (OverflowError, ZeroDivisionError, TypeError, ValueError):
+        return "scaling value_scale %s, mean %s, std %s is not computable" % (_show(value_scale), _show(mean), _show(std))
+    return ""
+
+
+def _problem(d: Mapping[str, Any]) -> Tuple[str, str]:
+    """(what is wrong with the metadata ``d``, the fix), checking the keys it has; ("", "") when nothing is."""
+    if "schema_version" in d:
+        v = d["schema_version"]
+        if not _is_int(v) or v < 1:
+            return "schema_version %s is not a version number (1, 2, ...)" % _show(v), FIX
+        if v > SCHEMA_VERSION:
+            return ("schema_version %d is newer than this runtime understands (%d)" % (v, SCHEMA_VERSION),
+                    "update branchpilot")
+    for name, check in _CHECKS:
+        if name in d:
+            why = check(d[name])
+            if why:
+                return why, FIX
+    if "output_ranges" in d:
+        why = _ranges(d["output_ranges"])
+        if why:
+            return why, FIX
+    layout, t = d.get("layout"), d.get("sequence_length", 1)
+    if layout == "NCHW" and t != 1:
+        return "sequence_length %d with single-frame layout NCHW" % t, FIX
+    if layout == "NCHW" and _as_float(d.get("frame_spacing_s", 0.0)) != 0:
+        return "frame_spacing_s %g with single-frame layout NCHW" % _as_float(d["frame_spacing_s"]), FIX
+    if "input_height" in d and "input_width" in d:
+        n = (t if layout == "NTCHW" else 1) * 3 * d["input_height"] * d["input_width"]
+        if n > MAX_IMAGE_ELEMENTS:
+            return "input %d x 3 x %d x %d is %d values, more than %d" % (
+                t if layout == "NTCHW" else 1, d["input_height"], d["input_width"], n, MAX_IMAGE_ELEMENTS), FIX
+    if all(k in d for k in ("value_scale", "mean", "std")):
+        why = _scaling(d["value_scale"], d["mean"], d["std"])
+        if why:
+            return why, FIX
+    return "", ""
+
+
+# (key, check of its value alone), in the order they are reported.
+_CHECKS: List[Tuple[str, Callable[[Any], str]]] = [
+    ("architecture", lambda v: "" if isinstance(v, str) and 0 < len(v) <= 100 else
+     "architecture is %s, expected a name such as cil" % _show(v)),
+    ("arch_config", lambda v: "" if isinstance(v, Mapping) and all(isinstance(k, str) for k in v) else
+     "arch_config is %s, expected an object" % _show(v)),
+    ("provenance", lambda v: "" if isinstance(v, Mapping) else "provenance is %s, expected an object" % _show(v)),
+    ("outputs", lambda v: "" if isinstance(v, Mapping) and all(isinstance(x, str) for x in v.values()) else
+     "outputs is %s, expected an object of descriptions" % _show(v)),
+    ("input_height", lambda v: _int_in("input_height", v, 1, MAX_INPUT_SIDE)),
+    ("input_width", lambda v: _int_in("input_width", v, 1, MAX_INPUT_SIDE)),
+    ("channels", lambda v: _int_in("channels", v, 3, 3)),
+    ("channel_order", lambda v: _one_of("channel_order", v, ("RGB", "BGR"))),
+    ("layout", lambda v: _one_of("layout", v, ("NCHW", "NTCHW"))),
+    ("sequence_length", lambda v: _int_in("sequence_length", v, 1, MAX_SEQUENCE_LENGTH)),
+    ("frame_spacing_s", lambda v: "" if _finite(v) and 0.0 <= _as_float(v) < MAX_FRAME_SPACING_S else
+     "frame_spacing_s is %s, expected seconds in [0, %g)" % (_show(v), MAX_FRAME_SPACING_S)),
+    ("value_scale", lambda v: "" if _finite(v) and _as_float(v) > 0 else
+     "value_scale is %s, expected a finite number > 0 (1/255 for pixels in [0, 1])" % _show(v)),
+    ("mean", lambda v: _per_channel("mean", v, positive=False)),
+    ("std", lambda v: _per_channel("std", v, positive=True)),
+    ("speed_norm_mps", lambda v: "" if _finite(v) and SPEED_NORM_RANGE_MPS[0] <= _as_float(v) <= SPEED_NORM_RANGE_MPS[1]
+     else "speed_norm_mps is %s, expected m/s in [%g, %g]" % ((_show(v),) + SPEED_NORM_RANGE_MPS)),
+    ("command_codes", lambda v: _pinned_map("command_codes", v, DEFAULT_COMMAND_CODES,
+                                            "FOLLOW=2, LEFT=3, RIGHT=4, STRAIGHT=5")),
+    ("branch_map", lambda v: _pinned_map("branch_map", v, DEFAULT_BRANCH_MAP,
+                                         "FOLLOW=2->0, LEFT=3->1, RIGHT=4->2, STRAIGHT=5->3")),
+    ("input_names", lambda v: _names("input_names", v, INPUT_NAMES, INPUT_NAMES)),
+    ("output_names", lambda v: _names("output_names", v, OUTPUT_NAMES, NEEDED_OUTPUTS)),
+    ("precision", lambda v: _one_of("precision", v, ("fp32", "fp16", "int8"))),
+]

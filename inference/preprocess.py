@@ -47,9 +47,14 @@ def _affine(meta: ModelMetadata) -> Tuple[np.ndarray, np.ndarray]:
     key = (float(meta.value_scale), tuple(meta.mean), tuple(meta.std))
     got = _AFFINE_CACHE.get(key)
     if got is None:
-        scale = key[0]
-        gain = np.array([scale / float(s) for s in meta.std], np.float32).reshape(3, 1, 1)
-        offset = np.array([float(m) / float(s) for m, s in zip(meta.mean, meta.std)], np.float32).reshape(3, 1, 1)
+        # A metadata document is checked at load (inference.metadata); this guards a ModelMetadata built in code.
+        with np.errstate(all="ignore"):
+            std = np.array(key[2], np.float64)
+            gain = (key[0] / std).astype(np.float32).reshape(3, 1, 1)
+            offset = (np.array(key[1], np.float64) / std).astype(np.float32).reshape(3, 1, 1)
+        if not (np.all(np.isfinite(gain)) and np.all(gain > 0) and np.all(np.isfinite(offset))):
+            raise UserError("model metadata scaling value_scale %r, mean %r, std %r gives zero or non-finite "
+                            "pixels: re-export the model with export-onnx" % key)
         got = _AFFINE_CACHE[key] = (gain, offset)
     return got
 

@@ -32,7 +32,7 @@ from torch import nn
 
 from inference.cliutil import run_cli, setup_logging
 from inference.errors import UserError
-from inference.metadata import ModelMetadata
+from inference.metadata import ModelMetadata, default_output_ranges
 from models.inputs import COMMANDS, example_batch
 from models.onnx_fold import fold_lstm_weights
 from models.onnx_meta import (  # noqa: F401 - re-exported: the export API
@@ -83,7 +83,9 @@ def build_metadata(module: nn.Module, precision: str = "fp32", provenance: Optio
         layout="NCHW" if t == 1 else "NTCHW", sequence_length=t,
         frame_spacing_s=float(getattr(cfg, "frame_spacing_s", 0.0)) if t > 1 else 0.0, value_scale=1.0 / 255.0,
         mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0), speed_norm_mps=float(cfg.speed_norm_mps),
-        input_names=INPUT_NAMES, output_names=OUTPUT_NAMES, precision=precision, provenance=prov)
+        input_names=INPUT_NAMES, output_names=OUTPUT_NAMES,
+        # tanh steer, sigmoid gas and brake (models/common.py); the speed head is in units of speed_norm_mps
+        output_ranges=default_output_ranges(float(cfg.speed_norm_mps)), precision=precision, provenance=prov)
     meta.validate("export")
     return meta
 
