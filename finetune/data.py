@@ -20,10 +20,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
-import cv2
 import numpy as np
 
 from inference.errors import UserError
+from inference.imagefile import ImageRefused, ImageTooLarge, decode_image, read_image_bytes
 from inference.metadata import ModelMetadata
 from inference.preprocess import preprocess
 from inference.recording import LabelRow, RunReader, find_runs
@@ -380,12 +380,19 @@ def _load_run(ref: "GroupRef", col: _Collector, crop: Optional[Tuple[int, int]],
                         t_s=float(row.t_s))
             continue
         try:
-            raw = frame_path.read_bytes()
-        except OSError:
-            col.issue("missing_image", csv_path, line, "%s not found" % frame_path)
+            raw = read_image_bytes(frame_path)
+        except ImageTooLarge as exc:
+            col.issue("corrupt_image", csv_path, line, str(exc))
             continue
-        image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
-        if image is None or image.ndim != 3 or image.shape[2] != 3:
+        except ImageRefused as exc:
+            col.issue("missing_image", csv_path, line, "%s not found or unreadable (%s)" % (frame_path, exc.detail))
+            continue
+        try:
+            image = decode_image(raw, str(frame_path))  # the header's size is checked before decoding
+        except ImageRefused as exc:
+            col.issue("corrupt_image", csv_path, line, str(exc))
+            continue
+        if image.ndim != 3 or image.shape[2] != 3:
             col.issue("corrupt_image", csv_path, line, "%s does not decode as a colour image" % frame_path)
             continue
         col.add(image, crop_top, crop_bottom, raw, row.steer, row.throttle, row.brake, row.speed_mps,

@@ -28,12 +28,18 @@ Sources:
   time stamp; frames further than ``--max-gap-s`` from any input sample are dropped and counted.
 
 Bad rows end the import with one line naming the file and the row (``--on-bad skip`` skips them with a
-warning each). The run is written into a hidden folder next to ``--out`` and renamed into place only when
-complete, so an error never leaves a half-written run; ``--out`` must be new or empty.
+warning each). A source's files must lie inside it: a tub's catalog or image name that is absolute, climbs
+out with ``..`` or is a symlink resolving outside the tub (likewise an image folder's symlinks) is a bad row
+(a catalog: an error), never read. Images are size-checked from their headers before they are decoded
+(``inference.imagefile``). The run is written into a hidden folder next to ``--out``
+(``inference.recording.partial_run_path``) and renamed into place only when complete, so neither an error
+nor a kill leaves a run that ``find_runs`` would read; the next import to the same ``--out`` removes what a
+killed one left. ``--out`` must be new or empty.
 """
 import argparse
 import bisect
 import csv
+import glob
 import json
 import logging
 import math
@@ -47,7 +53,8 @@ import cv2
 import numpy as np
 
 from inference.errors import UserError
-from inference.recording import LabelRow, RunWriter
+from inference.imagefile import ImageRefused, decode_image, read_image_bytes, size_problem
+from inference.recording import LabelRow, RunWriter, partial_run_path, partial_run_pid
 from inference.types import CommandCode
 
 log = logging.getLogger(__name__)
@@ -101,11 +108,19 @@ class _Rows:
         self.skipped += 1
 
 
+def _short(value) -> str:
+    """repr of a value read from a file, cut to fit an error line."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 def _number(text, name: str, where: str, lo: float = -math.inf, hi: float = math.inf) -> float:
     try:
+        if isinstance(text, bool):
+            raise TypeError
         v = float(text)
-    except (TypeError, ValueError):
-        raise BadRow(where, "%s %r is not a number" % (name, text)) from None
+    except (TypeError, ValueError, OverflowError):  # OverflowError: a JSON integer beyond a float's range
+        raise BadRow(where, "%s %s is not a number" % (name, _short(text))) from None
     if not math.isfinite(v):
         raise BadRow(where, "%s is %r" % (name, text))
     if not lo <= v <= hi:
@@ -132,6 +147,36 @@ def _split_throttle(throttle: float, brake: float) -> Tuple[float, float]:
 
 # -- Donkeycar tub v2 ------------------------------------------------------------------------------------
 
+def _inside(root_real: str, base: Path, name) -> Tuple[Optional[Path], str]:
+    """(``base / name`` with every symlink resolved, "") when ``name`` is a relative file name whose real path
+    lies inside the folder whose real path is ``root_real``; else (None, why, for an error line)."""
+    if not isinstance(name, str) or not name:
+        return None, "is not a file name"
+    if any(ord(c) < 32 for c in name):
+        return None, "contains a control character (NUL, newline, ...)"
+    if os.path.isabs(name):
+        return None, "is an absolute path"
+    try:
+        real = os.path.realpath(str(base / name))
+    except (ValueError, OSError):  # a name the file system cannot encode (lone surrogates), a symlink loop
+        return None, "is not a valid file name"
+    if real != root_real and not real.startswith(root_real.rstrip(os.sep) + os.sep):
+        return None, "resolves to %s, outside %s" % (real, root_real)
+    return Path(real), ""
+
+
+def _index_value(value) -> Optional[int]:
+    """A record index read from JSON: an integer (3 or 3.0), else None."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return value
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return None
+
+
+
 def _json_lines(path: Path) -> List[Tuple[int, str]]:
     """(line number, text) of the non-empty lines; a last line without its newline (killed writer) is left out."""
     try:
@@ -148,9 +193,12 @@ def _json_lines(path: Path) -> List[Tuple[int, str]]:
     return [(n, ln) for n, ln in enumerate(lines[:-1], start=1) if ln.strip()]
 
 
-def _tub_manifest(tub: Path) -> Dict:
+def _tub_manifest(tub: Path, tub_real: str) -> Dict:
     path = tub / "manifest.json"
-    lines = [ln for _, ln in _json_lines(path)]
+    real, why = _inside(tub_real, tub, "manifest.json")
+    if real is None:
+        raise UserError("%s %s: a tub's files must lie inside it; copy the real tub" % (path, why))
+    lines = [ln for _, ln in _json_lines(real)]
     if len(lines) < 5:
         raise UserError("%s: %d lines, a tub v2 manifest has 5 (inputs, types, metadata, manifest metadata, "
                         "catalogs): is this a Donkeycar tub?" % (path, len(lines)))
@@ -158,69 +206,102 @@ def _tub_manifest(tub: Path) -> Dict:
     for n, text in enumerate(lines[:5], start=1):
         try:
             parsed.append(json.loads(text))
-        except ValueError as exc:
-            raise UserError("%s:%d: not valid JSON (%s): restore the manifest" % (path, n, exc)) from None
+        except (ValueError, RecursionError) as exc:  # RecursionError: nesting too deep to parse
+            raise UserError("%s:%d: not valid JSON (%s): restore the manifest" % (
+                path, n, "nested too deep to parse" if isinstance(exc, RecursionError) else exc)) from None
     inputs, types, catalogs = parsed[0], parsed[1], parsed[4]
     if not (isinstance(inputs, list) and isinstance(types, list) and len(inputs) == len(types)):
         raise UserError("%s:1-2: inputs and types must be JSON lists of the same length" % path)
     if not isinstance(catalogs, dict) or not isinstance(catalogs.get("paths"), list):
         raise UserError("%s:5: catalog metadata lacks 'paths': is this a Donkeycar tub v2?" % path)
+    bad_input = next((k for k in inputs if not isinstance(k, str)), None)
+    if bad_input is not None:
+        raise UserError("%s:1: input %s is not a name (a string): restore the manifest" % (path, _short(bad_input)))
+    deleted_raw = catalogs.get("deleted_indexes")
+    deleted_list = [] if deleted_raw is None else deleted_raw
+    if not isinstance(deleted_list, list):
+        raise UserError("%s:5: deleted_indexes %s is not a list of record indexes: restore the manifest"
+                        % (path, _short(deleted_raw)))
+    deleted = set()
+    for value in deleted_list:
+        index = _index_value(value)
+        if index is None:
+            raise UserError("%s:5: deleted_indexes holds %s, not a record index (an integer): restore the manifest"
+                            % (path, _short(value)))
+        deleted.add(index)
+    catalog_files = []
+    for name in catalogs["paths"]:
+        real, why = _inside(tub_real, tub, name)
+        if real is None:
+            raise UserError("%s:5: catalog path %s %s: a tub lists only its own catalog files; restore the "
+                            "manifest" % (path, _short(name), why))
+        catalog_files.append((name, real))
     image_keys = [k for k, t in zip(inputs, types) if t == "image_array"]
     for key in (TUB_ANGLE, TUB_THROTTLE):
         if key not in inputs:
             raise UserError("%s:1: the tub does not record %s (inputs: %s)" % (path, key, ", ".join(map(str, inputs))))
     if not image_keys:
         raise UserError("%s:2: the tub records no image_array input: nothing to import" % path)
-    return {"image_key": image_keys[0], "paths": [str(p) for p in catalogs["paths"]],
-            "deleted": set(int(i) for i in catalogs.get("deleted_indexes") or []), "inputs": inputs,
+    return {"image_key": image_keys[0], "paths": catalog_files, "deleted": deleted, "inputs": inputs,
             "metadata": parsed[2] if isinstance(parsed[2], dict) else {}}
 
 
 def tub_samples(tub: Path, rows: _Rows) -> Iterator[Tuple[Sample, Path]]:
-    man = _tub_manifest(tub)
+    """(sample, real path of its image) per record; nothing outside the tub is read or yielded."""
+    tub_real = os.path.realpath(str(tub))
+    man = _tub_manifest(tub, tub_real)
     speed_key = next((k for k in TUB_SPEED_KEYS if k in man["inputs"]), None)
     if speed_key is None:
         log.warning("%s records no speed (%s): speed_mps is 0 in the run", tub, " or ".join(TUB_SPEED_KEYS))
     t0 = None
     deleted = 0
-    for name in man["paths"]:
+    for name, real in man["paths"]:
         cat = tub / name
-        if not cat.is_file():
+        if not real.is_file():
             raise UserError("%s: listed in %s but missing: copy the whole tub" % (cat, tub / "manifest.json"))
         if not (tub / (Path(name).stem + ".catalog_manifest")).is_file():
             log.warning("%s: its .catalog_manifest is missing (Donkeycar needs it; this reader does not)", cat)
-        for n, text in _json_lines(cat):
+        for n, text in _json_lines(real):
             where = "%s:%d" % (cat, n)
             try:
                 rec = json.loads(text)
                 if not isinstance(rec, dict):
                     raise BadRow(where, "not a JSON object")
-            except ValueError as exc:
-                rows.bad(where, "not valid JSON (%s)" % exc)
+            except (ValueError, RecursionError) as exc:  # RecursionError: nesting too deep to parse
+                rows.bad(where, "not valid JSON (%s)" % (
+                    "nested too deep to parse" if isinstance(exc, RecursionError) else exc))
                 continue
             except BadRow as exc:
                 rows.bad(exc.where, exc.detail)
                 continue
-            if int(rec.get("_index", -1)) in man["deleted"]:
-                deleted += 1
-                continue
             try:
-                ts = _number(rec.get("_timestamp_ms"), "_timestamp_ms", where)
+                if "_index" in rec:
+                    index = _index_value(rec["_index"])
+                    if index is None:
+                        raise BadRow(where, "_index %s is not a record index (an integer)" % _short(rec["_index"]))
+                    if index in man["deleted"]:
+                        deleted += 1
+                        continue
+                # Milliseconds since 1970; the bound keeps the differences below finite (1e16 ms: year 318857).
+                ts = _number(rec.get("_timestamp_ms"), "_timestamp_ms", where, 0, 1e16)
                 t0 = ts if t0 is None else t0
                 throttle, brake = _split_throttle(_number(rec.get(TUB_THROTTLE), TUB_THROTTLE, where, -1, 1), 0.0)
-                mode = str(rec.get(TUB_MODE, "user"))
-                if mode not in TUB_MODE_SOURCE:
-                    raise BadRow(where, "%s %r is not one of %s" % (TUB_MODE, mode, ", ".join(TUB_MODE_SOURCE)))
+                mode = rec.get(TUB_MODE, "user")
+                if not isinstance(mode, str) or mode not in TUB_MODE_SOURCE:
+                    raise BadRow(where, "%s %s is not one of %s" % (TUB_MODE, _short(mode), ", ".join(TUB_MODE_SOURCE)))
                 image = rec.get(man["image_key"])
                 if not isinstance(image, str) or not image:
                     raise BadRow(where, "no image file under %s" % man["image_key"])
+                image_path, why = _inside(tub_real, tub / "images", image)
+                if image_path is None:
+                    raise BadRow(where, "image %s %s: a tub's images must lie inside it" % (_short(image), why))
                 speed = _number(rec[speed_key], speed_key, where, 0, 100) if speed_key and speed_key in rec else 0.0
                 s = Sample(where, (ts - t0) / 1000.0, _number(rec.get(TUB_ANGLE), TUB_ANGLE, where, -1, 1),
                            throttle, brake, speed, None, TUB_MODE_SOURCE[mode])
             except BadRow as exc:
                 rows.bad(exc.where, exc.detail)
                 continue
-            yield s, tub / "images" / image
+            yield s, image_path
     if deleted:
         log.info("%s: %d deleted records left out", tub, deleted)
 
@@ -295,6 +376,7 @@ def _find_csv(folder: Path, given: Optional[str]) -> Path:
 
 def folder_samples(folder: Path, csv_path: Path, rows: _Rows, fps: float) -> Iterator[Tuple[Sample, Path]]:
     _, records = _read_csv(csv_path, "folder")
+    folder_real = os.path.realpath(str(folder))
     images = {p.name: p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES}
     by_number: Dict[int, Path] = {}
     for p in images.values():
@@ -311,10 +393,13 @@ def folder_samples(folder: Path, csv_path: Path, rows: _Rows, fps: float) -> Ite
                 image = by_number.get(int(name))
             if image is None:
                 raise BadRow(s.where, "frame %r: no such image in %s" % (name, folder))
+            real, why = _inside(folder_real, folder, image.name)
+            if real is None:
+                raise BadRow(s.where, "image %s %s: the images must lie inside the folder" % (image.name, why))
         except BadRow as exc:
             rows.bad(exc.where, exc.detail)
             continue
-        yield s, image
+        yield s, real
 
 
 # -- video -----------------------------------------------------------------------------------------------
@@ -406,6 +491,10 @@ def video_samples(video: Path, track: List[Sample], fixes: List[Sample], offset_
     if not cap.isOpened():
         raise UserError("%s: OpenCV cannot open this video: convert it to MP4 (H.264) or give a folder of images"
                         % video)
+    problem = size_problem(int(cap.get(cv2.CAP_PROP_FRAME_WIDTH) or 0), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT) or 0))
+    if problem:
+        cap.release()
+        raise UserError("%s: its frames are %s" % (video, problem))
     fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
     inputs, gps = _Track(track, max_gap_s), _Track(fixes, max_gap_s * 4)
     k = 0
@@ -445,10 +534,26 @@ def _claim_out(out: Path) -> Path:
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError("--out %s: cannot create its folder (%s)" % (out, exc.strerror or exc)) from None
-    tmp = out.parent / (".%s.importing-%d" % (out.name, os.getpid()))
-    if tmp.exists():
-        shutil.rmtree(str(tmp))
-    return tmp
+    for old in sorted(out.parent.glob(".%s.importing-*" % glob.escape(out.name))):
+        pid = partial_run_pid(old)
+        if pid is None or old != partial_run_path(out, pid) or not old.is_dir():
+            continue
+        if pid != os.getpid() and _alive(pid):
+            raise UserError("--out %s: another finetune import (pid %d) is writing it into %s: wait for it to "
+                            "finish, or delete that folder if no import is running" % (out, pid, old))
+        log.warning("removed %s, the partial run an interrupted import (pid %d) left", old, pid)
+        shutil.rmtree(str(old))
+    return partial_run_path(out, os.getpid())
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # PermissionError: it exists, another user's
+        return True
+    return True
 
 
 def write_run(out: Path, items: Iterator[Tuple[Sample, object]], meta_extra: Dict, crop: Tuple[int, int],
@@ -463,12 +568,10 @@ def write_run(out: Path, items: Iterator[Tuple[Sample, object]], meta_extra: Dic
             jpeg = None
             if isinstance(image, Path):
                 try:
-                    raw = image.read_bytes()
-                except OSError:
-                    raw = b""
-                img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
-                if img is None:
-                    rows.bad(s.where, "image %s is missing or does not decode" % image)
+                    raw = read_image_bytes(image)
+                    img = decode_image(raw, str(image))
+                except ImageRefused as exc:  # missing, not a regular file, damaged, or a header claiming too much
+                    rows.bad(s.where, "image %s" % exc)
                     continue
                 if image.suffix.lower() in (".jpg", ".jpeg") and raw[:2] == b"\xff\xd8":
                     jpeg = raw  # kept byte for byte: no second lossy encode

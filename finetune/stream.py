@@ -19,10 +19,10 @@ import os
 from collections import OrderedDict
 from typing import Dict, List, Sequence, Tuple
 
-import cv2
 import numpy as np
 
 from inference.errors import UserError
+from inference.imagefile import ImageRefused, ImageTooLarge, read_image
 from inference.metadata import ModelMetadata
 from inference.preprocess import crop_rows, resize_area
 from inference.recording import FRAME_NAME
@@ -126,14 +126,17 @@ class LazyImages:
         return h
 
     def _decode(self, f: int, row: int):
-        """uint8 (H, W, 3) in the model's channel order, or None when the frame is unreadable."""
+        """uint8 (H, W, 3) in the model's channel order, or None when the frame is unreadable. A frame whose
+        header claims more pixels than inference.imagefile allows is a StreamError (not decoded, not replaced)."""
         try:
             if self.kinds[f] == KIND_H5:
                 rgb = np.asarray(self._h5(f)[row])
                 bgr = rgb[:, :, ::-1]  # CARLA files are RGB; the crop/resize path takes camera BGR
             else:
-                bgr = cv2.imread(os.path.join(self.files[f], "frames", FRAME_NAME % row), cv2.IMREAD_COLOR)
-        except (OSError, ValueError, IndexError):
+                bgr = read_image(os.path.join(self.files[f], "frames", FRAME_NAME % row))
+        except ImageTooLarge as exc:
+            raise StreamError("%s: leave the run out of --data or re-record it" % exc) from None
+        except (ImageRefused, OSError, ValueError, IndexError):
             return None
         if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3:
             return None

@@ -36,6 +36,7 @@ import numpy as np
 
 from firmware_bridge.errors import UserError
 from inference.config import CameraConfig
+from inference.imagefile import MAX_FILE_BYTES, ImageRefused, decode_image, read_image, size_problem
 from inference.interfaces import PrepareHook
 from inference.types import Frame, PreparedFrame
 
@@ -276,6 +277,12 @@ class OpenCVSource(CameraSource):
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.cfg.height)
             cap.set(cv2.CAP_PROP_FPS, self.cfg.fps)
             cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # the driver's queue would otherwise add frames of latency
+        # The size the backend reports (0 while unknown, e.g. a pipeline before its first buffer), checked
+        # before frames are read: each would cost its full decode (inference.imagefile).
+        problem = size_problem(int(cap.get(cv2.CAP_PROP_FRAME_WIDTH) or 0), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT) or 0))
+        if problem:
+            cap.release()
+            raise OSError(f"its frames are {problem}")
         self._cap = cap
 
     def _read(self) -> Optional[Tuple[np.ndarray, int]]:
@@ -325,9 +332,10 @@ class FolderSource(CameraSource):
         while self._index < len(self._files):
             p = self._files[self._index]
             self._index += 1
-            image = cv2.imread(str(p), cv2.IMREAD_COLOR)
-            if image is None:
-                log.warning("camera %s: %s is not a readable image: skipped", self.uri, p.name)
+            try:
+                image = read_image(p)
+            except ImageRefused as exc:
+                log.warning("camera %s: %s: %s: skipped", self.uri, p.name, exc.detail)
                 self.unreadable += 1
                 continue
             self._pacer.wait()
@@ -349,6 +357,7 @@ class MjpegSource(CameraSource):
         self._marker = b""
         self._at_part = False  # the boundary line of the next part was already consumed
         self.bad_parts = 0
+        self._warned_refused = False
 
     def _open(self) -> None:
         try:
@@ -373,9 +382,13 @@ class MjpegSource(CameraSource):
             if part is None:
                 return None
             headers, data = part
-            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
-            if image is None:
+            try:
+                image = decode_image(data, f"camera {self.uri}: part {self.bad_parts + self.frames}")
+            except ImageRefused as exc:
                 self.bad_parts += 1
+                # Once as a warning (it names the reason, e.g. the size a part claims), then at debug level.
+                (log.debug if self._warned_refused else log.warning)("%s: skipped", exc)
+                self._warned_refused = True
                 continue
             return image, self._source_time_ns(headers.get(TIMESTAMP_HEADER))
         return None
@@ -418,10 +431,14 @@ class MjpegSource(CameraSource):
                 headers[k.strip().lower()] = v.strip()
         length = headers.get("content-length")
         if length is not None and length.isdigit():
+            if int(length) > MAX_FILE_BYTES:
+                raise OSError(f"a part of Content-Length {length}, more than the {MAX_FILE_BYTES >> 20} MB "
+                              "any image this reads may have")
             data = _read_exact(resp, int(length))
             return (headers, data) if data is not None else None
         # No length: everything up to the next boundary line is the JPEG.
         chunks = []
+        size = 0
         while True:
             line = resp.readline(1 << 20)
             if not line:
@@ -430,6 +447,9 @@ class MjpegSource(CameraSource):
                 self._at_part = True
                 break
             chunks.append(line)
+            size += len(line)
+            if size > MAX_FILE_BYTES:
+                raise OSError(f"a part of more than {MAX_FILE_BYTES >> 20} MB without a boundary")
         data = b"".join(chunks)
         if data.endswith(b"\r\n"):
             data = data[:-2]

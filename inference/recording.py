@@ -10,6 +10,10 @@ Crash safety: each frame's JPEG is written under a temporary name and renamed in
 its row is appended, and the row is flushed at once, so a killed process loses at most the frame
 it was writing and a row never names a missing image. An existing non-empty folder is never
 overwritten: the writer starts ``ROOT/run_NNN`` (the next free number) inside it instead.
+
+A run that is written elsewhere and renamed into place when complete (``finetune import``) is written into
+``partial_run_path(out, pid)``, a hidden sibling; ``find_runs`` never returns such a folder (one left by a
+killed import is named in a warning), and the next import to the same ``out`` removes it.
 """
 import csv
 import dataclasses
@@ -28,6 +32,7 @@ import cv2
 import numpy as np
 
 from firmware_bridge.errors import UserError
+from inference.imagefile import ImageRefused, ImageTooLarge, read_image
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +44,8 @@ FRAME_NAME = "%06d.jpg"
 # 90 keeps 200x88 crops of a 640x480 frame visually lossless at ~25 kB/frame; 30 Hz is ~0.75 MB/s on the SD card.
 DEFAULT_JPEG_QUALITY = 90
 _RUN_DIR = re.compile(r"^run_(\d{3,})$")
+# ``.OUT.importing-PID``: a run being written by process PID, renamed to OUT when complete.
+_PARTIAL_DIR = re.compile(r"^\.(.+)\.importing-(\d+)$")
 
 NAN = float("nan")
 
@@ -205,6 +212,17 @@ def is_run(path: Path) -> bool:
     return (path / "labels.csv").is_file() and (path / "meta.json").is_file()
 
 
+def partial_run_path(out: Path, pid: int) -> Path:
+    """Where process ``pid`` writes the run that becomes ``out`` once it is complete."""
+    return out.parent / (".%s.importing-%d" % (out.name, pid))
+
+
+def partial_run_pid(path: Path) -> Optional[int]:
+    """The writer's pid when ``path`` is a partial run's folder (``partial_run_path``), else None."""
+    m = _PARTIAL_DIR.match(path.name)
+    return int(m.group(2)) if m else None
+
+
 class RunReader:
     """Read one recorded run. A last row cut short by a crash is dropped with a warning."""
 
@@ -254,11 +272,15 @@ class RunReader:
         return self.path / "frames" / (FRAME_NAME % int(frame))
 
     def image(self, frame: int) -> np.ndarray:
+        """The frame, BGR; a UserError naming the file when it is missing, unreadable or too large to decode."""
         p = self.frame_path(frame)
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if img is None:
-            raise UserError(f"{p}: missing or unreadable frame: re-record or drop its row from labels.csv")
-        return img
+        try:
+            return read_image(p)
+        except ImageTooLarge:
+            raise
+        except ImageRefused as exc:
+            raise UserError(f"{p}: missing or unreadable frame ({exc.detail}): re-record or drop its row from "
+                            "labels.csv") from None
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -271,10 +293,20 @@ def find_runs(paths: Iterable[Union[str, Path]]) -> List[Path]:
         p = Path(item).expanduser()
         if not p.exists():
             raise UserError(f"{p}: no such folder: give a recorded run or a folder of runs")
+        if partial_run_pid(p) is not None:
+            raise UserError(f"{p}: the partial run of a `finetune import` that has not finished (running or "
+                            "killed): give the run it becomes; if no import is running, delete it and import again")
         if is_run(p):
             found.append(p)
             continue
-        inner = sorted(q.parent for q in p.rglob("labels.csv") if is_run(q.parent))
+        inner = []
+        for q in sorted(q.parent for q in p.rglob("labels.csv") if is_run(q.parent)):
+            if partial_run_pid(q) is not None:
+                log.warning("%s: skipped, the partial run of a `finetune import` that has not finished (pid %d, "
+                            "running or killed): if none is running, delete it or import to %s again", q,
+                            partial_run_pid(q), q.parent / _PARTIAL_DIR.match(q.name).group(1))
+                continue
+            inner.append(q)
         if not inner:
             raise UserError(f"{p}: contains no recorded runs (folders with labels.csv and meta.json)")
         found.extend(inner)

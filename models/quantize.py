@@ -41,11 +41,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Union
 
-import cv2
 import numpy as np
 import onnx
 
 from inference.errors import UserError
+from inference.imagefile import ImageRefused, ImageTooLarge, read_image
 from inference.metadata import ModelMetadata
 from inference.preprocess import preprocess
 from inference.types import CommandCode
@@ -115,9 +115,12 @@ def load_samples(calib_dir: Union[str, Path], meta: ModelMetadata) -> List[List[
         files = sorted((calib_dir / "frames").glob("*.jpg")) or sorted(calib_dir.glob("*.jpg"))
         imgs = []
         for f in files:
-            bgr = cv2.imread(str(f), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise UserError("%s: unreadable image: remove it or re-record" % f)
+            try:
+                bgr = read_image(f)  # the header's size is checked before decoding
+            except ImageTooLarge:
+                raise
+            except ImageRefused as exc:
+                raise UserError("%s: unreadable image (%s): remove it or re-record" % (f, exc.detail)) from None
             imgs.append(preprocess(bgr, meta))
         runs.append(_run_samples(imgs, [0.0] * len(imgs), [int(CommandCode.FOLLOW)] * len(imgs), t))
     runs = [r for r in runs if r]

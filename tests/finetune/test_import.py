@@ -1,6 +1,5 @@
 """``finetune import``: a Donkeycar tub written in the tub v2 layout, an image folder + CSV, a video + CSV and a
 video + tlog become recorded runs; bad input is one line naming file and row; the imports fine-tune end to end."""
-import json
 import math
 import struct
 from pathlib import Path
@@ -8,43 +7,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from ft_synth import synth_image
+from ft_synth import synth_image, write_tub_v2
 
 from finetune.cli import main as cli_main
 from inference.recording import RunReader
 
 H, W = 120, 160
-
-
-def write_tub_v2(tub: Path, records, max_len: int = 10, deleted=(), rng=None) -> Path:
-    """A tub as Donkeycar's TubWriter leaves it (datastore_v2 layout): manifest.json of five JSON lines,
-    catalog_N.catalog of JSON lines with sorted keys (max_len records each), catalog_N.catalog_manifest with
-    the line lengths, images/<index>_cam_image_array_.jpg. ``records``: (angle, throttle, mode) per record."""
-    rng = rng or np.random.default_rng(0)
-    (tub / "images").mkdir(parents=True)
-    inputs = ["cam/image_array", "user/angle", "user/throttle", "user/mode"]
-    types = ["image_array", "float", "float", "str"]
-    paths, lines = [], {}
-    for i, (angle, throttle, mode) in enumerate(records):
-        name = "%d_cam_image_array_.jpg" % i
-        cv2.imwrite(str(tub / "images" / name), synth_image(angle, rng, H, W))
-        rec = {"cam/image_array": name, "user/angle": angle, "user/throttle": throttle, "user/mode": mode,
-               "_timestamp_ms": 1700000000000 + 50 * i, "_index": i, "_session_id": "25-01-01_0"}
-        cat = "catalog_%d.catalog" % (i // max_len)
-        if cat not in lines:
-            paths.append(cat)
-            lines[cat] = []
-        lines[cat].append(json.dumps(rec, allow_nan=False, sort_keys=True) + "\n")
-    for k, cat in enumerate(paths):
-        (tub / cat).write_text("".join(lines[cat]))
-        man = {"created_at": 1700000000.0, "line_lengths": [len(x) for x in lines[cat]],
-               "path": "catalog_%d.catalog_manifest" % k, "start_index": k * max_len}
-        (tub / ("catalog_%d.catalog_manifest" % k)).write_text(json.dumps(man, allow_nan=False, sort_keys=True) + "\n")
-    catalogs = {"paths": paths, "current_index": len(records), "max_len": max_len, "deleted_indexes": list(deleted)}
-    (tub / "manifest.json").write_text("\n".join([json.dumps(inputs), json.dumps(types), json.dumps({}),
-                                                  json.dumps({"created_at": 1700000000.0}),
-                                                  json.dumps(catalogs)]) + "\n")
-    return tub
 
 
 def _tub_records(n=25):
