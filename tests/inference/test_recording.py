@@ -141,3 +141,26 @@ def test_recording_survives_sigkill(tmp_path, root):
     for r in rows:  # every row's frame is a complete, decodable JPEG
         assert rd.image(r.frame).shape == (240, 320, 3)
     assert json.loads((out / "meta.json").read_text())["vehicle"] == "sim"
+
+
+def test_a_frame_claiming_65000_px_is_one_line_naming_it_not_a_decode(tmp_path):
+    from image_bombs import jpeg_claiming
+
+    w = RunWriter(tmp_path / "r", camera={"width": 64, "height": 48}, vehicle="sim")
+    w.write(_img(10), LabelRow())
+    w.close()
+    (w.path / "frames" / "000000.jpg").write_bytes(jpeg_claiming(65000, 65000))
+    with pytest.raises(UserError) as exc:
+        RunReader(w.path).image(0)
+    assert "000000.jpg" in str(exc.value) and "65000x65000 px" in str(exc.value)
+
+
+def test_find_runs_skips_the_partial_run_of_an_unfinished_import(tmp_path, caplog):
+    done = RunWriter(tmp_path / "runs" / "run_000", camera={}, vehicle="sim")
+    done.close()
+    partial = RunWriter(tmp_path / "runs" / ".run_001.importing-4242", camera={}, vehicle="sim")
+    partial.write(_img(1), LabelRow())  # what `finetune import` killed with SIGKILL leaves: not closed
+    assert find_runs([tmp_path / "runs"]) == [done.path]
+    assert any(".run_001.importing-4242" in r.getMessage() for r in caplog.records)
+    with pytest.raises(UserError, match="partial run"):
+        find_runs([partial.path])
