@@ -283,7 +283,7 @@ def _problem(d: Mapping[str, Any]) -> Tuple[str, str]:
         if not _is_int(v) or v < 1:
             return "schema_version %s is not a version number (1, 2, ...)" % _show(v), FIX
         if v > SCHEMA_VERSION:
-            return ("schema_version %d is newer than this runtime understands (%d)" % (v, SCHEMA_VERSION),
+            return ("schema_version %s is newer than this runtime understands (%d)" % (_show(v), SCHEMA_VERSION),
                     "update branchpilot")
     for name, check in _CHECKS:
         if name in d:
