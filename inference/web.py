@@ -12,17 +12,36 @@ Threads, and what the drive loop pays:
 
 Read-only: only GET and HEAD; nothing here reaches the link. Binds to localhost unless told otherwise.
 Runs on the truck's Python 3.8 with the core dependencies (stdlib http.server, numpy, cv2).
+
+Hostile clients (this server and the labelling page's, ``finetune.labelweb``, share ``make_server`` and
+``StaticHandler``):
+  * Host and Origin: a request is answered only when its ``Host`` names this server (``HostRule``), so a
+    DNS-rebinding page (``Host: attacker.example``) gets 403. Bound to a loopback address: that address,
+    ``localhost``, ``127.0.0.1`` and ``[::1]``. Bound to a given address or name: that one and this
+    machine's names (``hostname``, ``hostname.local``). Bound to every interface (``0.0.0.0``, ``::``):
+    any IP address (an address in the URL cannot be rebound), ``localhost`` and this machine's names, so
+    ``http://truck.local:8080/`` works from the LAN. The port is not compared (an SSH tunnel changes it).
+    An ``Origin`` (or, on a POST without one, a ``Referer``) must be ``http://`` + that same Host.
+  * Slow or silent clients: each connection's request line and headers must arrive within
+    ``HEADER_TIMEOUT_S`` (a body within ``BODY_TIMEOUT_S`` of its headers; a response that the client stops
+    reading is dropped after ``WRITE_TIMEOUT_S``), and at most ``MAX_CONNECTIONS`` are served at once: the
+    rest get 503 at once, without a thread. Half-open or trickling sockets hold a thread for seconds, never
+    longer, and never more than ``MAX_CONNECTIONS`` threads.
 """
+import io
+import ipaddress
 import json
 import logging
 import math
+import socket
 import sys
 import threading
 import time
 from collections import deque
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import Any, Callable, Deque, Dict, List, Optional, Tuple
+from typing import Any, Callable, Deque, Dict, FrozenSet, List, Optional, Tuple
+from urllib.parse import urlsplit
 
 from firmware_bridge.errors import UserError
 from inference.config import VehicleConfig
@@ -48,6 +67,22 @@ FRAME_MAX_W = 480
 JPEG_QUALITY = 75
 # Steps kept for the aggregator if it falls behind (2 s at 30 Hz; each holds its frame: <= ~60 MB at 640x480).
 INBOX = 64
+# A request line and its headers must arrive within this long of the connection opening (or of the last
+# response, on a kept-alive connection): a browser sends them in one packet, so this only ever closes
+# idle kept-alive sockets (the browser opens a new one) and silent or trickling ones (slowloris).
+HEADER_TIMEOUT_S = 5.0
+# A request body (the label page's save: ~1 MB for 100k frames) must arrive within this long of its headers.
+BODY_TIMEOUT_S = 10.0
+# A client that stops reading a response is dropped after this long (a 20 kB frame takes ms on Wi-Fi).
+WRITE_TIMEOUT_S = 10.0
+# A connection closed while its client may still be sending (a refused request's unread body) is read and
+# dropped for up to this long and DRAIN_BYTES first: a close on unread data is a TCP reset, which can
+# destroy the answer before the client reads it.
+DRAIN_S = 1.0
+DRAIN_BYTES = 16 << 20
+# Connections served at once; more are answered 503 and closed without a thread. A browser opens at most 6
+# per host, so this is ten pages, and 50 half-open sockets leave room for the real one.
+MAX_CONNECTIONS = 64
 
 
 def parse_address(text: str, what: str = "--web") -> Tuple[str, int]:
@@ -89,14 +124,130 @@ def _pcts(values: List[float]) -> Dict[str, Optional[float]]:
     return {"p50": round(q(0.50), 3), "p99": round(q(0.99), 3)}
 
 
+def _host_of(netloc: str) -> Optional[str]:
+    """``name:port``, ``[v6]:port`` or ``name`` -> the name, lower case, without brackets or a trailing dot;
+    None when it is not a host[:port] at all."""
+    if not netloc or any(c in netloc for c in "/?#@\\ \t\r\n"):
+        return None
+    try:
+        parts = urlsplit("//" + netloc)
+        parts.port  # noqa: B018 - raises ValueError on a port that is not a number in 0..65535
+    except ValueError:
+        return None
+    name = (parts.hostname or "").rstrip(".")
+    return name or None
+
+
+def _ip(name: str) -> Optional[Any]:
+    try:
+        return ipaddress.ip_address(name.partition("%")[0])
+    except ValueError:
+        return None
+
+
+def machine_names(hostname: Optional[str] = None) -> FrozenSet[str]:
+    """This machine's own names: ``hostname`` (``socket.gethostname()`` unless given), its first label and
+    its mDNS name ``label.local``; no DNS lookup (a truck without a network must not wait on a resolver)."""
+    name = (socket.gethostname() if hostname is None else hostname).lower().rstrip(".")
+    if not name:
+        return frozenset()
+    short = name.split(".")[0]
+    return frozenset({name, short, short + ".local"})
+
+
+class HostRule:
+    """Which names in a request's Host header this server answers to (the module docstring has the rule)."""
+
+    LOOPBACK = frozenset({"localhost", "127.0.0.1", "::1"})
+
+    def __init__(self, bound: str, hostname: Optional[str] = None) -> None:
+        b = self.bound = bound.strip("[]").lower().rstrip(".")
+        ip = _ip(b) if b else None
+        self.any_ip = b in ("", "0.0.0.0", "::")
+        self.loopback = b == "localhost" or (ip is not None and ip.is_loopback)
+        allowed = {b} if b and not self.any_ip else set()
+        if self.loopback or self.any_ip:
+            allowed |= self.LOOPBACK
+        if not self.loopback:
+            allowed |= machine_names(hostname)
+        self.names = frozenset(allowed)
+
+    def allows(self, host: str) -> bool:
+        if host in self.names:
+            return True
+        return self.any_ip and _ip(host) is not None
+
+    def hint(self, port: int) -> str:
+        """How to open the page so that it is allowed."""
+        names = sorted(self.names, key=lambda n: (n != self.bound, _ip(n) is not None, n))
+        if self.any_ip:
+            names = [n for n in names if _ip(n) is None]
+        urls = ["http://%s:%d/" % ("[%s]" % n if ":" in n else n, port) for n in names]
+        return "open %s%s" % ("it by an IP address of this machine or " if self.any_ip else "", " or ".join(urls))
+
+
+_BUSY = b"the server is busy: too many connections open; try again in a few seconds\n"
+_BUSY_RESPONSE = (b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: %d\r\n"
+                  b"Retry-After: 5\r\nConnection: close\r\n\r\n%s" % (len(_BUSY), _BUSY))
+
+
 class _Server(ThreadingHTTPServer):
+    """ThreadingHTTPServer with at most ``max_connections`` connection threads (the rest get 503 without a
+    thread), a ``HostRule`` for its address, and connection errors logged as one line."""
+
     daemon_threads = True
     allow_reuse_address = True
+    # The listen backlog: socketserver's 5 drops the SYNs of a burst (a page's parallel requests, or a flood)
+    # and the client waits a second to retry; connections past the cap are answered at once anyway.
+    request_queue_size = MAX_CONNECTIONS
+
+    def __init__(self, address: Tuple[str, int], handler: type, max_connections: int = MAX_CONNECTIONS) -> None:
+        super().__init__(address, handler)
+        self.host_rule = HostRule(address[0])
+        self._slots = threading.BoundedSemaphore(max_connections)
+        self.refused_busy = 0
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        if not self._slots.acquire(blocking=False):
+            self._busy(request)
+            return
+        try:
+            threading.Thread(target=self._serve_one, args=(request, client_address), name="web-conn",
+                             daemon=True).start()
+        except RuntimeError:  # no thread to be had: the same answer as a full house
+            self._slots.release()
+            self._busy(request)
+
+    def _serve_one(self, request: Any, client_address: Any) -> None:
+        try:
+            self.process_request_thread(request, client_address)
+        finally:
+            self._slots.release()
+
+    def _busy(self, request: Any) -> None:
+        self.refused_busy += 1
+        try:
+            request.setblocking(False)  # a fresh socket's send buffer takes it; never wait on this client
+            request.send(_BUSY_RESPONSE)
+        except OSError:
+            pass
+        self.shutdown_request(request)
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        exc = sys.exc_info()[1]
+        who = client_address[0] if isinstance(client_address, tuple) and client_address else client_address
+        if isinstance(exc, (ConnectionError, socket.timeout)):
+            log.debug("web: connection from %s dropped: %s", who, exc)
+            return
+        log.error("web: a request from %s failed (%s: %s): the server goes on; run with -v for the traceback",
+                  who, type(exc).__name__, exc)
+        log.debug("web: the failed request's traceback", exc_info=True)
 
 
-def make_server(host: str, port: int, handler: type, what: str = "--web") -> ThreadingHTTPServer:
+def make_server(host: str, port: int, handler: type, what: str = "--web",
+                max_connections: int = MAX_CONNECTIONS) -> ThreadingHTTPServer:
     try:
-        return _Server((host, port), handler)
+        return _Server((host, port), handler, max_connections)
     except OSError as exc:
         raise UserError("%s %s:%d: cannot listen there (%s): pick another port, or 0 for a free one"
                         % (what, host, port, exc.strerror or exc)) from None
@@ -108,14 +259,115 @@ def url_of(server: ThreadingHTTPServer) -> str:
     return "http://%s:%d/" % (shown, port)
 
 
+class _DeadlineReader(io.RawIOBase):
+    """The connection as a raw stream whose reads end at the handler's ``deadline`` (socket.timeout then,
+    which http.server answers by closing): a per-read timeout alone lets a client that sends one byte every
+    few seconds hold its thread for ever."""
+
+    def __init__(self, handler: "StaticHandler") -> None:
+        super().__init__()
+        self._handler = handler
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b: Any) -> int:
+        h = self._handler
+        left = h.deadline - time.monotonic()
+        if left <= 0:
+            raise socket.timeout("the request did not arrive within its time")
+        h.connection.settimeout(left)
+        try:
+            return h.connection.recv_into(b)
+        finally:
+            h.connection.settimeout(h.timeout)  # what writes wait, at most
+
+
 class StaticHandler(BaseHTTPRequestHandler):
-    """GET/HEAD only; subclasses map paths to bytes in ``route()``."""
+    """GET/HEAD only; subclasses map paths to bytes in ``route()``. Refuses requests for another Host or
+    from another Origin (``check_origin``) and reads each request against a deadline."""
 
     server_version = "branchpilot"
     protocol_version = "HTTP/1.1"
+    default_request_version = "HTTP/1.0"  # no HTTP/0.9: every answer, an error too, has a status line
+    timeout = WRITE_TIMEOUT_S  # the socket's timeout outside reads (StreamRequestHandler sets it)
+    deadline = 0.0
+
+    def setup(self) -> None:
+        super().setup()
+        self.rfile.close()  # the plain socket file: reads go through the deadline instead
+        self.rfile = io.BufferedReader(_DeadlineReader(self))
+
+    def handle_one_request(self) -> None:
+        self.deadline = time.monotonic() + HEADER_TIMEOUT_S
+        super().handle_one_request()
+
+    def parse_request(self) -> bool:
+        ok = super().parse_request()
+        self.deadline = time.monotonic() + BODY_TIMEOUT_S
+        if ok and self.command != "POST" and (self.headers.get("Content-Length", "0").strip() not in ("", "0")
+                                              or "Transfer-Encoding" in self.headers):
+            self.close_connection = True  # a body nobody reads must not be taken for the next request
+        return ok
+
+    def finish(self) -> None:
+        super().finish()
+        if self.close_connection:
+            self._drain()
+
+    def _drain(self) -> None:
+        """Say we are done (FIN), then read and drop what the client still sends, until it closes, DRAIN_S
+        or DRAIN_BYTES."""
+        sock = self.connection
+        end = time.monotonic() + DRAIN_S
+        got = 0
+        try:
+            sock.shutdown(socket.SHUT_WR)
+            while got < DRAIN_BYTES:
+                left = end - time.monotonic()
+                if left <= 0:
+                    break
+                sock.settimeout(left)
+                chunk = sock.recv(65536)
+                if not chunk:
+                    break
+                got += len(chunk)
+        except OSError:
+            pass
 
     def log_message(self, fmt: str, *args: Any) -> None:  # noqa: D102 - quiet: debug only
         log.debug("web %s: " + fmt, self.address_string(), *args)
+
+    def _refuse_request(self, status: int, why: str) -> None:
+        self.close_connection = True  # any body is left unread
+        self._send(status, (why + "\n").encode("utf-8", "replace"), "text/plain; charset=utf-8",
+                   self.command == "HEAD")
+
+    def check_origin(self, writing: bool = False) -> bool:
+        """Whether the request's Host names this server and its Origin (on a write without one, Referer) is
+        this same page; if not, a 403 (400 for a missing or doubled Host) has been sent."""
+        hosts = self.headers.get_all("Host") or []
+        if len(hosts) != 1:
+            self._refuse_request(400, "refused: %s Host header: send exactly one"
+                                 % ("no" if not hosts else "more than one"))
+            return False
+        host_hdr = hosts[0].strip()
+        rule = getattr(self.server, "host_rule", None) or HostRule(str(self.server.server_address[0]))
+        name = _host_of(host_hdr)
+        if name is None or not rule.allows(name):
+            self._refuse_request(403, "refused: Host %s is not an address of this server (a page elsewhere "
+                                 "may be rebinding its name to it): %s"
+                                 % (_show(host_hdr), rule.hint(self.server.server_address[1])))
+            return False
+        origins = self.headers.get_all("Origin") or []
+        source, what = (origins[-1], "Origin") if origins else (None, "")
+        if source is None and writing:
+            source, what = self.headers.get("Referer"), "Referer"
+        if len(origins) > 1 or (source is not None and not _same_origin(source, host_hdr)):
+            self._refuse_request(403, "refused: %s %s is not this page (http://%s): save from the page this "
+                                 "server serves" % (what, _show(source), host_hdr))
+            return False
+        return True
 
     def route(self, path: str, query: Dict[str, str]) -> Optional[Tuple[bytes, str]]:  # pragma: no cover
         raise NotImplementedError
@@ -134,19 +386,24 @@ class StaticHandler(BaseHTTPRequestHandler):
         return False
 
     def _send(self, status: int, body: bytes, ctype: str, head: bool = False) -> None:
-        self.send_response(status)
-        self.send_header("Content-Type", ctype)
-        self.send_header("Content-Length", str(len(body)))
-        cache = status == 200 and self.cacheable(self.path.partition("?")[0])
-        self.send_header("Cache-Control", "max-age=3600" if cache else "no-store")
-        self.end_headers()
-        if not head:
-            try:
+        try:
+            self.send_response(status)
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(body)))
+            cache = status == 200 and self.cacheable(self.path.partition("?")[0])
+            self.send_header("Cache-Control", "max-age=3600" if cache else "no-store")
+            if self.close_connection:
+                self.send_header("Connection", "close")
+            self.end_headers()
+            if not head:
                 self.wfile.write(body)
-            except (BrokenPipeError, ConnectionResetError):
-                pass
+        except OSError as exc:  # the client went away or stopped reading (WRITE_TIMEOUT_S)
+            self.close_connection = True
+            log.debug("web %s: response not delivered: %s", self.address_string(), exc)
 
     def _get(self, head: bool) -> None:
+        if not self.check_origin():
+            return
         path, query = self._query()
         try:
             got = self.route(path, query)
@@ -166,9 +423,32 @@ class StaticHandler(BaseHTTPRequestHandler):
         self._get(True)
 
     def _refuse(self) -> None:
-        self._send(405, b"read-only\n", "text/plain")
+        if self.check_origin(writing=True):
+            self._refuse_request(405, "read-only: this server answers GET and HEAD only")
 
     do_POST = do_PUT = do_DELETE = do_PATCH = _refuse  # noqa: N815
+
+
+def _show(value: Optional[str], n: int = 80) -> str:
+    """A client's header value for a message: quoted, control characters escaped, at most ``n`` characters."""
+    text = repr(value if value is not None else "")
+    return text if len(text) <= n else text[:n - 4] + "...'"
+
+
+def _same_origin(source: str, host_hdr: str) -> bool:
+    """Whether an Origin or Referer is ``http://`` + this request's Host (default port 80 either way)."""
+    try:
+        parts = urlsplit(source.strip())
+    except ValueError:
+        return False
+    if parts.scheme.lower() != "http" or parts.username is not None or parts.password is not None:
+        return False
+
+    def norm(netloc: str) -> str:
+        n = netloc.lower()
+        return n[:-3] if n.endswith(":80") else n
+
+    return bool(parts.netloc) and norm(parts.netloc) == norm(host_hdr)
 
 
 def static_file(name: str) -> bytes:
