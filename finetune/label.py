@@ -9,7 +9,8 @@ Frame numbers are the ``frame`` column (the NNNNNN of frames/NNNNNN.jpg). ``--pr
 GPS rows through the same ``inference.route`` follower the truck uses, so a label says what the truck
 would have been told there; rows without a fix get no proposal, and labelled rows are kept unless
 ``--overwrite``. Only the ``command`` cell of changed rows is rewritten; every other byte of labels.csv
-stays as recorded, and the file is replaced atomically (write a temporary file, then rename).
+stays as recorded (line endings included: the recorder's csv writer ends rows with CRLF), and the file is
+replaced atomically (write a temporary file, then rename).
 """
 import argparse
 import csv
@@ -17,6 +18,7 @@ import io
 import logging
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -38,11 +40,29 @@ COMMAND_COLOURS = {"FOLLOW": (80, 200, 80), "LEFT": (220, 120, 40), "RIGHT": (40
                    "STRAIGHT": (200, 80, 200), UNLABELLED: (128, 128, 128)}  # BGR
 
 
+# What ends a line of labels.csv: what the csv module takes for one (not str.splitlines's \v, \f, \x1c..,
+# \u2028, which may sit inside a cell).
+_EOL = re.compile(r"\r\n|\n|\r")
+
+
 @dataclass
 class _Line:
     raw: str  # the line as recorded, without the newline
     cells: Optional[List[str]]  # parsed cells when the row is well formed
     frame: Optional[int]
+    eol: str = "\n"  # the line's own ending, written back as it was
+
+
+def split_lines(text: str) -> List[Tuple[str, str]]:
+    """``text`` as (line, its ending) pairs; the last line's ending is "" when the text does not end one."""
+    out: List[Tuple[str, str]] = []
+    pos = 0
+    for m in _EOL.finditer(text):
+        out.append((text[pos:m.start()], m.group()))
+        pos = m.end()
+    if pos < len(text):
+        out.append((text[pos:], ""))
+    return out
 
 
 class LabelFile:
@@ -52,25 +72,26 @@ class LabelFile:
         self.reader = RunReader(run)  # checks it is a run (labels.csv + meta.json)
         self.path = self.reader.path / "labels.csv"
         text = read_labels_text(self.path)
-        lines = text.splitlines()
+        lines = split_lines(text)
         if not lines:
             raise UserError("%s is empty: record the run again" % self.path)
         # A last line without its newline is a row the recorder was writing when it was killed: it is
         # kept out of labelling and out of the rewritten file (a rewrite would otherwise end it with a
         # newline and turn the fragment into a row that every reader then trusts).
         self.cut_row: Optional[str] = None
-        if not text.endswith("\n") and len(lines) > 1:
-            self.cut_row = lines.pop()
+        if not lines[-1][1] and len(lines) > 1:
+            self.cut_row = lines.pop()[0]
             log.warning("%s: last row is incomplete (the recorder was killed): %r is left out", self.path,
                         self.cut_row)
-        self.header_raw = lines[0]
-        self.header = next(csv.reader([lines[0]]))
+        self.header_raw, self.header_eol = lines[0]
+        self.eol = self.header_eol or "\n"  # for a line that had none (a header-only file)
+        self.header = next(csv.reader([self.header_raw]))
         for col in ("frame", "command"):
             if col not in self.header:
                 raise UserError("%s: header lacks the %s column: is this a recorded run?" % (self.path, col))
         self.i_frame, self.i_cmd = self.header.index("frame"), self.header.index("command")
         self.lines: List[_Line] = []
-        for raw in lines[1:]:
+        for raw, eol in lines[1:]:
             cells = next(csv.reader([raw]), None) if raw.strip() else None
             frame = None
             if cells is not None and len(cells) == len(self.header):
@@ -78,7 +99,7 @@ class LabelFile:
                     frame = int(cells[self.i_frame])
                 except ValueError:
                     frame = None
-            self.lines.append(_Line(raw, cells if frame is not None else None, frame))
+            self.lines.append(_Line(raw, cells if frame is not None else None, frame, eol or self.eol))
         self.changed = 0
 
     def rows(self) -> List[_Line]:
@@ -111,7 +132,7 @@ class LabelFile:
     def save(self) -> None:
         """Replace labels.csv atomically: a temporary file in the same folder, fsynced, then renamed over it.
         Any failure leaves the old file as it was and no temporary behind. A cut last row is not written."""
-        body = "".join(line + "\n" for line in [self.header_raw] + [ln.raw for ln in self.lines])
+        body = "".join([self.header_raw, self.header_eol or self.eol] + [ln.raw + ln.eol for ln in self.lines])
         tmp = self.path.with_name("labels.csv.tmp")
         try:
             with open(tmp, "w", encoding="utf-8", newline="") as f:

@@ -10,15 +10,20 @@ the mouse or Shift+arrows, sets FOLLOW/LEFT/RIGHT/STRAIGHT, undoes, and saves: t
 ``finetune.label.LabelFile`` (only the command cells change, the file is replaced atomically), so the
 labels.csv is the one ``finetune label --set`` writes. Without ``--web`` this is ``finetune.label.main``.
 
-The server binds to localhost unless told otherwise; the one writing request (POST /save) must carry the
-``X-Branchpilot`` header, which a cross-site page cannot send without a preflight this server never grants.
+The server binds to localhost unless told otherwise. It answers only requests whose Host names it and
+whose Origin is its own page (``inference.web.HostRule``: a DNS-rebinding page is refused with 403), and
+the one writing request (POST /save) must also carry the ``X-Branchpilot`` header, which a cross-site page
+cannot send without a preflight this server never grants. A save's body is JSON
+``{"frames": [int, ...], "commands": [2..5 or null, ...]}`` of at most ``MAX_BODY`` bytes, checked before
+anything is written (``parse_save``): anything else is a 4xx naming the field, and labels.csv is untouched.
 """
 import json
 import logging
 import math
+import re
 import threading
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from finetune import label
 from inference.errors import UserError
@@ -29,7 +34,97 @@ log = logging.getLogger(__name__)
 
 PAGE = Path(__file__).resolve().parent / "static" / "label.html"
 HEADER = "X-Branchpilot"
-MAX_BODY = 8 << 20  # a save of 100k frames is ~0.5 MB of JSON
+MAX_BODY = 8 << 20  # a save of 100k frames is ~1 MB of JSON
+CODES = tuple(int(c) for c in CommandCode)
+_CODES_TEXT = ", ".join("%d %s" % (int(c), c.name) for c in CommandCode)
+# A frame number or command code has a few digits; a longer integer is refused before it is converted
+# (int() of a megabyte of digits is seconds of CPU).
+_MAX_DIGITS = 18
+
+
+class BadSave(ValueError):
+    """A save request refused before anything was written: ``status`` and one line naming the field."""
+
+    def __init__(self, message: str, status: int = 400) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def _no_constant(name: str) -> Any:
+    raise BadSave("%s is not JSON: frames and commands are integers (or null)" % name)
+
+
+def _short_int(text: str) -> int:
+    if len(text.lstrip("-")) > _MAX_DIGITS:
+        raise BadSave("an integer of %d digits is no frame number or command code" % len(text))
+    return int(text)
+
+
+def _unique_keys(pairs: List[Tuple[str, Any]]) -> Dict[str, Any]:
+    doc: Dict[str, Any] = {}
+    for k, v in pairs:
+        if k in doc:
+            raise BadSave("key %s appears twice in one object" % _short(k))
+        doc[k] = v
+    return doc
+
+
+def _short(value: Any, n: int = 40) -> str:
+    text = repr(value)
+    return text if len(text) <= n else text[:n - 3] + "..."
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def parse_save(data: bytes, frames: Sequence[int]) -> Dict[int, Optional[int]]:
+    """A save request's body -> {frame: command or None}, or BadSave naming the first thing wrong.
+
+    The body is ``{"frames": [...], "commands": [...]}`` of equal length, each frame one of ``frames`` (the
+    run's) at most once, each command one of the CARLA codes 2..5 or null. Nothing else is taken: no
+    floats (2.9 is not 2), no booleans, no strings, no NaN/Infinity, no other keys."""
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise BadSave("the body is not UTF-8 (byte %d): send JSON" % exc.start) from None
+    try:
+        body = json.loads(text, parse_constant=_no_constant, parse_int=_short_int, object_pairs_hook=_unique_keys)
+    except BadSave:
+        raise
+    except RecursionError:
+        raise BadSave("the body nests too deeply: send {\"frames\": [...], \"commands\": [...]}") from None
+    except ValueError as exc:
+        raise BadSave("the body is not JSON (%s)" % exc) from None
+    if not isinstance(body, dict):
+        raise BadSave("the body is a JSON %s: send an object {\"frames\": [...], \"commands\": [...]}"
+                      % type(body).__name__)
+    extra = sorted(set(body) - {"frames", "commands"})
+    if extra:
+        raise BadSave("unknown key %s: a save has frames and commands only" % _short(extra[0]))
+    for key in ("frames", "commands"):
+        if key not in body:
+            raise BadSave("%s is missing: a save has frames and commands" % key)
+        if not isinstance(body[key], list):
+            raise BadSave("%s is a JSON %s: send a list" % (key, type(body[key]).__name__))
+    got_frames, got_codes = body["frames"], body["commands"]
+    if len(got_frames) != len(got_codes):
+        raise BadSave("frames and commands differ in length (%d and %d): send one command per frame"
+                      % (len(got_frames), len(got_codes)))
+    known = set(frames)
+    out: Dict[int, Optional[int]] = {}
+    for i, (frame, code) in enumerate(zip(got_frames, got_codes)):
+        if not _is_int(frame):
+            raise BadSave("frames[%d]: %s is not a frame number" % (i, _short(frame)))
+        if frame not in known:
+            raise BadSave("frames[%d]: %d is not a frame of this run: reload the page" % (i, frame))
+        if frame in out:
+            raise BadSave("frames[%d]: frame %d appears twice" % (i, frame))
+        if code is not None and not (_is_int(code) and code in CODES):
+            raise BadSave("commands[%d]: %s is not a command code: %s, or null (unlabelled)"
+                          % (i, _short(code), _CODES_TEXT))
+        out[frame] = code
+    return out
 
 
 def build_parser():
@@ -107,8 +202,8 @@ class LabelSession:
     def save(self, commands: Dict[int, Optional[int]]) -> Dict[str, Any]:
         """Write these frame -> command (None = unlabelled) into labels.csv through LabelFile (atomic)."""
         for frame, code in commands.items():
-            if code is not None and code not in set(int(c) for c in CommandCode):
-                raise UserError("frame %d: command %r is not one of 2..5" % (frame, code))
+            if code is not None and not (_is_int(code) and code in CODES):
+                raise UserError("frame %s: command %s is not one of %s" % (frame, _short(code), _CODES_TEXT))
         with self._lock:
             lf = label.LabelFile(self.run)  # fresh: whatever else changed in the file since is kept
             changed = 0
@@ -145,29 +240,50 @@ class LabelSession:
                 return None
 
             def do_POST(self) -> None:  # noqa: N802
+                if not self.check_origin(writing=True):
+                    return
                 path, _ = self._query()
                 if path != "/save":
-                    self._send(404, b"not found\n", "text/plain")
+                    self._refuse_request(404, "not found: the page saves to POST /save")
                     return
                 if self.headers.get(HEADER) != "label":
-                    self._send(403, b"missing the X-Branchpilot header\n", "text/plain")
-                    return
-                n = int(self.headers.get("Content-Length") or 0)
-                if not 0 < n <= MAX_BODY:
-                    self._send(413, b"bad body size\n", "text/plain")
+                    self._refuse_request(403, "refused: missing the %s header: save from the page" % HEADER)
                     return
                 try:
-                    body = json.loads(self.rfile.read(n).decode("utf-8"))
-                    commands = {int(f): (None if c is None else int(c))
-                                for f, c in zip(body["frames"], body["commands"])}
+                    n = self._body_length()
+                    data = self.rfile.read(n)  # socket.timeout past BODY_TIMEOUT_S: http.server drops it
+                    if len(data) != n:
+                        raise BadSave("the body was cut short: %d of %d bytes" % (len(data), n))
+                    commands = parse_save(data, session.frames)
+                except BadSave as exc:
+                    self._refuse_request(exc.status, "bad save request: %s" % exc)
+                    return
+                try:
                     result = session.save(commands)
-                    self._send(200, json.dumps(result).encode(), "application/json")
-                except (ValueError, KeyError, TypeError) as exc:
-                    self._send(400, ("bad save request: %s\n" % exc).encode(), "text/plain")
                 except UserError as exc:
-                    self._send(400, (str(exc) + "\n").encode(), "text/plain")
+                    self._send(400, (str(exc) + "\n").encode(), "text/plain; charset=utf-8")
+                    return
                 except OSError as exc:
-                    self._send(500, ("could not write labels.csv: %s\n" % exc).encode(), "text/plain")
+                    self._send(500, ("could not write labels.csv: %s\n" % exc).encode(), "text/plain; charset=utf-8")
+                    return
+                self._send(200, json.dumps(result).encode(), "application/json")
+
+            def _body_length(self) -> int:
+                if "Transfer-Encoding" in self.headers:
+                    raise BadSave("Transfer-Encoding is not read here: send the body with a Content-Length", 411)
+                lengths = self.headers.get_all("Content-Length") or []
+                if not lengths:
+                    raise BadSave("no Content-Length: send the body with one", 411)
+                text = lengths[0].strip()
+                if len(lengths) > 1 or not re.fullmatch(r"[0-9]{1,12}", text):
+                    raise BadSave("Content-Length %s is not one byte count"
+                                  % _short(", ".join(lengths)))
+                n = int(text)
+                if n == 0:
+                    raise BadSave("the body is empty: send {\"frames\": [...], \"commands\": [...]}")
+                if n > MAX_BODY:
+                    raise BadSave("a body of %d bytes is over the %d a save may be" % (n, MAX_BODY), 413)
+                return n
 
         return Handler
 
