@@ -282,7 +282,7 @@ class LabelSession:
                 if n == 0:
                     raise BadSave("the body is empty: send {\"frames\": [...], \"commands\": [...]}")
                 if n > MAX_BODY:
-                    raise BadSave("a body of %d bytes is over the %d a save may be" % (n, MAX_BODY), 413)
+                    raise BadSave("a body of %d bytes is over the %d-byte limit of a save" % (n, MAX_BODY), 413)
                 return n
 
         return Handler

@@ -146,8 +146,8 @@ def test_a_body_that_is_not_a_save_is_a_400_naming_it(page, body, words):
     ("", 400, ["Content-Length ''"]),
     ("0", 400, ["body is empty"]),
     (None, 411, ["no Content-Length"]),
-    ("99999999999", 413, ["over the"]),
-    (str((8 << 20) + 1), 413, ["over the 8388608"]),
+    ("99999999999", 413, ["over the 8388608-byte limit"]),
+    (str((8 << 20) + 1), 413, ["8388609 bytes is over the 8388608-byte limit"]),
     ("100", 400, ["cut short: 32 of 100 bytes"]),
 ])
 def test_content_length_that_is_not_a_byte_count_is_a_4xx(page, length, status, words):
