@@ -13,13 +13,18 @@
   finetune label RUN_DIR --web 8090 [--propose ROUTE]                 label in the browser
   finetune import SRC --out runs/run_NNN [--csv F | --tlog F]  a Donkeycar tub, images + CSV, or a video
   finetune rehearsal-set --model M.onnx --data ORIGINAL... --out M/rehearsal   a compact rehearsal set
+  finetune --resume OUT                                         continue a killed run from its last checkpoint
 
 The output folder gets model.onnx (exported and parity-checked, with provenance), ckpt.pt (best epoch by
 validation loss), report.md / report.json (before/after validation metrics per command) and curves.png.
+While the run trains it also holds resume.pt (written at each epoch's end and every --checkpoint-every
+steps, removed at the end): `finetune --resume OUT` takes the run's whole configuration from it and ends
+with the result an uninterrupted run would have had. Flags given with --resume must agree with the run's.
 """
 import argparse
 import logging
-from typing import List, Optional
+from pathlib import Path
+from typing import Any, List, Optional, Sequence
 
 from inference.cliutil import run_cli, setup_logging
 from inference.errors import UserError
@@ -52,6 +57,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arch-set", action="append", default=[], metavar="KEY=VALUE",
                    help="architecture config override for --arch, e.g. image_fc=64,64; with --init only *_dropout (repeatable)")
     p.add_argument("--out", help="output folder; must be new or empty (outputs are never overwritten)")
+    p.add_argument("--resume", metavar="OUT",
+                   help="continue the interrupted run in folder OUT from its last checkpoint (its resume.pt), with "
+                        "the run's own settings; other flags given must agree with them")
+    p.add_argument("--checkpoint-every", type=int, default=0, metavar="STEPS",
+                   help="also write the resume checkpoint every STEPS training steps (default 0: at each epoch's "
+                        "end only)")
     p.add_argument("--epochs", type=int, help="default %d from scratch, %d fine-tuning" % (SCRATCH["epochs"], FINETUNE["epochs"]))
     p.add_argument("--batch-size", type=int, help="default %d / %d" % (SCRATCH["batch_size"], FINETUNE["batch_size"]))
     p.add_argument("--lr", type=float, help="Adam learning rate; default %g / %g" % (SCRATCH["lr"], FINETUNE["lr"]))
@@ -150,18 +161,10 @@ def parse_arch_sets(items: List[str]):
     return tuple(out)
 
 
-def _train_main(argv: List[str]) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(0 if args.quiet else args.verbose)
-    if not args.data:
-        raise UserError("--data is required: give recorded-run folders or CARLA .h5 files")
-    if not args.out:
-        raise UserError("--out is required: give a new output folder")
-    from finetune.loss import weights_named
-    from finetune.train import TrainConfig, train
+def config_from_args(args: argparse.Namespace):
+    """The TrainConfig the parsed command line asks for."""
+    from finetune.train import TrainConfig
 
-    if args.loss_weights:
-        weights_named(args.loss_weights)  # a bad --loss-weights fails now, not after loading the data
     crop = None
     if args.crop_top is not None or args.crop_bottom is not None:
         crop = (int(args.crop_top or 0), int(args.crop_bottom or 0))
@@ -178,12 +181,94 @@ def _train_main(argv: List[str]) -> int:
         split_block=args.split_block, seed=args.seed, workers=args.workers, threads=args.threads,
         max_frames=args.max_frames, max_frames_by=args.max_frames_by, max_memory_mb=args.max_memory_mb,
         loader=args.loader, on_bad=args.on_bad,
-        crop=crop, include_policy=args.include_policy, progress=not args.no_progress, precision=args.precision)
-    report = train(cfg)
+        crop=crop, include_policy=args.include_policy, progress=not args.no_progress, precision=args.precision,
+        checkpoint_every=args.checkpoint_every)
+    return cfg
+
+
+# --resume: flags whose TrainConfig field has another name; verbosity is no setting of the run.
+FIELD_OF_FLAG = {"frame_spacing": "frame_spacing_s", "arch_set": "arch_overrides", "no_progress": "progress",
+                 "crop_top": "crop", "crop_bottom": "crop", "resume": None, "verbose": None, "quiet": None}
+
+
+def given_flags(argv: Sequence[str]) -> List[str]:
+    """The argparse dests the command line sets explicitly (defaults left out)."""
+    p = build_parser()
+    for action in p._actions:
+        action.default = argparse.SUPPRESS
+    return sorted(vars(p.parse_args(list(argv))))
+
+
+def _flag(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def resume_config(args: argparse.Namespace, argv: Sequence[str]):
+    """(the interrupted run's TrainConfig, its checkpoint) for ``--resume OUT``; UserError naming the first
+    given flag that contradicts the run's configuration."""
+    from dataclasses import replace
+
+    from finetune.train import RESUME_MAY_CHANGE, _comparable, load_resume, resumed_config
+
+    out = args.resume
+    doc = load_resume(out)
+    stored = resumed_config(doc, out)
+    if args.out and Path(args.out).expanduser().resolve() != Path(out).expanduser().resolve():
+        raise UserError("--resume %s with --out %s: the run's outputs are in %s; drop --out" % (out, args.out, out))
+    if not args.data:
+        args.data = list(stored.data)
+    given = config_from_args(args)
+    changes = {}
+    for dest in given_flags(argv):
+        name = FIELD_OF_FLAG.get(dest, dest)
+        if name is None or name == "out":
+            continue
+        if name in RESUME_MAY_CHANGE:
+            changes[name] = getattr(given, name)
+            continue
+        mine: Any = getattr(given, name)
+        theirs: Any = getattr(stored, name)
+        if name == "crop":  # --crop-top and --crop-bottom each set half of it
+            half = 0 if dest == "crop_top" else 1
+            mine, theirs = getattr(args, dest), (theirs[half] if theirs else None)
+        if _comparable(name, mine) != _comparable(name, theirs):
+            raise UserError("--resume %s: %s %s contradicts the run's %s = %r: drop the flag to continue the run as "
+                            "it started, or start a new run with another --out"
+                            % (out, _flag(dest), _shown(getattr(args, dest)), name, theirs))
+    return replace(stored, **changes), doc
+
+
+def _shown(value: Any) -> str:
+    if isinstance(value, (list, tuple)):
+        return " ".join(str(v) for v in value)
+    return str(value)
+
+
+def _train_main(argv: List[str]) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(0 if args.quiet else args.verbose)
+    from finetune.loss import weights_named
+    from finetune.train import train
+
+    if args.checkpoint_every < 0:
+        raise UserError("--checkpoint-every %d: give a number of steps >= 0 (0: at each epoch's end only)"
+                        % args.checkpoint_every)
+    resume = None
+    if args.resume:
+        cfg, resume = resume_config(args, argv)
+    else:
+        if not args.data:
+            raise UserError("--data is required: give recorded-run folders or CARLA .h5 files")
+        if not args.out:
+            raise UserError("--out is required: give a new output folder")
+        if args.loss_weights:
+            weights_named(args.loss_weights)  # a bad --loss-weights fails now, not after loading the data
+        cfg = config_from_args(args)
+    report = train(cfg, resume=resume, command_line=["finetune"] + list(argv))
     if report:
         print("best epoch %d of %d: validation loss %.4f -> %.4f; wrote %s"
               % (report["best_epoch"], report["epochs_run"], report["before"]["loss"], report["after"]["loss"],
-                 args.out))
+                 cfg.out))
     return 0
 
 

@@ -19,6 +19,7 @@ import json
 import logging
 import math
 import os
+import random
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -121,6 +122,9 @@ class TrainConfig:
     check_sim_episodes: int = 1
     check_sim_weathers: str = ""  # "" = the weathers of the new data
     check_sim_vehicle: str = ""  # "" = the vehicle config of the new data
+    # the resume checkpoint (OUT/resume.pt) is written at every epoch's end, and also every this many training
+    # steps when > 0 (a long epoch killed midway then loses at most that many steps)
+    checkpoint_every: int = 0
 
     @property
     def finetuning(self) -> bool:
@@ -203,6 +207,16 @@ class Dist:
         got: List[Any] = [None] * self.world
         dist.all_gather_object(got, list(hashes))
         return [h for part in got for h in part]
+
+    def gather_objects(self, obj: Any) -> List[Any]:
+        """Every rank's ``obj``, in rank order, on every rank (a collective: all ranks must call it)."""
+        if self.world <= 1:
+            return [obj]
+        import torch.distributed as dist
+
+        got: List[Any] = [None] * self.world
+        dist.all_gather_object(got, obj)
+        return got
 
     def barrier(self) -> None:
         if self.world > 1:
@@ -666,10 +680,11 @@ def evaluate(module: nn.Module, frames: FrameSet, meta: ModelMetadata, weights, 
 
 # -- outputs ---------------------------------------------------------------------------------------------------
 
-def check_out_dir(cfg: TrainConfig) -> Path:
-    """--out must be new or empty, and neither inside an input nor containing one."""
+def check_out_dir(cfg: TrainConfig, resuming: bool = False) -> Path:
+    """--out must be new or empty (the interrupted run's own folder when ``resuming``), and neither inside an
+    input nor containing one."""
     out = Path(cfg.out).expanduser()
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if not resuming and out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise UserError("--out %s exists and is not empty: give a new folder (outputs are never overwritten)" % out)
     out_r = out.resolve()
     inputs = [Path(p).expanduser().resolve() for p in tuple(cfg.data) + tuple(cfg.val_data)]
@@ -822,6 +837,161 @@ def check_sim(cfg: TrainConfig, module: nn.Module, init_state, best_state, new_r
     return simcheck.check(before, out / "model.onnx", plan, out)
 
 
+# -- resume ----------------------------------------------------------------------------------------------------
+# OUT/resume.pt: everything the loop needs to go on as if it had never stopped -- the weights and the optimizer
+# state, the epoch and step, every random stream (each rank's), the best epoch so far, the history, the
+# validation before training, the data's hash and split, and the run's whole configuration (so `finetune
+# --resume OUT` needs no other flag). Written atomically at each epoch's end and every --checkpoint-every
+# steps; removed when the run has written its report. There is no LR scheduler (Adam at a constant rate):
+# the optimizer state is all there is.
+
+RESUME_FILE = "resume.pt"
+RESUME_FORMAT = "branchpilot-finetune-resume"
+RESUME_VERSION = 1
+# Settings a resumed run may change: they do not touch the numbers it computes.
+RESUME_MAY_CHANGE = ("out", "progress", "checkpoint_every")
+# Config fields that hold paths: compared resolved, and re-based onto the original working directory.
+PATH_FIELDS = ("data", "val_data", "steer_only", "init", "init_weights")
+
+
+def _augmenter_nodes(aug) -> List[Any]:
+    """The augmenter and each of its transforms, depth first: every one holds its own random generators."""
+    if aug is None:
+        return []
+    nodes = [aug]
+    for t in getattr(aug, "transforms", []) or []:
+        nodes += _augmenter_nodes(t)
+    return [n for n in nodes if hasattr(n, "random_generator") and hasattr(n, "py_random")]
+
+
+def loop_rng_state(rng: np.random.Generator, mixer, loader_gen: torch.Generator) -> Dict[str, Any]:
+    """The streams that draw an epoch's order and batches (numpy order, rehearsal mixer, DataLoader seed)."""
+    return {"numpy": rng.bit_generator.state, "loader": loader_gen.get_state(),
+            "mixer": None if mixer is None else {"numpy": mixer.rng.bit_generator.state, "turn": mixer.turn,
+                                                 "queue": {int(c): list(q) for c, q in mixer.queue.items()}}}
+
+
+def set_loop_rng_state(state: Dict[str, Any], rng: np.random.Generator, mixer, loader_gen: torch.Generator) -> None:
+    rng.bit_generator.state = state["numpy"]
+    loader_gen.set_state(state["loader"])
+    if mixer is not None and state["mixer"] is not None:
+        mixer.rng.bit_generator.state = state["mixer"]["numpy"]
+        mixer.turn = int(state["mixer"]["turn"])
+        mixer.queue = {int(c): [int(i) for i in q] for c, q in state["mixer"]["queue"].items()}
+
+
+def step_rng_state(augmenter) -> Dict[str, Any]:
+    """The streams each step draws from: torch's (dropout), Python's, the in-process augmenter's."""
+    return {"torch": torch.get_rng_state(), "python": random.getstate(),
+            "augmenter": [(n.random_generator.bit_generator.state, n.py_random.getstate())
+                          for n in _augmenter_nodes(augmenter)]}
+
+
+def set_step_rng_state(state: Dict[str, Any], augmenter) -> None:
+    torch.set_rng_state(state["torch"])
+    random.setstate(state["python"])
+    nodes = _augmenter_nodes(augmenter)
+    if len(nodes) != len(state["augmenter"]):
+        raise UserError("the checkpoint's augmentation has %d random streams, this run's %d: resume with the "
+                        "branchpilot version that started the run" % (len(state["augmenter"]), len(nodes)))
+    for n, (np_state, py_state) in zip(nodes, state["augmenter"]):
+        n.random_generator.bit_generator.state = np_state
+        n.py_random.setstate(py_state)
+
+
+def write_resume(path: Path, doc: Dict[str, Any]) -> None:
+    """torch.save to a temporary name, fsync, rename: a kill at any moment leaves the previous checkpoint or
+    this one under ``path``, never a torn file."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(str(tmp), "wb") as f:
+        torch.save(doc, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(str(tmp), str(path))
+    try:
+        fd = os.open(str(path.parent), os.O_RDONLY)
+    except OSError:  # a platform without directory handles: the rename is still atomic
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def load_resume(out: str) -> Dict[str, Any]:
+    """The resume checkpoint of the run in folder ``out``; one-line UserError when there is none to resume."""
+    folder = Path(out).expanduser()
+    path = folder / RESUME_FILE
+    if not folder.is_dir():
+        raise UserError("--resume %s: no such folder: give the --out folder of an interrupted finetune run" % folder)
+    if not path.is_file():
+        if (folder / "report.json").is_file():
+            raise UserError("--resume %s: that run finished (report.json written): nothing to resume; start a new "
+                            "run with another --out" % folder)
+        raise UserError("--resume %s: no checkpoint (%s) in it: only a finetune run interrupted after its first "
+                        "checkpoint can be resumed; start a new run with another --out" % (folder, RESUME_FILE))
+    try:
+        doc = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a damaged file
+        raise UserError("--resume %s: %s cannot be read (%s): start a new run with another --out"
+                        % (folder, RESUME_FILE, str(exc).strip().splitlines()[0][:120] if str(exc).strip() else
+                           type(exc).__name__)) from None
+    if not isinstance(doc, dict) or doc.get("format") != RESUME_FORMAT:
+        raise UserError("--resume %s: %s is not a finetune resume checkpoint: start a new run with another --out"
+                        % (folder, RESUME_FILE))
+    if not isinstance(doc.get("version"), int) or doc["version"] > RESUME_VERSION:
+        raise UserError("--resume %s: checkpoint version %r is newer than this finetune understands (%d): update "
+                        "branchpilot" % (folder, doc.get("version"), RESUME_VERSION))
+    return doc
+
+
+def _rebased(value: Any, cwd: str) -> Any:
+    """A stored path (or tuple of paths) made absolute against the working directory the run started in."""
+    if isinstance(value, tuple):
+        return tuple(_rebased(v, cwd) for v in value)
+    if isinstance(value, str) and value and not os.path.isabs(os.path.expanduser(value)):
+        return os.path.join(cwd, value)
+    return value
+
+
+def resumed_config(doc: Dict[str, Any], out: str) -> TrainConfig:
+    """The interrupted run's own TrainConfig (paths re-based onto its working directory), writing to ``out``."""
+    stored = dict(doc["config"])
+    known = {f for f in TrainConfig.__dataclass_fields__}
+    unknown = sorted(k for k in stored if k not in known)
+    if unknown:
+        raise UserError("--resume %s: the checkpoint's config has %s, which this finetune does not know: resume "
+                        "with the branchpilot version that started the run" % (out, ", ".join(unknown)))
+    cwd = str(doc.get("cwd") or os.getcwd())
+    for name in PATH_FIELDS:
+        stored[name] = _rebased(stored[name], cwd)
+    if stored.get("rehearse") not in ("auto", "bundled", "none"):
+        stored["rehearse"] = _rebased(stored["rehearse"], cwd)
+    stored["out"] = out
+    return TrainConfig(**stored)
+
+
+def _comparable(name: str, value: Any) -> Any:
+    if name in PATH_FIELDS or (name == "rehearse" and value not in ("auto", "bundled", "none")):
+        if isinstance(value, tuple):
+            return tuple(str(Path(v).expanduser().resolve()) for v in value)
+        return str(Path(value).expanduser().resolve()) if value else value
+    return value
+
+
+def resume_conflicts(cfg: TrainConfig, doc: Dict[str, Any]) -> List[Tuple[str, Any, Any]]:
+    """(field, this run's value, the checkpoint's) for every setting that differs (RESUME_MAY_CHANGE aside)."""
+    stored = resumed_config(doc, cfg.out)
+    out = []
+    for name in TrainConfig.__dataclass_fields__:
+        if name in RESUME_MAY_CHANGE:
+            continue
+        mine, theirs = _comparable(name, getattr(cfg, name)), _comparable(name, getattr(stored, name))
+        if mine != theirs:
+            out.append((name, getattr(cfg, name), getattr(stored, name)))
+    return out
+
+
 # -- training --------------------------------------------------------------------------------------------------
 
 def thread_choices(threads: int, world: int) -> List[int]:
@@ -843,8 +1013,13 @@ def make_adam(params: List[nn.Parameter], lr: float) -> torch.optim.Optimizer:
         return torch.optim.Adam(params, lr=lr)
 
 
-def train(cfg: TrainConfig) -> Dict[str, Any]:
-    """Run the whole job; returns the report dict (also written to ``cfg.out`` on rank 0)."""
+def train(cfg: TrainConfig, resume: Optional[Dict[str, Any]] = None,
+          command_line: Sequence[str] = ()) -> Dict[str, Any]:
+    """Run the whole job; returns the report dict (also written to ``cfg.out`` on rank 0).
+
+    ``resume``: the run's checkpoint (``load_resume(cfg.out)``); training goes on from it exactly where it
+    stopped, and ``cfg`` must be the run's own (``resumed_config``; RESUME_MAY_CHANGE aside). ``command_line``
+    is recorded in the checkpoint beside the config."""
     t_start = time.perf_counter()
     precision_why = resolve_precision(cfg.precision)[1]
     cfg_in, cfg = cfg, cfg.resolved()
@@ -856,7 +1031,21 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             raise UserError("unknown %s %r: use one of %s" % (name, value, ", ".join(allowed)))
     if not cfg.epochs >= 1 or not cfg.batch_size >= 1 or not cfg.lr > 0:
         raise UserError("--epochs, --batch-size and --lr must be positive")
-    out = check_out_dir(cfg)
+    if resume is not None:
+        conflicts = resume_conflicts(cfg_in, resume)
+        if conflicts:
+            name, mine, theirs = conflicts[0]
+            raise UserError("--resume %s: %s %r differs from the run's %r: resume with the run's own settings, or "
+                            "start a new run with another --out" % (cfg.out, name, mine, theirs))
+        if resume["world"] != dist_.world:
+            raise UserError("--resume %s: the run trained on %d process(es), this is %d: resume it with the same "
+                            "torchrun --nproc_per_node" % (cfg.out, resume["world"], dist_.world))
+        if resume["resolved_config"]["precision"] != cfg.precision:
+            raise UserError("--resume %s: the run trained in %s, --precision %s gives %s on this CPU: resume on a "
+                            "machine like the first, or pass --precision %s when starting a run"
+                            % (cfg.out, resume["resolved_config"]["precision"], cfg_in.precision, cfg.precision,
+                               resume["resolved_config"]["precision"]))
+    out = check_out_dir(cfg, resuming=resume is not None)
     dist_.barrier()  # every rank has checked --out before rank 0 creates it
     weights = weights_named(cfg.loss_weights)
     tuner = ThreadTuner(thread_choices(cfg.threads, dist_.world))
@@ -918,6 +1107,10 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
         split_desc = "held out %s%s" % (", ".join(split.val_units),
                                         "; %d guard frames unused" % split.dropped if split.dropped else "")
     data_hash = combine_hashes(dist_.gather_hashes(train_set.group_hashes + val_set.group_hashes, sharded))
+    if resume is not None and (resume["data_hash"] != data_hash or resume["split"] != split_desc):
+        raise UserError("--resume %s: the data differ from the run's (hash %s, split %s; now %s, %s): resume with "
+                        "the same data, or start a new run with another --out"
+                        % (cfg.out, resume["data_hash"][:12], resume["split"], data_hash[:12], split_desc))
     timing = {"load_s": time.perf_counter() - t_data, "batch_wait_s": 0.0, "step_s": 0.0, "eval_s": 0.0,
               "export_s": 0.0}
     train_summary = global_summary(train_set.summary, dist_, sharded)
@@ -970,15 +1163,18 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             log.info("train: %s", line)
         log.info("validation: %d frames (%s)", val_summary.frames, split_desc)
 
-    # ---- before
+    # ---- before (a resumed run has it from its checkpoint: the initial model is gone from memory)
     t_eval = time.perf_counter()
-    before = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded, cfg.loss, spacing)
-    old_before = evaluate(module, reh.val, meta, weights, max(cfg.batch_size, 64), dist_, False, cfg.loss, spacing) \
-        if reh is not None and reh.val is not None else None
+    if resume is None:
+        before = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded, cfg.loss, spacing)
+        old_before = evaluate(module, reh.val, meta, weights, max(cfg.batch_size, 64), dist_, False, cfg.loss,
+                              spacing) if reh is not None and reh.val is not None else None
+        init_state = copy.deepcopy(module.state_dict()) if cfg.check_sim else None
+    else:
+        before, old_before, init_state = resume["before"], resume["old_before"], resume["init_state"]
     timing["eval_s"] += time.perf_counter() - t_eval
     log.info("validation loss before: %.4f%s", before["loss"],
              "; on held-out original data %.4f" % old_before["loss"] if old_before else "")
-    init_state = copy.deepcopy(module.state_dict()) if cfg.check_sim else None
 
     # ---- loop
     net: nn.Module = module
@@ -996,9 +1192,62 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
     from tqdm import tqdm
 
     from models.checkpoint import save_checkpoint
+    from models.registry import arch_of, config_of
 
-    for epoch in range(1, cfg.epochs + 1):
+    mixer_ = mixer if reh is not None else None
+    start_epoch, skip_steps, global_step, resumes = 1, 0, 0, []
+    if resume is not None:
+        module.load_state_dict(resume["model"])
+        opt.load_state_dict(resume["optimizer"])
+        best = dict(resume["best"])
+        history, bad_epochs, stop_reason = list(resume["history"]), resume["bad_epochs"], resume["stop_reason"]
+        trained_frames, train_time, global_step = resume["trained_frames"], resume["train_time"], resume["global_step"]
+        for k, v in resume["timing"].items():
+            if k != "load_s":
+                timing[k] = v
+        bias_init = resume["bias_init"]
+        mine = resume["rng"][dist_.rank]
+        if resume["loop_done"]:
+            start_epoch = cfg.epochs + 1
+        elif resume["step_in_epoch"]:  # mid-epoch: redraw the epoch's batches, skip those already trained
+            start_epoch, skip_steps = resume["epoch"], resume["step_in_epoch"]
+        else:
+            start_epoch = resume["epoch"] + 1
+            set_loop_rng_state(mine["loop"], rng, mixer_, loader_gen)
+            set_step_rng_state(mine["step"], augmenter)
+        resumes = list(resume["resumes"]) + [{"epoch": resume["epoch"], "step_in_epoch": resume["step_in_epoch"],
+                                              "global_step": global_step}]
+        log.info("resuming %s from epoch %d%s (global step %d)", out, resume["epoch"],
+                 ", step %d" % skip_steps if skip_steps else " (completed)", global_step)
+        if skip_steps and cfg.workers:
+            log.warning("resuming mid-epoch with --workers %d: the rest of epoch %d is augmented differently from "
+                        "an uninterrupted run (the workers' random streams restart)", cfg.workers, start_epoch)
+
+    def checkpoint(epoch: int, step_in_epoch: int, loop_done: bool, epoch_start: Optional[Dict[str, Any]],
+                   partial: Optional[Dict[str, float]]) -> None:
+        """OUT/resume.pt, after a completed epoch (step_in_epoch 0) or after step_in_epoch steps of ``epoch``."""
+        state = {"loop": loop_rng_state(rng, mixer_, loader_gen), "step": step_rng_state(augmenter),
+                 "epoch_start": epoch_start}
+        states = dist_.gather_objects(state)
+        if not dist_.main:
+            return
+        write_resume(out / RESUME_FILE, {
+            "format": RESUME_FORMAT, "version": RESUME_VERSION, "arch": arch_of(module), "arch_config": config_of(module),
+            "config": asdict(cfg_in), "resolved_config": asdict(cfg), "command_line": list(command_line),
+            "cwd": os.getcwd(), "world": dist_.world, "data_hash": data_hash, "split": split_desc,
+            "train_groups": list(train_set.groups), "val_groups": list(val_set.groups),
+            "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step, "loop_done": loop_done,
+            "partial": partial, "model": module.state_dict(), "optimizer": opt.state_dict(), "lr_scheduler": None,
+            "best": best, "history": history, "bad_epochs": bad_epochs, "stop_reason": stop_reason,
+            "trained_frames": trained_frames, "train_time": train_time, "timing": dict(timing), "rng": states,
+            "before": before, "old_before": old_before, "init_state": init_state, "bias_init": bias_init,
+            "resumes": resumes, "written_unix_s": time.time()})
+
+    for epoch in range(start_epoch, cfg.epochs + 1):
         t0 = time.perf_counter()
+        if skip_steps and epoch == start_epoch:
+            set_loop_rng_state(mine["epoch_start"], rng, mixer_, loader_gen)
+        epoch_start = loop_rng_state(rng, mixer_, loader_gen) if cfg.checkpoint_every else None
         order = epoch_order(train_set.command[:n_new], train_set.group[:n_new], cfg.balance, rng)
         if is_streamed(train_set):  # the same multiset, reordered so reads stay within a few files
             order = stream_order(order, train_set.images, rng)
@@ -1011,11 +1260,16 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             batches = mixer.extend(batches, train_set.command if cfg.batching == "command" else None)
         # DDP needs the same number of steps on every rank (each step all-reduces the gradients).
         batches = batches[:dist_.all_min(len(batches))]
+        total, count, done_steps = 0.0, 0, 0
+        if skip_steps and epoch == start_epoch:  # the batches trained before the checkpoint
+            batches, done_steps = batches[skip_steps:], skip_steps
+            set_step_rng_state(mine["step"], augmenter)
+            total, count, t0 = resume["partial"]["total"], int(resume["partial"]["count"]), t0 - resume["partial"]["epoch_s"]
+        n_steps = done_steps + len(batches)
         loader = torch.utils.data.DataLoader(samples, batch_sampler=batches, num_workers=cfg.workers,
                                              worker_init_fn=_worker_init if cfg.workers else None,
                                              generator=loader_gen)
         set_train(module, frozen)
-        total, count = 0.0, 0
         bar = tqdm(loader, desc="epoch %d/%d" % (epoch, cfg.epochs), disable=not (cfg.progress and dist_.main),
                    leave=False, unit="batch")
         t_fetch = time.perf_counter()
@@ -1038,6 +1292,11 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             timing["step_s"] += t_fetch - t_step
             tuner.record(threads, (t_fetch - t_step) / len(cmd))
             bar.set_postfix(loss="%.4f" % (total / max(count, 1)))
+            done_steps += 1
+            global_step += 1
+            if cfg.checkpoint_every and global_step % cfg.checkpoint_every == 0 and done_steps < n_steps:
+                checkpoint(epoch, done_steps, False, epoch_start,
+                           {"total": total, "count": count, "epoch_s": time.perf_counter() - t0})
         bar.close()
         train_time += time.perf_counter() - t0
         torch.set_num_threads(tuner.best())
@@ -1067,7 +1326,10 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             bad_epochs += 1
             if bad_epochs >= cfg.patience:
                 stop_reason = "early stop: no validation improvement for %d epochs" % cfg.patience
-                break
+        stop = bad_epochs >= cfg.patience
+        checkpoint(epoch, 0, stop or epoch == cfg.epochs, None, None)
+        if stop:
+            break
 
     # ---- after (the best epoch's weights)
     module.load_state_dict(best["state"])
@@ -1135,10 +1397,12 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
                 "train_summary": asdict(reh.train.summary),
                 "val_summary": asdict(reh.val.summary) if reh.val is not None else None,
                 "before": old_before, "after": old_after, "vehicle": reh.manifest.get("vehicle", "")},
-            "sim_check": sim,
+            "sim_check": sim, "resumes": resumes,
         }
         write_report(out, report)
         log.info("wrote %s", ", ".join(str(out / o) for o in outputs))
+        (out / RESUME_FILE).unlink(missing_ok=True)  # finished: nothing left to resume
+
         if sim is not None:
             from finetune import simcheck
 
