@@ -137,7 +137,7 @@ def _tiff_size(b: bytes) -> Optional[Tuple[int, int]]:
         if at + 12 > len(b):
             return None
         tag, kind = struct.unpack_from(order + "HH", b, at)
-        if tag in (256, 257):
+        if tag in (256, 257) and tag not in found:  # libtiff ignores a repeated tag: the first one counts
             if kind == 3:  # SHORT
                 found[tag] = struct.unpack_from(order + "H", b, at + 8)[0]
             elif kind == 4:  # LONG

@@ -155,6 +155,21 @@ def test_a_fifo_named_as_an_image_is_refused_without_blocking(tmp_path):
     assert "catalog_0.catalog:4" in p.stderr and "not a regular file" in p.stderr
 
 
+def test_an_image_folder_symlink_out_of_the_folder_is_refused(tmp_path, capsys):
+    secret = _secret(tmp_path)
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / ("%06d.jpg" % i)), np.full((120, 160, 3), 40 * i, np.uint8))
+    (folder / "000001.jpg").unlink()
+    (folder / "000001.jpg").symlink_to(tmp_path / "secret.jpg")
+    (folder / "labels.csv").write_text("frame,steer,throttle\n0,0,0.3\n1,0,0.3\n2,0,0.3\n")
+    out = tmp_path / "runs" / "run_000"
+    _refused(capsys, [str(folder), "--out", str(out)], "labels.csv:3", "000001.jpg", "outside")
+    assert cli_main(["import", str(folder), "--out", str(out), "--on-bad", "skip"]) == 0
+    assert all(f.read_bytes() != secret for f in (out / "frames").iterdir())
+
+
 # -- item 8: fields Donkeycar never writes ----------------------------------------------------------------
 
 def _with_field(rec, key: str, raw_json: str) -> str:
