@@ -176,7 +176,6 @@ def _index_value(value) -> Optional[int]:
     return None
 
 
-
 def _json_lines(path: Path) -> List[Tuple[int, str]]:
     """(line number, text) of the non-empty lines; a last line without its newline (killed writer) is left out."""
     try:
