@@ -45,6 +45,7 @@ from firmware_bridge.param_rules import (  # noqa: F401 - part of this module's 
     CheckResult,
     ParamRule,
     check_mode_switch,
+    check_switch_calibration,
     check_params,
     is_telem2_uart,
     param_rules,
@@ -492,6 +493,8 @@ def _autopilot_checks(link: Any, cfg: VehicleConfig, add: Callable[[Any], None],
         add(err or rows)
         if not (err or any("unanswered" in r.detail for r in rows)):
             err, row = _guard("mode switch", lambda: check_mode_switch(read_param, cfg))
+            add(err or row)
+            err, row = _guard("switch threshold", lambda: check_switch_calibration(read_param, cfg))
             add(err or row)
     t0 = clock()
     err, t = _guard("gps", lambda: wait_telemetry(link, lambda t: t.has_fix and t.rc_t_ns > 0, clock=clock,

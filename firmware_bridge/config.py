@@ -3,6 +3,7 @@
 Each field's ``metadata`` may carry ``min``/``max``/``choices`` that the loader enforces, and ``help``.
 Defaults are those of the Traxxas Maxx on an ArduPilot Rover Pixhawk (see deploy/vehicles/maxx.toml).
 """
+import math
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Tuple
 
@@ -52,9 +53,11 @@ class ServoChannel:
 class ChannelConfig:
     steering: ServoChannel = field(default_factory=lambda: ServoChannel(channel=1))
     throttle: ServoChannel = field(default_factory=lambda: ServoChannel(channel=3))
-    # The human's "autonomy allowed" switch on the radio; above the threshold = allowed.
+    # The human's "autonomy allowed" switch on the radio; above the threshold = allowed. The range keeps it
+    # inside every radio's travel (1000-2000 us at 100 % end points) by SWITCH_MARGIN_FRACTION of it: 800
+    # would read a switch at 1000 (off) as on. At connect the link checks it against RCn_MIN/MAX as well.
     autonomy_switch_channel: int = spec(7, min=1, max=18)
-    autonomy_switch_threshold_pwm: int = spec(1700, min=800, max=2200)
+    autonomy_switch_threshold_pwm: int = spec(1700, min=1200, max=1800)
     mode_channel: int = spec(8, min=1, max=18, help="ArduPilot MODE_CH")
 
 
@@ -72,6 +75,45 @@ class LimitsConfig:
     # Ground speed arrives at 10 Hz from two streams (GLOBAL_POSITION_INT, VFR_HUD): 0.4 s is 4 periods of
     # both lost (30 % loss: ~1e-4 per period); a silent autopilot is neutral 0.4 s + one loop step later.
     telemetry_timeout_s: float = spec(0.4, min=0.05, max=10.0)
+
+
+# Modes in which the autopilot passes the pilot's (and so the companion's RC override) steering and throttle
+# to the outputs: ArduPilot Rover MANUAL/ACRO/STEERING/SIMPLE, PX4 MANUAL/ACRO/STABILIZED. In any other mode
+# (HOLD, AUTO, RTL, GUIDED...) the autopilot drives or holds and the overrides would do nothing visible.
+PILOT_MODES = ("MANUAL", "ACRO", "STEERING", "SIMPLE", "STABILIZED")
+# The autonomy switch's threshold sits at least this fraction of the switch's calibrated travel
+# (RCn_MIN..RCn_MAX) away from either end: a switch's positions jitter by ~10 us, a 3-position switch's
+# middle is at 50 %, so 20 % keeps "off" (low) and "on" (high) far from the line whichever positions it has.
+SWITCH_MARGIN_FRACTION = 0.2
+
+
+def link_problem(link: LinkConfig) -> Optional[Tuple[str, str]]:
+    """(key, what is wrong and the fix) for a link config the bridge must not drive with, or None."""
+    if not link.allowed_modes:
+        return ("link.allowed_modes", "empty: the companion could never drive; give the modes it may drive in, "
+                "e.g. [\"MANUAL\"]")
+    for mode in link.allowed_modes:
+        if str(mode).upper() not in PILOT_MODES:
+            return ("link.allowed_modes", "%r is not a mode in which the autopilot passes RC steering and throttle "
+                    "through (one of %s): use [\"MANUAL\"]" % (mode, ", ".join(PILOT_MODES)))
+    return None
+
+
+def switch_threshold_problem(threshold_pwm: int, rc_min: float, rc_max: float, channel: int) -> Optional[str]:
+    """What is wrong with an autonomy switch threshold for a switch calibrated to ``rc_min``..``rc_max``
+    (the autopilot's RCn_MIN/RCn_MAX), or None: it must lie strictly inside, SWITCH_MARGIN_FRACTION of the
+    travel away from both ends."""
+    if not (rc_min < rc_max):
+        return ("RC%d_MIN %g is not below RC%d_MAX %g: calibrate the radio in the ground station"
+                % (channel, rc_min, channel, rc_max))
+    margin = SWITCH_MARGIN_FRACTION * (rc_max - rc_min)
+    lo, hi = rc_min + margin, rc_max - margin
+    if not lo <= threshold_pwm <= hi:
+        return ("channels.autonomy_switch_threshold_pwm %d is not well inside the switch's calibrated travel "
+                "RC%d_MIN..RC%d_MAX = %g..%g us (it must lie in %d..%d): set it between the switch's off and on "
+                "positions (e.g. %d)" % (threshold_pwm, channel, channel, rc_min, rc_max, int(math.ceil(lo)),
+                                         int(math.floor(hi)), int(round((rc_min + rc_max) / 2.0 + 0.25 * (rc_max - rc_min)))))
+    return None
 
 
 # A half range (trim to an end point) narrower than this is not a calibration: hobby servos and ESCs span

@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from firmware_bridge import mavlink_helpers as mh
 from firmware_bridge.commands import COMMAND_ATTEMPTS, MAV_RESULT_ACCEPTED, RATE_REQUESTS_BUDGET_S, Commands
-from firmware_bridge.config import ChannelConfig, LinkConfig, channel_problem
+from firmware_bridge.config import ChannelConfig, LinkConfig, channel_problem, link_problem
 from firmware_bridge.control_out import Frame, drive_frame, release_frame
 from firmware_bridge.errors import UserError
 from firmware_bridge.link_gcs import GroundStationSide
@@ -53,6 +53,9 @@ THREAD_READ_TIMEOUT_S = 0.02
 HEARTBEAT_STATE_MAX_AGE_S = 5.0
 # Recent STATUSTEXTs kept for error messages.
 STATUSTEXT_KEEP = 32
+# Distinct "TYPE from sys/comp" entries kept of what was heard besides the autopilot (the connect error
+# lists them): bounded, so a sender spraying ids cannot grow it.
+HEARD_KEEP = 64
 
 # Heartbeats from these are not autopilots, whatever their autopilot field says.
 _NOT_AUTOPILOT_TYPES = (
@@ -71,6 +74,9 @@ class LinkStats:
     reconnects: int = 0
     mission_changes: int = 0
     implausible_values: int = 0  # decoded values no sensor reports (lat 214 deg, 463 m/s): dropped
+    # Messages from another component of the autopilot's own system (a gimbal, a second companion, a forger
+    # with the right system id): vehicle state comes only from the autopilot component, so they are dropped.
+    foreign_component: int = 0
 
 
 class VehicleLink(MissionSide, GroundStationSide):
@@ -85,7 +91,7 @@ class VehicleLink(MissionSide, GroundStationSide):
         clock: Callable[[], int] = time.monotonic_ns,
         on_wait: Optional[Callable[[], None]] = None,
     ) -> None:
-        problem = channel_problem(channels)
+        problem = channel_problem(channels) or link_problem(link_cfg)
         if problem is not None:  # the loader refuses these already; a link built by hand must too
             raise UserError(f"{problem[0]}: {problem[1]}")
         self.cfg = link_cfg
@@ -125,6 +131,7 @@ class VehicleLink(MissionSide, GroundStationSide):
         self._gate_reason = ""
         self._stats = {k: 0 for k in LinkStats.__dataclass_fields__}
         self._warned_bad_ns = 0
+        self._warned_foreign_ns: Optional[int] = None
         self._peer_signs = False  # the autopilot's heartbeats carry a MAVLink 2 signature
         self._switch = SwitchFilter(channels.autonomy_switch_channel, channels.autonomy_switch_threshold_pwm)
 
@@ -261,9 +268,12 @@ class VehicleLink(MissionSide, GroundStationSide):
             if typ == "HEARTBEAT":
                 self._on_heartbeat(msg, src, now)
                 return True
-            if self._target is None or src[0] != self._target[0]:
-                key = f"{typ} from {src[0]}/{src[1]}"
-                self._heard[key] = self._heard.get(key, 0) + 1
+            if self._target is None or src != self._target:
+                # Vehicle state only from the autopilot component itself (issue 27: a GLOBAL_POSITION_INT from
+                # component 2 of system 1 moved the truck to 10 deg, 10 deg; its RC_CHANNELS reached the switch).
+                self._note_heard(f"{typ} from {src[0]}/{src[1]}")
+                if self._target is not None and src[0] == self._target[0]:
+                    self._foreign(typ, src, now)
                 return True
             self._heard_from_target(now)
             self._latest[typ] = (msg, now)
@@ -283,9 +293,8 @@ class VehicleLink(MissionSide, GroundStationSide):
             self._autopilot = msg.autopilot
             self._vehicle_type = msg.type
         if self._target != src:
-            key = "HEARTBEAT from {}/{} ({}, {})".format(
-                src[0], src[1], mh.enum_name("MAV_TYPE", msg.type), mh.enum_name("MAV_AUTOPILOT", msg.autopilot))
-            self._heard[key] = self._heard.get(key, 0) + 1
+            self._note_heard("HEARTBEAT from {}/{} ({}, {})".format(
+                src[0], src[1], mh.enum_name("MAV_TYPE", msg.type), mh.enum_name("MAV_AUTOPILOT", msg.autopilot)))
             return
         self._heard_from_target(now)
         flags = getattr(getattr(msg, "_header", None), "incompat_flags", 0)
@@ -296,6 +305,17 @@ class VehicleLink(MissionSide, GroundStationSide):
         self._latest["HEARTBEAT"] = (msg, now)
         self._tel.on_heartbeat(bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED),
                                mh.mode_name(self._autopilot, msg.custom_mode), now)
+
+    def _note_heard(self, key: str) -> None:
+        if key in self._heard or len(self._heard) < HEARD_KEEP:
+            self._heard[key] = self._heard.get(key, 0) + 1
+
+    def _foreign(self, typ: str, src: Tuple[int, int], now: int) -> None:
+        self._stats["foreign_component"] += 1
+        if self._warned_foreign_ns is None or now - self._warned_foreign_ns > 5_000_000_000:
+            self._warned_foreign_ns = now
+            log.warning("dropping %s from component %d of the autopilot's system %d: vehicle state is taken only "
+                        "from the autopilot (component %d)", typ, src[1], src[0], self._target[1])
 
     def _heard_from_target(self, now: int) -> None:
         """Any message from the autopilot: liveness, and a reconnect when the link was dead before it."""
@@ -442,6 +462,7 @@ class VehicleLink(MissionSide, GroundStationSide):
         log.info("autopilot %s %s at system %d component %d on %s", ap_name, type_name, sysid, compid, name)
         if self._autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA:
             self._check_gcs_sysid(name)
+            self._check_channel_params(name)
         with self._lock:
             self._commands.start_rate_requests(self.cfg.telemetry_rate_hz, self._clock())
         if not self._wait(lambda: self._commands.rates_done, RATE_REQUESTS_BUDGET_S):

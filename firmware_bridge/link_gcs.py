@@ -6,11 +6,12 @@ A mixin: its methods use the link's state (``_lock``, ``_send``, ``_params``, ``
 """
 import logging
 import math
-from typing import Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from firmware_bridge import mavlink_helpers as mh
+from firmware_bridge.config import switch_threshold_problem
 from firmware_bridge.errors import UserError
 
 log = logging.getLogger("firmware_bridge.link")
@@ -79,6 +80,51 @@ class GroundStationSide:
                 f"silently drop its RC overrides; set link.source_system = {value} in the vehicle config or "
                 f"{pname}={self.cfg.source_system} on the autopilot"
             )
+
+    def _read_param_set(self, names: Tuple[str, ...], timeout_s: float) -> Dict[str, float]:
+        """Every one of ``names`` the autopilot answers for within ``timeout_s`` (asked together, retried)."""
+        since = self._clock()
+
+        def answered() -> Dict[str, float]:
+            with self._lock:
+                return {p: self._params[p][0] for p in names if p in self._params and self._params[p][1] >= since}
+
+        per_try = timeout_s / PARAM_ATTEMPTS
+        for _ in range(PARAM_ATTEMPTS):
+            missing = [p for p in names if p not in answered()]
+            for pid in missing:
+                self._send(mavlink2.MAVLink_param_request_read_message(
+                    self._target[0], self._target[1], pid.encode("ascii"), -1))
+            if self._wait(lambda: len(answered()) == len(names), per_try):
+                break
+        return answered()
+
+    def _check_channel_params(self, name: str) -> None:
+        """The radio calibration the companion's safety rests on, read back from ArduPilot at connect:
+        the autonomy switch threshold must lie well inside the switch's RCn_MIN..RCn_MAX (issue 27: a
+        threshold of 800 read a switch at 1000 us, off, as on), and the override channels' RCn_REVERSED must
+        match the config's ``reversed`` (a mismatch turns forward throttle into reverse). UserError naming
+        the parameter and the fix; a parameter the autopilot does not answer for is logged, not guessed."""
+        ch = self.channels
+        sw, st, th = ch.autonomy_switch_channel, ch.steering, ch.throttle
+        names = ("RC%d_MIN" % sw, "RC%d_MAX" % sw, "RC%d_REVERSED" % st.channel, "RC%d_REVERSED" % th.channel)
+        got = self._read_param_set(names, PARAM_TIMEOUT_S * PARAM_ATTEMPTS)
+        missing = [n for n in names if n not in got]
+        if missing:
+            log.warning("autopilot on %s did not answer %s: the autonomy switch threshold and the channels' "
+                        "direction are checked against the vehicle config only", name, ", ".join(missing))
+        if names[0] in got and names[1] in got:
+            problem = switch_threshold_problem(ch.autonomy_switch_threshold_pwm, got[names[0]], got[names[1]], sw)
+            if problem is not None:
+                raise UserError(f"autopilot on {name}: {problem}")
+        for what, sc in (("steering", st), ("throttle", th)):
+            pname = "RC%d_REVERSED" % sc.channel
+            if pname in got and bool(int(round(got[pname]))) != sc.reversed:
+                raise UserError(
+                    f"autopilot on {name}: {pname}={int(round(got[pname]))} but channels.{what}.reversed = "
+                    f"{str(sc.reversed).lower()}: the companion's {what} would arrive reversed (forward as reverse "
+                    f"for the throttle); set channels.{what}.reversed = {str(bool(int(round(got[pname])))).lower()} "
+                    "to match the autopilot's radio calibration")
 
     def _on_param_value(self, msg, now: int) -> None:
         pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")

@@ -8,7 +8,7 @@ against the real firmware share them.
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, List, Optional, Protocol, Tuple
 
-from firmware_bridge.config import ChannelConfig, LimitsConfig, LinkConfig
+from firmware_bridge.config import ChannelConfig, LimitsConfig, LinkConfig, switch_threshold_problem
 from firmware_bridge.mavlink_helpers import ROVER_MODES
 
 PASS, WARN, FAIL, SKIP = "PASS", "WARN", "FAIL", "SKIP"
@@ -107,6 +107,18 @@ def param_rules(cfg: BridgeConfig) -> List[ParamRule]:
                   f"ESC on output {thr.channel}: set SERVO{thr.channel}_FUNCTION=70"),
     ]
     for what, sc in (("steering", steer), ("throttle", thr)):
+        flag = int(sc.reversed)
+        # The companion's override is RC input: ArduPilot applies RCn_REVERSED to it, so the config's flag
+        # must be the autopilot's (issue 27: a mismatch sent +0.5 throttle as reverse).
+        rules.append(ParamRule(
+            f"RC{sc.channel}_REVERSED", _eq(flag), f"= {flag} (channels.{what}.reversed = {str(sc.reversed).lower()})",
+            f"set channels.{what}.reversed to match RC{sc.channel}_REVERSED (the radio calibration)"))
+        # The output's reversal is between the autopilot and the servo/ESC: right for some wiring, but then
+        # forward on the radio must be checked to be forward on the truck (drive latches neutral otherwise).
+        rules.append(ParamRule(
+            f"SERVO{sc.channel}_REVERSED", _eq(0), "= 0 (output not reversed)",
+            f"SERVO{sc.channel}_REVERSED=1 reverses the {what} output: check on the stand that forward/right "
+            "on the radio is forward/right on the truck", severity=WARN))
         for end, pwm in (("MIN", sc.pwm_min), ("TRIM", sc.pwm_trim), ("MAX", sc.pwm_max)):
             rules.append(ParamRule(
                 f"RC{sc.channel}_{end}", (lambda want: lambda v: abs(v - want) <= PWM_TOLERANCE_US)(pwm),
@@ -176,3 +188,18 @@ def check_mode_switch(read_param: Callable[[str], Optional[float]], cfg: BridgeC
     if ROVER_HOLD not in modes:
         return CheckResult("mode switch", WARN, f"{shown}: no HOLD position to stop the truck from the switch")
     return CheckResult("mode switch", PASS, shown)
+
+
+def check_switch_calibration(read_param: Callable[[str], Optional[float]], cfg: BridgeConfig) -> CheckResult:
+    """The autonomy switch threshold against the switch's calibrated travel (RCn_MIN/RCn_MAX): the same
+    rule ``VehicleLink.connect`` applies (firmware_bridge.config.switch_threshold_problem)."""
+    ch = cfg.channels
+    sw = ch.autonomy_switch_channel
+    lo, hi = read_param(f"RC{sw}_MIN"), read_param(f"RC{sw}_MAX")
+    name = "switch threshold"
+    if lo is None or hi is None:
+        return CheckResult(name, FAIL, f"no answer for RC{sw}_MIN/RC{sw}_MAX: calibrate the radio in the ground station")
+    problem = switch_threshold_problem(ch.autonomy_switch_threshold_pwm, lo, hi, sw)
+    if problem is not None:
+        return CheckResult(name, FAIL, problem)
+    return CheckResult(name, PASS, f"{ch.autonomy_switch_threshold_pwm} us inside RC{sw} {lo:g}..{hi:g} us")

@@ -35,15 +35,24 @@ def parse_parm(text: str, where: str = "<parm>") -> List[Tuple[int, str, float]]
     return out
 
 
-def load_parm(path: Union[str, Path]) -> Dict[str, float]:
-    """NAME -> value of a .parm file (the last assignment wins, as when the GCS loads it)."""
+def read_parm_text(path: Union[str, Path]) -> str:
+    """The text of a .parm file; UserError naming the file (and the line of a byte that is not UTF-8)."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError("%s: cannot read parameter file (%s): give a .parm path"
-                        % (p, getattr(exc, "strerror", None) or exc)) from None
-    return {name: value for _, name, value in parse_parm(text, str(p))}
+        data = p.read_bytes()
+    except OSError as exc:
+        raise UserError("%s: cannot read parameter file (%s): give a .parm path" % (p, exc.strerror or exc)) from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        raise UserError("%s:%d: not a text parameter file (byte 0x%02x is not UTF-8): save it as plain text "
+                        "(ASCII/UTF-8) from the ground station" % (p, line, data[exc.start])) from None
+
+
+def load_parm(path: Union[str, Path]) -> Dict[str, float]:
+    """NAME -> value of a .parm file (the last assignment wins, as when the GCS loads it)."""
+    return {name: value for _, name, value in parse_parm(read_parm_text(path), str(path))}
 
 
 def companion_parm_path() -> Path:

@@ -27,6 +27,11 @@ class NeutralReason(enum.Enum):
     INVALID_TIMING = "invalid timing"
     STALE_FRAME = "stale frame"
     STALE_TELEMETRY = "stale telemetry"
+    # Judged at the send, after inference: what leaves must be as fresh as what the loop started from.
+    STALE_AT_SEND = "stale at send"
+    OVERRUN = "loop overrun"
+    MODEL_OUTPUT = "model output out of range"
+    MOVING_BACKWARDS = "moving backwards under forward throttle"
 
 
 class SafetyInputs(NamedTuple):
@@ -62,6 +67,50 @@ def frame_stale(frame_age_s: float, limits: LimitsConfig, loop_period_s: float) 
     and so its freshness, is unknown, so it is held neutral like a stale one.
     """
     return frame_age_s < 0 or frame_age_s > limits.stale_frame_periods * loop_period_s
+
+
+def stale_at_send(frame_age_s: float, telemetry_age_s: float, limits: LimitsConfig, loop_period_s: float) -> bool:
+    """The freshness rule judged when the command leaves (issue 27): the frame it was computed from and the
+    telemetry it used, aged by everything the step did since (inference above all), must still pass the
+    rules the step started with. A model slower than the loop's stale limit never drives, however fresh
+    its frame was when inference began."""
+    if not _finite(frame_age_s, telemetry_age_s):
+        return True
+    return frame_stale(frame_age_s, limits, loop_period_s) or not 0.0 <= telemetry_age_s <= limits.telemetry_timeout_s
+
+
+# Model outputs may leave their declared range by this fraction of its span before they count as a fault
+# (a regression head trained on [-1, 1] labels overshoots by a few hundredths; 9.5e29 is not an overshoot).
+OUTPUT_RANGE_MARGIN = 0.25
+
+
+def out_of_range(value: float, lo: float, hi: float, margin: float = OUTPUT_RANGE_MARGIN) -> bool:
+    """``value`` is non-finite, or outside [lo, hi] by more than ``margin`` x (hi - lo)."""
+    if not _finite(value):
+        return True
+    slack = margin * (hi - lo)
+    return value < lo - slack or value > hi + slack
+
+
+# Course over ground this far from the heading means the truck moves backwards (a forward course is
+# within a few degrees of it; GPS course noise at walking pace stays well inside 60 degrees).
+BACKWARDS_ANGLE_DEG = 120.0
+# Below this ground speed the GPS course is noise (u-blox M8/M9 course accuracy degrades under ~0.5 m/s).
+BACKWARDS_MIN_SPEED_MPS = 0.5
+# Forward throttle under which rolling backwards is not a contradiction (a slope, the ESC's deadband).
+BACKWARDS_MIN_THROTTLE = 0.1
+
+
+def moving_backwards(throttle_sent: float, ground_speed_mps: float, course_deg: float, heading_deg: float) -> bool:
+    """The truck moves backwards while the companion sends forward throttle: the throttle's direction is
+    wrong somewhere between the config and the ESC (channels.throttle.reversed against RCn_REVERSED,
+    SERVOn_REVERSED, the ESC's own setting). Unknown course or heading is never a contradiction."""
+    if not _finite(throttle_sent, ground_speed_mps, course_deg, heading_deg):
+        return False
+    if throttle_sent < BACKWARDS_MIN_THROTTLE or ground_speed_mps < BACKWARDS_MIN_SPEED_MPS:
+        return False
+    diff = abs((course_deg - heading_deg + 180.0) % 360.0 - 180.0)
+    return diff > BACKWARDS_ANGLE_DEG
 
 
 def _cause(requested: Controls, frame_age_s: float, telemetry_age_s: float, link_alive: bool, limits: LimitsConfig,

@@ -12,7 +12,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterable, Mapping, Optional, Tuple
 
-from firmware_bridge.config import ChannelConfig, LimitsConfig, LinkConfig, channel_problem, spec
+from firmware_bridge.config import (
+    ChannelConfig,
+    LimitsConfig,
+    LinkConfig,
+    channel_problem,
+    link_problem,
+    spec,
+)
 from firmware_bridge.errors import UserError
 
 if sys.version_info >= (3, 11):
@@ -328,7 +335,7 @@ def load_vehicle_config(path: Optional[str] = None, overrides: Iterable[str] = (
         data = apply_overrides(data, overrides)
         where = where + " with --set"
     cfg = build(VehicleConfig, data, where)
-    problem = channel_problem(cfg.channels)
+    problem = channel_problem(cfg.channels) or link_problem(cfg.link)
     if problem is not None:
         raise UserError("%s: %s: %s" % (where, problem[0], problem[1]))
     return cfg

@@ -4,11 +4,16 @@
 
     _sense        newest frame and telemetry, now, time since the last step
     _freshness    frame age, camera stall, telemetry age -> the step's SafetyInputs
-    _hold_reason  camera stalled, or the safety layer's stale-frame rule (frame_stale): no policy, neutral
+    _hold_reason  camera stalled, the safety layer's stale-frame rule (frame_stale), or the truck moving
+                  backwards under forward throttle (BackwardsMonitor, latched): no policy, neutral
     command       the route's Command for now (stop -> _brake and hold; goal reached -> _brake, then the end)
     _drive        model input (_model_input: the camera's PreparedFrame or the same Preprocessor here,
-                  + FrameBuffer for sequence models), one ONNX run, PostProcessor (thesis 5.4/5.8 rules)
+                  + FrameBuffer for sequence models), one ONNX run, an output outside the model's declared
+                  range is a fault (neutral), PostProcessor (thesis 5.4/5.8 rules)
     _safety       firmware_bridge.safety.judge, once: applied Controls and the NeutralReason
+    _at_send      judged again as the command leaves: the frame and telemetry it came from, aged by the
+                  step's work (inference), must still be fresh (stale_at_send), and a loop that cannot keep
+                  its rate holds neutral (OverrunMonitor)
     _send         link.send_controls -> what was actually sent (released unless engaged)
     _log          rolling per-stage timings, JSONL run log, ground-station values, recording, live view
 
@@ -31,11 +36,12 @@ import numpy as np
 
 from firmware_bridge.errors import UserError
 from firmware_bridge.pwm import pwm_to_value
-from firmware_bridge.safety import NeutralReason, SafetyInputs, frame_stale, judge, reason_text
+from firmware_bridge.safety import NeutralReason, SafetyInputs, frame_stale, judge, reason_text, stale_at_send
 from firmware_bridge.types import NEUTRAL, Controls, Telemetry, age_s
 from inference.config import VehicleConfig
 from inference.interfaces import CommandSource, ControlLink, DrivePolicy, FrameSource
-from inference.postprocess import PostProcessor
+from inference.monitors import BackwardsMonitor, OverrunMonitor
+from inference.postprocess import PostProcessor, output_fault
 from inference.preprocess import FrameBuffer, Preprocessor
 from inference.recording import LabelRow, RunWriter
 from inference.route import FixedCommand  # noqa: F401 - re-exported: drive --command, tests, bench
@@ -204,6 +210,10 @@ class DriveLoop:
         self._speed_mps = float("nan")
         self._step_times: Deque[int] = deque(maxlen=64)  # for the loop rate on the status line
         self._warned_no_rc = False
+        self._overrun = OverrunMonitor(self.period_s)
+        self._backwards = BackwardsMonitor(cfg.channels.throttle.channel, cfg.channels.throttle.reversed)
+        # The speed normalisation the model was trained with bounds its speed head (output_fault).
+        self._speed_norm_mps = float(policy.meta.speed_norm_mps) if policy is not None else 10.0
         # The live view's snapshot handoff (inference.web.LiveView.publish), or None: called once per step
         # with the step's immutable result, telemetry and frame; it only appends to a deque.
         self.publish: Optional[Callable[[StepResult, Telemetry, Optional[Frame]], None]] = None
@@ -241,7 +251,7 @@ class DriveLoop:
         timings: Dict[str, float] = {}
         frame, tel, now, dt_s = self._sense()
         new_frame, stalled, inputs = self._freshness(frame, tel, now, dt_s, timings)
-        reason, cause = self._hold_reason(frame, stalled, inputs, now)
+        reason, cause = self._hold_reason(frame, stalled, inputs, now, tel, dt_s)
         cmd = self.route.command(tel, now) if self.route is not None else None
         stop = bool(cmd is not None and (cmd.stop or cmd.goal_reached))
         ran = False
@@ -254,9 +264,12 @@ class DriveLoop:
         elif reason:
             pred, requested = None, NEUTRAL
         else:
-            pred, requested = self._drive(frame, new_frame, cmd, timings)
+            pred, requested, reason = self._drive(frame, new_frame, cmd, timings)
+            cause = NeutralReason.MODEL_OUTPUT if reason else None
             ran = True
         applied, reason, cause = self._safety(requested, inputs, reason, cause, timings)
+        applied, reason, cause = self._at_send(applied, reason, cause, frame if ran else None, inputs, now, dt_s,
+                                               timings)
         sent = self._send(applied, frame if new_frame and pred is not None else None, timings)
         timings["step"] = time.perf_counter() - t_start
         result = StepResult(t_mono_ns=now, frame_id=frame.frame_id if frame is not None else -1, new_frame=new_frame,
@@ -297,11 +310,17 @@ class DriveLoop:
         return new_frame, stalled, inputs
 
     def _hold_reason(self, frame: Optional[Frame], stalled: bool, inputs: SafetyInputs,
-                     now: int) -> Tuple[str, Optional[NeutralReason]]:
-        """Why this step's frame must not reach the policy ("" when it may): a stalled camera or the safety
-        layer's stale-frame rule. Either forgets the sequence history and the steering filter."""
+                     now: int, tel: Telemetry, dt_s: float) -> Tuple[str, Optional[NeutralReason]]:
+        """Why this step's frame must not reach the policy ("" when it may): a stalled camera, the safety
+        layer's stale-frame rule, or the truck moving backwards under the forward throttle the previous step
+        sent (latched). Any of them forgets the sequence history and the steering filter."""
+        backwards = self._backwards.update(self._previous.throttle if self._previous.engaged else 0.0,
+                                           tel.ground_speed_mps, tel.course_deg, tel.heading_deg, dt_s)
         if stalled:
             self._check_camera_alive(frame, now)
+        if backwards:
+            reason, cause = backwards, NeutralReason.MOVING_BACKWARDS
+        elif stalled:
             reason, cause = "camera stalled", NeutralReason.STALE_FRAME
         elif frame_stale(inputs.frame_age_s, inputs.limits, inputs.loop_period_s):
             cause = NeutralReason.STALE_FRAME
@@ -325,8 +344,8 @@ class DriveLoop:
         return pred, requested, reason or why
 
     def _drive(self, frame: Frame, new_frame: bool, cmd: Command,
-               timings: Dict[str, float]) -> Tuple[Prediction, Controls]:
-        """Model input, one policy run, post-processing."""
+               timings: Dict[str, float]) -> Tuple[Prediction, Controls, str]:
+        """Model input, one policy run, post-processing; the reason is "" unless the output is a fault."""
         assert self.policy is not None
         t = time.perf_counter()
         x, prepare_s = self._model_input(frame, new_frame)
@@ -335,9 +354,14 @@ class DriveLoop:
         pred = self.policy.predict(x, self._speed_mps, cmd.code)
         timings["inference"] = pred.inference_s
         t = time.perf_counter()
-        requested = self.post.apply(pred, self._speed_mps)
+        fault = output_fault(pred, self._speed_norm_mps)
+        if fault:
+            self.post.reset()
+            requested = NEUTRAL
+        else:
+            requested = self.post.apply(pred, self._speed_mps)
         timings["post"] = time.perf_counter() - t
-        return pred, requested
+        return pred, requested, fault
 
     def _model_input(self, frame: Frame, new_frame: bool) -> Tuple[np.ndarray, float]:
         """The policy's input for ``frame`` (stacked with its history for sequence models) and the capture
@@ -361,6 +385,34 @@ class DriveLoop:
         if not reason and why is not None:
             reason, cause = reason_text(why, inputs), why
         timings["post"] = timings.get("post", 0.0) + (time.perf_counter() - t)
+        return applied, reason, cause
+
+    def _at_send(self, applied: Controls, reason: str, cause: Optional[NeutralReason], source: Optional[Frame],
+                 inputs: SafetyInputs, now: int, dt_s: float,
+                 timings: Dict[str, float]) -> Tuple[Controls, str, Optional[NeutralReason]]:
+        """The age of what is about to be sent, judged now (after inference), and the loop's rate over the
+        last steps. ``source``: the frame the policy ran on (None when it did not run). Times on the loop's
+        clock, so a lockstep simulation judges simulated time."""
+        t_send = self.clock()
+        work_s = (t_send - now) / 1e9
+        # At the camera's rate a step waits for its frame: a late start is the camera's (the stale-frame
+        # rule judges that), not the loop's; at a fixed rate it is the loop's.
+        late_dt = dt_s if self.config.loop.rate_hz > 0 else 0.0
+        overrun = self._overrun.update(work_s, late_dt)
+        if not applied.engaged:
+            return applied, reason, cause
+        if overrun:
+            return NEUTRAL, overrun, NeutralReason.OVERRUN
+        if source is not None:
+            frame_age = (t_send - source.t_mono_ns) / 1e9
+            tel_age = inputs.telemetry_age_s + work_s
+            if stale_at_send(frame_age, tel_age, inputs.limits, inputs.loop_period_s):
+                limit = inputs.limits.stale_frame_periods * inputs.loop_period_s
+                why = (f"stale at send: frame {frame_age:.3f} s and telemetry {tel_age:.3f} s old when the command "
+                       f"left (limits {limit:.3f} s, {inputs.limits.telemetry_timeout_s:.3f} s; inference took "
+                       f"{timings.get('inference', 0.0):.3f} s): the model is too slow for "
+                       f"{1.0 / inputs.loop_period_s:g} Hz")
+                return NEUTRAL, why, NeutralReason.STALE_AT_SEND
         return applied, reason, cause
 
     def _send(self, applied: Controls, timed_frame: Optional[Frame], timings: Dict[str, float]) -> Controls:

@@ -17,8 +17,7 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Dict, Iterable, List, Optional, Tuple, Union
 
-from firmware_bridge.errors import UserError
-from firmware_bridge.parm import PARAM_ID_LEN, companion_parm_path, parse_parm  # noqa: F401 - re-exported
+from firmware_bridge.parm import PARAM_ID_LEN, companion_parm_path, parse_parm, read_parm_text  # noqa: F401 - re-exported
 
 log = logging.getLogger(__name__)
 
@@ -169,10 +168,7 @@ class ParamStore:
         them, but a companion that reads them back sees what the file says, as on the real autopilot.
         """
         p = Path(path)
-        try:
-            text = p.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise UserError("%s: cannot read parameter file (%s): give a .parm path" % (p, exc.strerror)) from None
+        text = read_parm_text(p)
         n = 0
         for lineno, name, value in parse_parm(text, str(p)):
             if name in self._values:

@@ -62,6 +62,10 @@ class FaultEndpoint:
         self.rc[6] = 1900  # ch7: autonomy switch on
         self.lat, self.lon = 47.3977, 8.5456
         self.vx = 100  # cm/s north: rolling slowly
+        self.hdg_cdeg = 0  # heading north (GLOBAL_POSITION_INT.hdg)
+        # What the companion reads at connect, at ArduPilot Rover's defaults.
+        self.params = {"SYSID_MYGCS": GCS_SYSID, "RC7_MIN": 1100, "RC7_MAX": 1900, "RC1_REVERSED": 0,
+                       "RC3_REVERSED": 0}
         self.mission = list(mission or [])  # (lat, lon) waypoints; seq 0 = home
         self.overrides: List[Override] = []
         self.heartbeats_sent: List[Tuple[float, bool, int]] = []  # (t, armed, mode) as sent (before loss)
@@ -143,7 +147,7 @@ class FaultEndpoint:
 
     def _telemetry(self) -> None:
         lat, lon = int(self.lat * 1e7), int(self.lon * 1e7)
-        self.send(mav.MAVLink_global_position_int_message(0, lat, lon, 400000, 1000, self.vx, 0, 0, 0))
+        self.send(mav.MAVLink_global_position_int_message(0, lat, lon, 400000, 1000, self.vx, 0, 0, self.hdg_cdeg))
         self.send(mav.MAVLink_gps_raw_int_message(0, 3, lat, lon, 400000, 100, 100, abs(self.vx), 0, 12))
         self.send(mav.MAVLink_vfr_hud_message(abs(self.vx) / 100.0, abs(self.vx) / 100.0, 0, 20, 400.0, 0.0))
         self.send(mav.MAVLink_rc_channels_message(0, 16, *(list(self.rc) + [65535, 65535]), 200))
@@ -184,9 +188,10 @@ class FaultEndpoint:
             self.overrides.append(Override(t, msg.chan1_raw, msg.chan3_raw))
         elif typ == "PARAM_REQUEST_READ":
             pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-            if pid.rstrip("\x00") == "SYSID_MYGCS":
-                self.send(mav.MAVLink_param_value_message(b"SYSID_MYGCS", float(GCS_SYSID), mav.MAV_PARAM_TYPE_INT16,
-                                                          1, 0))
+            pid = pid.rstrip("\x00")
+            if pid in self.params:
+                self.send(mav.MAVLink_param_value_message(pid.encode(), float(self.params[pid]),
+                                                          mav.MAV_PARAM_TYPE_INT16, len(self.params), 0))
         elif typ == "COMMAND_LONG":
             self.send(mav.MAVLink_command_ack_message(msg.command, mav.MAV_RESULT_ACCEPTED))
         elif typ == "MISSION_REQUEST_LIST":

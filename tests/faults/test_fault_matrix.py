@@ -275,3 +275,72 @@ def test_autopilot_restart_with_another_mission():
                reaction="replanned, drives the new route" if later else "stopped (route stop), released")
     finally:
         r.close()
+
+
+# ---------------------------------------------------------------- second round (issue 27)
+
+def test_slow_model(rig):
+    """A model that takes 0.3 s a call at 20 Hz (the stale limit is 3 periods, 0.15 s): every command is
+    judged at the send, so none leaves engaged; fast again, it drives again."""
+    fast = rig.policy.predict
+
+    def slow(*a, **kw):
+        time.sleep(0.3)
+        return fast(*a, **kw)
+
+    def start():
+        rig.policy.predict = slow
+
+    def clear():
+        rig.policy.predict = fast
+
+    t_fault = time.monotonic()
+    fault_and_clear(rig, start, clear, 2.5, "model takes 0.3 s a call at 20 Hz (stale limit 0.15 s)")
+    reasons = {why.split(":")[0] for t, why in rig.released_steps if t > t_fault}
+    assert "stale at send" in reasons, reasons
+
+
+def test_truck_rolls_backwards_under_forward_throttle(rig):
+    """What a mismatched channels.throttle.reversed does on a real truck: forward throttle, backwards motion
+    (course south, heading north). Latched: it never engages again in this run."""
+    t_fault = time.monotonic()
+    rig.ep.vx = -150  # 1.5 m/s south, heading north: backwards
+    rig.settle(1.5)
+    rel = rig.ep.first(t_fault, released)
+    # 0.5 m at 1.5 m/s is 0.33 s of telemetry at 10 Hz after the first backwards report
+    assert rel is not None and rel <= REACT_S + 0.3, rel
+    rig.ep.vx = 100
+    rig.settle(1.5)
+    assert not [o for o in rig.ep.since(t_fault + rel) if o.engaged]
+    reason = rig.released_steps[-1][1]
+    assert "backwards under forward throttle" in reason and "RC3_REVERSED" in reason
+    record("truck moves backwards under forward throttle (a reversed flag that does not match the ESC)",
+           release_s=rel, reengage_s="never (latched for the run)")
+
+
+def test_telemetry_from_another_component_of_the_autopilots_system():
+    """RC_CHANNELS with the switch on and a position at 10, 10 from component 2 of system 1, while the real
+    switch (component 1) is off: nothing from component 2 reaches the vehicle state."""
+    r = DriveRig()
+    try:
+        r.ep.rc[6] = 1000  # the human's switch is off
+        r.settle(1.0)
+        forger = mav.MAVLink(None, srcSystem=1, srcComponent=2)
+        chans = list(r.ep.rc) + [65535, 65535]
+        chans[6] = 1900
+        t0 = time.monotonic()
+        while time.monotonic() < t0 + 3.0:
+            for msg in (mav.MAVLink_rc_channels_message(0, 16, *chans, 200),
+                        mav.MAVLink_global_position_int_message(0, 100000000, 100000000, 0, 0, 100, 0, 0, 0)):
+                r.ep.raw(msg.pack(forger))
+                forger.seq = (forger.seq + 1) % 256
+            time.sleep(0.02)
+        assert not [o for o in r.ep.since(t0) if o.engaged], "component 2's RC frame engaged the truck"
+        tel = r.link.telemetry()
+        assert abs(tel.lat_deg - r.ep.lat) < 1e-4 and abs(tel.lon_deg - r.ep.lon) < 1e-4
+        dropped = r.link.stats().foreign_component
+        assert dropped > 200
+        record("RC_CHANNELS (switch on) and a position at 10, 10 from component 2 of the autopilot's system",
+               engaged="never", position="unchanged", dropped=dropped)
+    finally:
+        r.close()

@@ -21,6 +21,11 @@ from firmware_bridge.signing import enable_signing
 from firmware_bridge.transport import memory_pair
 
 
+# What VehicleLink.connect reads from an ArduPilot autopilot, at ArduPilot Rover's defaults.
+ARDUPILOT_CONNECT_PARAMS = {"SYSID_MYGCS": 255.0, "RC7_MIN": 1100.0, "RC7_MAX": 1900.0, "RC1_REVERSED": 0.0,
+                            "RC3_REVERSED": 0.0}
+
+
 class FakeClock:
     def __init__(self, start_ns: int = 1_000_000_000) -> None:
         self.now_ns = start_ns
@@ -54,7 +59,9 @@ class FakeAutopilot:
             enable_signing(self.mav, key)
         self.sysid, self.compid = sysid, compid
         self.autopilot, self.vehicle_type = autopilot, vehicle_type
-        self.params = {"SYSID_MYGCS": 255.0} if params is None else dict(params)
+        # ArduPilot's defaults for what the link reads at connect (SYSID_MYGCS, the switch's calibration and
+        # the override channels' direction); a test's ``params`` replaces them.
+        self.params = dict(ARDUPILOT_CONNECT_PARAMS if params is None else params)
         self.heartbeat_period_ns = int(heartbeat_period_s * 1e9)
         self.telemetry_period_ns = int(telemetry_period_s * 1e9)
         self.heartbeat_enabled = True

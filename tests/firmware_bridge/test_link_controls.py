@@ -1,6 +1,6 @@
 """Controls out: PWM per channel, release semantics, engagement gating, MANUAL_CONTROL, arming and modes."""
 import pytest
-from fb_peer import Rig
+from fb_peer import ARDUPILOT_CONNECT_PARAMS, Rig
 from pymavlink.dialects.v20 import ardupilotmega as m
 
 from firmware_bridge import mavlink_helpers as mh
@@ -32,7 +32,9 @@ CALIBRATIONS = [
 
 @pytest.mark.parametrize("steer_ch, thr_ch, ctl, want", CALIBRATIONS)
 def test_pwm_per_channel_for_calibration(steer_ch, thr_ch, ctl, want):
-    r = engaged_rig(channels=ChannelConfig(steering=steer_ch, throttle=thr_ch))
+    # The autopilot's RCn_REVERSED match the config's (connect refuses a mismatch).
+    params = dict(ARDUPILOT_CONNECT_PARAMS, **{"RC%d_REVERSED" % c.channel: float(c.reversed) for c in (steer_ch, thr_ch)})
+    r = engaged_rig(channels=ChannelConfig(steering=steer_ch, throttle=thr_ch), peer_kw=dict(params=params))
     sent = r.link.send_controls(Controls(steer=ctl[0], throttle=ctl[1], engaged=True))
     assert sent.engaged and (sent.steer, sent.throttle) == ctl
     r.pump(0.02)

@@ -2,7 +2,7 @@
 import math
 
 import pytest
-from fb_peer import Rig
+from fb_peer import ARDUPILOT_CONNECT_PARAMS, Rig
 from pymavlink.dialects.v20 import ardupilotmega as m
 
 from firmware_bridge.errors import UserError
@@ -112,7 +112,9 @@ def test_sysid_mygcs_mismatch_is_a_clear_error():
 
 
 def test_mav_gcs_sysid_on_ardupilot_47():
-    r = Rig(link_kw=dict(source_system=200), peer_kw=dict(params={"MAV_GCS_SYSID": 200.0}))
+    params = dict(ARDUPILOT_CONNECT_PARAMS, MAV_GCS_SYSID=200.0)
+    del params["SYSID_MYGCS"]
+    r = Rig(link_kw=dict(source_system=200), peer_kw=dict(params=params))
     r.connect()
     assert r.link.telemetry().link_alive
 
@@ -154,3 +156,44 @@ def test_read_param(rig):
     rig.ap.params["RC_OVERRIDE_TIME"] = 0.5
     assert rig.link.read_param("RC_OVERRIDE_TIME") == 0.5
     assert rig.link.read_param("NO_SUCH_PARAM", timeout_s=0.3) is None
+
+
+# ------------------------------------------------------------------ issue 27: the radio calibration at connect
+
+def test_switch_threshold_outside_the_switch_travel_is_refused_at_connect():
+    # A switch calibrated 1000..1800 (its on position at 1800): the default threshold 1700 sits within 100 us
+    # of "on", where a worn switch or a trim change reads on or off at random.
+    params = dict(ARDUPILOT_CONNECT_PARAMS, RC7_MIN=1000.0, RC7_MAX=1800.0)
+    r = Rig(peer_kw=dict(params=params))
+    with pytest.raises(UserError, match=r"autonomy_switch_threshold_pwm 1700 is not well inside .*RC7_MIN..RC7_MAX "
+                                        r"= 1000..1800 us \(it must lie in 1160..1640\)"):
+        r.link.connect(timeout_s=3.0)
+
+
+def test_switch_threshold_inside_the_travel_connects():
+    r = Rig(peer_kw=dict(params=dict(ARDUPILOT_CONNECT_PARAMS, RC7_MIN=982.0, RC7_MAX=2006.0)))
+    r.connect()
+    assert r.link.telemetry().link_alive
+
+
+@pytest.mark.parametrize("param, key", [("RC3_REVERSED", "throttle"), ("RC1_REVERSED", "steering")])
+def test_reversed_flag_against_rcn_reversed_is_refused_at_connect(param, key):
+    # issue 27 item 3: channels.throttle.reversed = true against RC3_REVERSED=0 sent +0.5 as 1300 us and the
+    # truck reversed 12.8 m. The link reads RCn_REVERSED at connect and refuses the mismatch.
+    import dataclasses
+
+    from firmware_bridge.config import ChannelConfig
+
+    ch = ChannelConfig()
+    r = Rig(channels=dataclasses.replace(ch, **{key: dataclasses.replace(getattr(ch, key), reversed=True)}))
+    with pytest.raises(UserError, match=f"{param}=0 but channels.{key}.reversed = true"):
+        r.link.connect(timeout_s=3.0)
+    r2 = Rig(peer_kw=dict(params=dict(ARDUPILOT_CONNECT_PARAMS, **{param: 1.0})))
+    with pytest.raises(UserError, match=f"{param}=1 but channels.{key}.reversed = false"):
+        r2.link.connect(timeout_s=3.0)
+
+
+def test_unanswered_calibration_params_are_logged_not_fatal(caplog):
+    r = Rig(peer_kw=dict(params={"SYSID_MYGCS": 255.0}))
+    r.connect()
+    assert "did not answer RC7_MIN, RC7_MAX, RC1_REVERSED, RC3_REVERSED" in caplog.text
