@@ -848,6 +848,10 @@ def check_sim(cfg: TrainConfig, module: nn.Module, init_state, best_state, new_r
 RESUME_FILE = "resume.pt"
 RESUME_FORMAT = "branchpilot-finetune-resume"
 RESUME_VERSION = 1
+RESUME_KEYS = ("config", "resolved_config", "cwd", "world", "data_hash", "split", "epoch", "step_in_epoch",
+               "global_step", "loop_done", "model", "optimizer", "best", "history", "bad_epochs", "stop_reason",
+               "trained_frames", "train_time", "timing", "per_rank", "before", "old_before", "init_state",
+               "bias_init", "resumes")
 # Settings a resumed run may change: they do not touch the numbers it computes.
 RESUME_MAY_CHANGE = ("out", "progress", "checkpoint_every")
 # Config fields that hold paths: compared resolved, and re-based onto the original working directory.
@@ -942,6 +946,10 @@ def load_resume(out: str) -> Dict[str, Any]:
     if not isinstance(doc.get("version"), int) or doc["version"] > RESUME_VERSION:
         raise UserError("--resume %s: checkpoint version %r is newer than this finetune understands (%d): update "
                         "branchpilot" % (folder, doc.get("version"), RESUME_VERSION))
+    lacking = [k for k in RESUME_KEYS if k not in doc]
+    if lacking or not isinstance(doc["config"], dict) or not isinstance(doc["per_rank"], list):
+        raise UserError("--resume %s: %s is incomplete (no %s): start a new run with another --out"
+                        % (folder, RESUME_FILE, ", ".join(lacking) or "config"))
     return doc
 
 
@@ -1206,7 +1214,7 @@ def train(cfg: TrainConfig, resume: Optional[Dict[str, Any]] = None,
             if k != "load_s":
                 timing[k] = v
         bias_init = resume["bias_init"]
-        mine = resume["rng"][dist_.rank]
+        mine = resume["per_rank"][dist_.rank]
         if resume["loop_done"]:
             start_epoch = cfg.epochs + 1
         elif resume["step_in_epoch"]:  # mid-epoch: redraw the epoch's batches, skip those already trained
@@ -1227,7 +1235,7 @@ def train(cfg: TrainConfig, resume: Optional[Dict[str, Any]] = None,
                    partial: Optional[Dict[str, float]]) -> None:
         """OUT/resume.pt, after a completed epoch (step_in_epoch 0) or after step_in_epoch steps of ``epoch``."""
         state = {"loop": loop_rng_state(rng, mixer_, loader_gen), "step": step_rng_state(augmenter),
-                 "epoch_start": epoch_start}
+                 "epoch_start": epoch_start, "partial": partial}  # partial: this rank's sums of the epoch so far
         states = dist_.gather_objects(state)
         if not dist_.main:
             return
@@ -1237,9 +1245,9 @@ def train(cfg: TrainConfig, resume: Optional[Dict[str, Any]] = None,
             "cwd": os.getcwd(), "world": dist_.world, "data_hash": data_hash, "split": split_desc,
             "train_groups": list(train_set.groups), "val_groups": list(val_set.groups),
             "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step, "loop_done": loop_done,
-            "partial": partial, "model": module.state_dict(), "optimizer": opt.state_dict(), "lr_scheduler": None,
+            "model": module.state_dict(), "optimizer": opt.state_dict(), "lr_scheduler": None,
             "best": best, "history": history, "bad_epochs": bad_epochs, "stop_reason": stop_reason,
-            "trained_frames": trained_frames, "train_time": train_time, "timing": dict(timing), "rng": states,
+            "trained_frames": trained_frames, "train_time": train_time, "timing": dict(timing), "per_rank": states,
             "before": before, "old_before": old_before, "init_state": init_state, "bias_init": bias_init,
             "resumes": resumes, "written_unix_s": time.time()})
 
@@ -1264,7 +1272,8 @@ def train(cfg: TrainConfig, resume: Optional[Dict[str, Any]] = None,
         if skip_steps and epoch == start_epoch:  # the batches trained before the checkpoint
             batches, done_steps = batches[skip_steps:], skip_steps
             set_step_rng_state(mine["step"], augmenter)
-            total, count, t0 = resume["partial"]["total"], int(resume["partial"]["count"]), t0 - resume["partial"]["epoch_s"]
+            part = mine["partial"]
+            total, count, t0 = part["total"], int(part["count"]), t0 - part["epoch_s"]
         n_steps = done_steps + len(batches)
         loader = torch.utils.data.DataLoader(samples, batch_sampler=batches, num_workers=cfg.workers,
                                              worker_init_fn=_worker_init if cfg.workers else None,

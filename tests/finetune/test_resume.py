@@ -131,7 +131,7 @@ def test_killed_mid_epoch_resumes_from_the_step_checkpoint(straight, runs, tmp_p
         train(cfg(runs, out, checkpoint_every=2))
     monkeypatch.undo()
     doc = load_resume(str(out))
-    assert doc["epoch"] == 2 and doc["step_in_epoch"] >= 1 and doc["partial"]["count"] > 0
+    assert doc["epoch"] == 2 and doc["step_in_epoch"] >= 1 and doc["per_rank"][0]["partial"]["count"] > 0
     resumed = train(resumed_config(doc, str(out)), resume=doc)
     assert_same_run(resumed, straight[1], out, straight[0])
 
@@ -219,3 +219,47 @@ def test_resume_refuses_a_damaged_checkpoint_and_changed_data(interrupted, runs,
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "data differ" in err, err
     assert not (out2 / "report.json").exists()
+
+
+def _torchrun(extra):
+    import socket
+
+    with socket.socket() as sock:  # a free port: other test sessions may run torchrun at the same time
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    return [str(Path(sys.executable).parent / "torchrun"), "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+            "--master_port", str(port), "-m", "finetune"] + extra
+
+
+@pytest.mark.slow
+def test_torchrun_run_killed_mid_epoch_resumes_on_two_processes(runs, tmp_path):
+    """Every rank's streams and partial sums are in the checkpoint; one process cannot resume a 2-rank run."""
+    def args(out):
+        return ["--data", str(runs), "--out", str(out), "--epochs", "20", "--patience", "100", "--batch-size", "8",
+                "--no-progress", "-q", "--val-fraction", "0.3", "--threads", "1", "--checkpoint-every", "2"] + TINY_CLI
+
+    r = subprocess.run(_torchrun(args(tmp_path / "a")), capture_output=True, text=True, timeout=600, cwd=str(ROOT))
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = tmp_path / "b"
+    proc = subprocess.Popen(_torchrun(args(out)), cwd=str(ROOT), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / RESUME_FILE).exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        # torchrun's workers are its children in sessions of their own: kill them, then the agent
+        for pid in Path("/proc/%d/task/%d/children" % (proc.pid, proc.pid)).read_text().split():
+            os.kill(int(pid), signal.SIGKILL)
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+    killed_at = load_resume(str(out))
+    assert killed_at["world"] == 2 and not killed_at["loop_done"] and not (out / "report.json").exists()
+    assert cli_main(["--resume", str(out)]) == 2  # one process: refused, the run needs its two ranks
+    r = subprocess.run(_torchrun(["--resume", str(out), "-q", "--no-progress"]), capture_output=True, text=True,
+                       timeout=600, cwd=str(ROOT))
+    assert r.returncode == 0, r.stderr[-3000:]
+    a = json.loads((tmp_path / "a" / "report.json").read_text())
+    b = json.loads((out / "report.json").read_text())
+    assert_same_run(b, a, out, tmp_path / "a")
