@@ -3,7 +3,9 @@ why the step must be neutral ("" when it need not). Run at the drive loop's rate
 their own (the loop passes its times in), so tests drive them step by step.
 
 ``OverrunMonitor``: a loop that cannot keep its rate. Every step whose work (sense to send) took longer
-than the loop period, or that started more than 1.5 periods after the previous one, is an overrun. When
+than the loop period, or that started more than 1.5 periods after the previous one ended (time lost outside
+the step: a blocked sleep, a starved thread; the previous step's own overrun is not counted twice), is an
+overrun. When
 ``ENTER`` of the last ``WINDOW`` steps overran, the loop holds neutral (released) until no more than
 ``LEAVE`` of the last ``WINDOW`` did: a model too slow for the rate never drives on old frames, and one
 slow step (a page fault, a GC) costs nothing.
@@ -45,10 +47,14 @@ class OverrunMonitor:
         self._work: Deque[float] = deque(maxlen=window)
         self.holding = False
         self.total = 0  # overran steps in the whole run
+        self._prev_work_s = 0.0
 
     def update(self, work_s: float, dt_s: float) -> str:
-        """``work_s``: this step's work from sense to send; ``dt_s``: time since the previous step began."""
-        over = work_s > self.period_s or dt_s > LATE_START_PERIODS * self.period_s
+        """``work_s``: this step's work from sense to send; ``dt_s``: time since the previous step began
+        (0 where a late start is not the loop's, at the camera's rate)."""
+        outside_s = dt_s - self._prev_work_s
+        self._prev_work_s = work_s
+        over = work_s > self.period_s or outside_s > LATE_START_PERIODS * self.period_s
         self._recent.append(over)
         self._work.append(work_s)
         self.total += int(over)

@@ -108,6 +108,15 @@ def test_a_sustained_overrun_releases_and_says_why_then_recovers():
     assert 10 <= back <= 20 and all(r.sent.engaged for r in after[back:])
 
 
+def test_a_loop_starved_outside_its_steps_is_an_overrun_too():
+    # Quick steps, but started every 100 ms at a 20 Hz rate (the thread starved between them): 10 Hz is
+    # not the rate the model drives at.
+    loop, pol, link, clock = make_loop(policy_cost_s=0.005)
+    results = steps(loop, clock, 30, dt_s=0.1)
+    assert any(r.cause is NeutralReason.OVERRUN for r in results)
+    assert not any(r.sent.engaged for r in results[12:])
+
+
 def test_one_slow_step_costs_nothing():
     loop, pol, link, clock = make_loop(policy_cost_s=0.005)
     steps(loop, clock, 5)
