@@ -67,7 +67,7 @@ HOSTILE = [
     ("input_height a string", changed(input_height="88"), "input_height"),
     ("input_width fractional", changed(input_width=200.5), "input_width"),
     ("input_height huge", changed(input_height=10 ** 9), "input_height"),
-    ("sequence_length huge (warm-up would allocate 200 GB)",
+    ("sequence_length huge (21 GB of warm-up input on a graph with a dynamic time axis)",
      changed(layout="NTCHW", sequence_length=100000), "sequence_length"),
     ("sequence_length a string", changed(layout="NTCHW", sequence_length="4"), "sequence_length"),
     ("sequence_length true", changed(layout="NTCHW", sequence_length=True), "sequence_length"),
