@@ -67,7 +67,9 @@ test-slow: $(STAMP) $(STAMP38)
 
 # The on-vehicle runtime on the TX2's Python (3.8) with only the core dependencies.
 test38: $(STAMP38)
-	$(VENV38)/bin/python -m pytest -p no:cacheprovider tests/firmware_bridge tests/inference tests/deploy -m "not needs_torch and not slow" $(PYTEST_ARGS)
+	$(VENV38)/bin/python -m pytest -p no:cacheprovider tests/firmware_bridge tests/inference tests/deploy \
+	  tests/faults/test_round2_drive.py tests/faults/test_model_metadata.py tests/faults/test_fuzz_metadata.py \
+	  -m "not needs_torch and not slow" $(PYTEST_ARGS)
 
 test-fast: $(STAMP)
 	$(VENV)/bin/python -m pytest -x -m "not slow and not e2e" $(PYTEST_ARGS)

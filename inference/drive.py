@@ -212,8 +212,8 @@ class DriveLoop:
         self._warned_no_rc = False
         self._overrun = OverrunMonitor(self.period_s)
         self._backwards = BackwardsMonitor(cfg.channels.throttle.channel, cfg.channels.throttle.reversed)
-        # The speed normalisation the model was trained with bounds its speed head (output_fault).
-        self._speed_norm_mps = float(policy.meta.speed_norm_mps) if policy is not None else 10.0
+        # What the model declares its outputs to be (output_fault refuses what lies far outside).
+        self._output_ranges = dict(policy.meta.output_ranges) if policy is not None else {}
         # The live view's snapshot handoff (inference.web.LiveView.publish), or None: called once per step
         # with the step's immutable result, telemetry and frame; it only appends to a deque.
         self.publish: Optional[Callable[[StepResult, Telemetry, Optional[Frame]], None]] = None
@@ -354,7 +354,7 @@ class DriveLoop:
         pred = self.policy.predict(x, self._speed_mps, cmd.code)
         timings["inference"] = pred.inference_s
         t = time.perf_counter()
-        fault = output_fault(pred, self._speed_norm_mps)
+        fault = output_fault(pred, self._output_ranges)
         if fault:
             self.post.reset()
             requested = NEUTRAL

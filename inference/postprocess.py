@@ -29,7 +29,7 @@ Non-finite predictions are passed on as NaN controls so the actuator safety laye
 decides) turns them into neutral; the filter state is not updated from them.
 """
 import math
-from typing import Optional, Tuple
+from typing import Mapping, Optional, Tuple
 
 from firmware_bridge.config import LimitsConfig
 from firmware_bridge.safety import OUTPUT_RANGE_MARGIN, out_of_range
@@ -41,26 +41,19 @@ NAN = float("nan")
 TURN_BRANCHES = (1, 2)  # LEFT, RIGHT (branch = command code - 2)
 
 
-# The ranges every exported model declares for its controls (inference/metadata.py DEFAULT_OUTPUTS).
-CONTROL_RANGES = (("steer", -1.0, 1.0), ("gas", 0.0, 1.0), ("brake", 0.0, 1.0))
-
-
-def output_fault(pred: Prediction, speed_norm_mps: float) -> str:
-    """Why ``pred`` is not a model's answer but a fault ("" when it is one): a finite control outside its
-    declared range by more than ``OUTPUT_RANGE_MARGIN`` of the span (9.5e29 is not steering), or a speed head
-    outside [0, speed_norm_mps] by as much (the model's speed input is normalised by that speed). Non-finite
-    values are the actuator layer's (NON_FINITE), as before; an absurd finite one is refused the same way,
-    never clamped into full lock."""
-    for name, lo, hi in CONTROL_RANGES:
-        v = float(getattr(pred, name))
+def output_fault(pred: Prediction, ranges: Mapping[str, Tuple[float, float]]) -> str:
+    """Why ``pred`` is not a model's answer but a fault ("" when it is one): a finite output outside the range
+    the model declares (``ModelMetadata.output_ranges``: steer, gas, brake, speed_pred_mps) by more than
+    ``OUTPUT_RANGE_MARGIN`` of the span (9.5e29 is not steering). Non-finite values are the actuator
+    layer's (NON_FINITE), as before; an absurd finite one is refused the same way, never clamped into full
+    lock."""
+    for name, value in (("steer", pred.steer), ("gas", pred.gas), ("brake", pred.brake),
+                        ("speed_pred_mps", pred.speed_pred_mps)):
+        lo, hi = ranges[name]
+        v = float(value)
         if math.isfinite(v) and out_of_range(v, lo, hi):
-            return (f"model output out of range: {name} {v:.4g} outside [{lo:g}, {hi:g}] by more than "
-                    f"{OUTPUT_RANGE_MARGIN:g} of the range (a broken or wrongly exported model)")
-    v = float(pred.speed_pred_mps)
-    norm = speed_norm_mps if math.isfinite(speed_norm_mps) and speed_norm_mps > 0 else 10.0
-    if math.isfinite(v) and out_of_range(v, 0.0, norm):
-        return (f"model output out of range: speed_pred {v:.4g} m/s outside [0, {norm:g}] by more than "
-                f"{OUTPUT_RANGE_MARGIN:g} of the range (a broken or wrongly exported model)")
+            return (f"model output out of range: {name} {v:.4g} outside the declared [{lo:g}, {hi:g}] by more "
+                    f"than {OUTPUT_RANGE_MARGIN:g} of the range (a broken or wrongly exported model)")
     return ""
 
 

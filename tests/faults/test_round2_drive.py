@@ -211,7 +211,7 @@ def test_outputs_far_outside_the_declared_range_are_a_fault_not_full_lock(field,
     results = steps(loop, clock, 10)
     assert not any(r.sent.engaged for r in results) and all(p is None for p in link.pwm)
     assert all(r.cause is NeutralReason.MODEL_OUTPUT for r in results)
-    assert results[0].reason.startswith("model output out of range: %s" % ("speed_pred" if field == "speed" else field))
+    assert results[0].reason.startswith("model output out of range: %s" % ("speed_pred_mps" if field == "speed" else field))
 
 
 @pytest.mark.parametrize("field, value", [("steer", 1.2), ("gas", 1.2), ("brake", -0.2), ("speed", 12.0)])
