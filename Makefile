@@ -14,13 +14,14 @@ STAMP38 := $(VENV38)/.installed
 TORCH := torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: help setup setup38 browser demo test test-slow test-fast test38 bench lint clean
+.PHONY: help setup setup38 browser streams demo test test-slow test-fast test38 bench lint clean
 
 help:
 	@echo "make demo   - set up .venv and drive the bundled model through the simulated town"
 	@echo "make test   - set up .venv and .venv38 and run all tests (+ the on-vehicle subset on Python 3.8)"
 	@echo "make bench  - run the benchmarks, writing bench/results/latest.{json,md}"
 	@echo "make browser - install Debian's chromium + chromium-driver for the browser tests (as root)"
+	@echo "make streams - install Debian's ffmpeg and GStreamer RTSP server for the camera stream tests (as root)"
 
 $(STAMP): pyproject.toml
 	@test -n "$(PY311)" || { echo "make: error: Python 3.11 not found: install it (pyenv install 3.11) or pass PY311=/path/to/python3.11" >&2; exit 1; }
@@ -28,6 +29,10 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/python -m pip install -q --upgrade pip
 	$(VENV)/bin/python -m pip install -q $(TORCH)
 	$(VENV)/bin/python -m pip install -q -e '.[train,sim,dev]'
+	@# MAVProxy (dev) requires opencv-python, which writes the same cv2/ folder as the core's opencv-python-headless,
+	@# file by file: keep the headless one alone (MAVProxy's non-interactive use needs no OpenCV window).
+	$(VENV)/bin/python -m pip uninstall -q -y opencv-python
+	$(VENV)/bin/python -m pip install -q --force-reinstall --no-deps "opencv-python-headless==$$($(VENV)/bin/python -c 'from importlib.metadata import version; print(version("opencv-python-headless"))')"
 	@$(VENV)/bin/python -c 'import torch; assert torch.__version__.startswith("2.13.0"), torch.__version__'
 	touch $@
 
@@ -52,12 +57,26 @@ browser:
 	    || echo "make: warning: could not install chromium (tests/web will skip)" >&2; \
 	else echo "make: note: chromium/chromedriver missing and not root: tests/web will skip (sudo make browser)" >&2; fi
 
+# The camera stream tests (tests/inference/test_camera_streams.py) take their streams from Debian's ffmpeg and
+# GStreamer RTSP server (run by Debian's python3 with python3-gi). Installed like chromium above; else they skip.
+STREAM_PKGS := ffmpeg python3-gi gir1.2-gst-rtsp-server-1.0 gstreamer1.0-plugins-base gstreamer1.0-plugins-good \
+  gstreamer1.0-plugins-ugly
+STREAM_CHECK := import gi; gi.require_version('Gst', '1.0'); gi.require_version('GstRtspServer', '1.0'); \
+  from gi.repository import Gst; Gst.init(None); assert Gst.ElementFactory.find('x264enc')
+streams:
+	@if command -v ffmpeg >/dev/null && /usr/bin/python3 -c "$(STREAM_CHECK)" 2>/dev/null; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  echo "make: installing ffmpeg + gst-rtsp-server for the camera stream tests"; \
+	  { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $(STREAM_PKGS); } >/dev/null \
+	    || echo "make: warning: could not install $(STREAM_PKGS) (the stream tests will skip)" >&2; \
+	else echo "make: note: ffmpeg/gst-rtsp-server missing and not root: the stream tests will skip (sudo make streams)" >&2; fi
+
 demo: $(STAMP)
 	$(VENV)/bin/drive --sim
 
 # Tests marked slow (each has a faster test of the same behaviour) stay out of make test to keep CI under
 # 30 minutes; make test-slow runs them.
-test: $(STAMP) $(STAMP38) browser
+test: $(STAMP) $(STAMP38) browser streams
 	$(VENV)/bin/python -m pytest -m "not slow" $(PYTEST_ARGS)
 	$(MAKE) --no-print-directory test38
 

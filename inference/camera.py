@@ -4,7 +4,9 @@
   file.mp4 / .avi ...   a video file, played once at ``camera.fps``
   DIR                   a folder of images (sorted by name), played once at ``camera.fps``
   gst:PIPELINE          a GStreamer pipeline (the Jetson's CSI camera); needs an OpenCV built with GStreamer
-  http://HOST/PATH      an MJPEG stream (multipart/x-mixed-replace), e.g. the simulator's camera
+  http://HOST/PATH      an MJPEG stream (multipart parts of JPEG, whatever Content-Type the server declares),
+                        e.g. the simulator's camera or ffmpeg's ``-f mpjpeg``
+  rtsp://HOST/PATH      an RTSP stream (IP cameras, GStreamer's rtsp-server), read by OpenCV's FFmpeg backend
 
 Each source runs one capture thread that only fills a "newest frame" slot with the frame, its
 capture time on this machine's monotonic clock and an id: frames the consumer was too slow to take
@@ -27,6 +29,7 @@ import re
 import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Tuple
@@ -53,6 +56,19 @@ REOPEN_MAX_S = 0.5
 # Multipart part header the MJPEG stream may carry with the frame's source time: wall-clock seconds
 # (the mjpg-streamer convention, "X-Timestamp: 1700000000.123456").
 TIMESTAMP_HEADER = "x-timestamp"
+# An MJPEG stream is told by its body, not its declared type: a multipart boundary line (RFC 2046: 1-70
+# characters of this set, no trailing space) and a first part starting with a JPEG SOI marker.
+_BOUNDARY = re.compile(rb"[0-9A-Za-z'()+_,\-./:=? ]{0,69}[0-9A-Za-z'()+_,\-./:=?]")
+JPEG_MAGIC = b"\xff\xd8\xff"
+STREAM_FIX = "serve multipart MJPEG (ffmpeg -f mpjpeg) or give rtsp://"
+# What a stream that is not MJPEG is, from its first bytes, for the one line that refuses it.
+_MAGIC = (
+    (JPEG_MAGIC, "bare JPEG, no multipart boundary (a snapshot, or ffmpeg -f mjpeg)"),
+    (b"\x89PNG", "a PNG image"),
+    (b"\x1a\x45\xdf\xa3", "a Matroska/WebM stream"),
+    (b"FLV", "an FLV stream"),
+    (b"\x47", "an MPEG-TS stream"),
+)
 
 
 class CameraSource:
@@ -267,11 +283,20 @@ class OpenCVSource(CameraSource):
         self._cap = None
         self._pacer = _Pacer(cfg.fps, self._closed) if finite else None
 
+    def _capture(self):
+        if self._api != cv2.CAP_FFMPEG:
+            return cv2.VideoCapture(self._target, self._api)
+        with _FFMPEG_ENV_LOCK:  # never opened while an RTSP source has its options in the environment
+            return cv2.VideoCapture(self._target, self._api)
+
+    def _not_opened(self) -> str:
+        return f"OpenCV could not open {self._target!r}"
+
     def _open(self) -> None:
-        cap = cv2.VideoCapture(self._target, self._api)
+        cap = self._capture()
         if not cap.isOpened():
             cap.release()
-            raise OSError(f"OpenCV could not open {self._target!r}")
+            raise OSError(self._not_opened())
         if self._api == cv2.CAP_V4L2:
             cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.cfg.width)
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.cfg.height)
@@ -302,6 +327,101 @@ class OpenCVSource(CameraSource):
         cap, self._cap = self._cap, None
         if cap is not None:
             cap.release()
+
+
+# OpenCV's FFmpeg backend takes its demuxer and decoder options from this variable, read at each open
+# ("key;value|key;value"). Where the user has set it, it is used as it is, in place of RTSP_FFMPEG_OPTIONS.
+FFMPEG_OPTIONS_ENV = "OPENCV_FFMPEG_CAPTURE_OPTIONS"
+# Measured on gst-rtsp-server 1.22 (H.264 and RTP/JPEG, 20 fps) with opencv-python-headless 5.1:
+# - rtsp_transport tcp: whole frames or none; over UDP a lost packet smears a frame that still decodes.
+# - fflags nobuffer: the packets read while probing the stream at open are dropped; without it they came out
+#   as a burst of 21-27 frames (1.0-1.35 s of stream) within a few ms, each stamped on arrival as new.
+# - flags low_delay: the decoder hands out each frame as soon as it has it.
+# - analyzeduration 0, probesize 32: the open takes 0.08-0.2 s instead of 1.1-1.5 s (a reopen too).
+RTSP_FFMPEG_OPTIONS = "rtsp_transport;tcp|fflags;nobuffer|flags;low_delay|analyzeduration;0|probesize;32"
+_FFMPEG_ENV_LOCK = threading.Lock()
+
+
+class RtspSource(OpenCVSource):
+    """An RTSP stream through OpenCV's FFmpeg backend, with the demuxer options above.
+
+    Reads time out after ``max(0.5, stall_timeout_s)`` (OpenCV's default is 30 s), and the stream is then
+    reopened with the backoff like any live source. An H.264 stream decodes only from its next keyframe, so a
+    new connection may wait a whole GOP (1-4 s on IP cameras) for its first frame: its read timeouts are
+    waited through for up to ``dead_timeout_s``. Frames are stamped on arrival (``t_source_ns`` 0): the
+    encoder's, the network's and the decoder's delay before that are not seen (docs/interfaces.md).
+    Credentials in the URL are kept out of every message (``uri`` has the password as ``***``).
+    """
+
+    def __init__(self, uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns,
+                 prepare: Optional[PrepareHook] = None) -> None:
+        super().__init__(_redacted(uri), uri, cv2.CAP_FFMPEG, cfg, clock, prepare=prepare)
+        self._read_timeout_s = max(0.5, cfg.stall_timeout_s)
+        # cv2.VideoCapture is not safe to release while another thread is in its read().
+        self._cap_lock = threading.Lock()
+        self._opened_s = 0.0
+        self._delivered = False  # this connection has given a frame
+
+    def _capture(self):
+        params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(self.cfg.dead_timeout_s * 1000),
+                  cv2.CAP_PROP_READ_TIMEOUT_MSEC, int(self._read_timeout_s * 1000)]
+        with _FFMPEG_ENV_LOCK:
+            ours = FFMPEG_OPTIONS_ENV not in os.environ
+            if ours:
+                os.environ[FFMPEG_OPTIONS_ENV] = RTSP_FFMPEG_OPTIONS
+            try:
+                cap = cv2.VideoCapture(self._target, cv2.CAP_FFMPEG, params)
+            finally:
+                if ours:
+                    os.environ.pop(FFMPEG_OPTIONS_ENV, None)
+        self._opened_s = time.monotonic()
+        self._delivered = False
+        return cap
+
+    def _not_opened(self) -> str:
+        return (f"OpenCV's FFmpeg backend found no video stream there within {self.cfg.dead_timeout_s:g} s: "
+                "check the host, port, path and credentials")
+
+    def _read(self) -> Optional[Tuple[np.ndarray, int]]:
+        with self._cap_lock:
+            while not self._closed.is_set() and self._cap is not None:
+                t = time.monotonic()
+                ok, image = self._cap.read()
+                if ok and image is not None:
+                    self._delivered = True
+                    return (cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image), 0
+                timed_out = time.monotonic() - t >= 0.9 * self._read_timeout_s
+                waiting_s = time.monotonic() - self._opened_s
+                if self._delivered or not timed_out or waiting_s >= self.cfg.dead_timeout_s:
+                    return None  # ended, failed, or silent past the read timeout: reopen
+                log.debug("camera %s: no keyframe yet after %.1f s", self.uri, waiting_s)
+        return None
+
+    def _release(self) -> None:
+        # From close(): wait for a read in progress (at most the read timeout); if it does not end, the
+        # capture thread releases the capture itself when it does (close() releases again after the join).
+        if not self._cap_lock.acquire(timeout=self._read_timeout_s + 1.0):
+            return
+        try:
+            super()._release()
+        finally:
+            self._cap_lock.release()
+
+
+def _redacted(uri: str) -> str:
+    """``uri`` with the password of its user info replaced by ``***``."""
+    parts = urllib.parse.urlsplit(uri)
+    if parts.password is None:
+        return uri
+    host = parts.netloc.rsplit("@", 1)[1]
+    return urllib.parse.urlunsplit(parts._replace(netloc=f"{parts.username}:***@{host}"))
+
+
+def has_ffmpeg() -> bool:
+    for line in cv2.getBuildInformation().splitlines():
+        if line.strip().startswith("FFMPEG:"):
+            return "YES" in line.upper()
+    return False
 
 
 class FolderSource(CameraSource):
@@ -348,7 +468,10 @@ class FolderSource(CameraSource):
 
 class MjpegSource(CameraSource):
     """An HTTP MJPEG stream (multipart/x-mixed-replace of JPEG parts), parsed here so that the part
-    headers are visible: ``X-Timestamp`` (wall-clock seconds), when present, becomes ``Frame.t_source_ns``."""
+    headers are visible: ``X-Timestamp`` (wall-clock seconds), when present, becomes ``Frame.t_source_ns``.
+    Without a multipart Content-Type and boundary the body decides: a boundary line, then a part that starts
+    as a JPEG (FF D8 FF), is a stream (ffmpeg's ``-f mpjpeg -listen 1`` declares application/octet-stream);
+    anything else is refused at open naming the Content-Type and what the body is."""
 
     def __init__(self, uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns,
                  prepare: Optional[PrepareHook] = None) -> None:
@@ -356,6 +479,7 @@ class MjpegSource(CameraSource):
         self._resp = None
         self._marker = b""
         self._at_part = False  # the boundary line of the next part was already consumed
+        self._pending: Optional[Tuple[Dict[str, str], bytes]] = None  # a part read by _open's sniffing
         self.bad_parts = 0
         self._warned_refused = False
 
@@ -368,17 +492,48 @@ class MjpegSource(CameraSource):
             raise OSError(str(exc.reason)) from None
         ctype = resp.headers.get("Content-Type", "")
         m = re.search(r'boundary="?([^";]+)"?', ctype, re.I)
-        if "multipart" not in ctype.lower() or not m:
-            resp.close()
-            raise OSError(f"not an MJPEG stream (Content-Type {ctype!r}, expected multipart/x-mixed-replace)")
-        boundary = m.group(1).strip()
-        self._marker = b"--" + (boundary[2:] if boundary.startswith("--") else boundary).encode("latin-1")
-        self._at_part = False
+        self._pending = None
         self._resp = resp
+        if "multipart" in ctype.lower() and m:
+            boundary = m.group(1).strip()
+            self._marker = b"--" + (boundary[2:] if boundary.startswith("--") else boundary).encode("latin-1")
+            self._at_part = False
+            return
+        # Declared otherwise (ffmpeg's mpjpeg muxer over its own HTTP server says application/octet-stream,
+        # with no boundary): the body decides. A boundary line followed by a JPEG part is an MJPEG stream.
+        try:
+            self._sniff(ctype)
+        except BaseException:
+            self._resp = None
+            resp.close()
+            raise
+
+    def _sniff(self, ctype: str) -> None:
+        first = b""
+        for _ in range(8):  # blank lines before the first boundary
+            first = self._resp.readline(256)
+            if not first or first.strip():
+                break
+        token = first.strip()
+        if not (token.startswith(b"--") and _BOUNDARY.fullmatch(token[2:])):
+            raise OSError(f"not an MJPEG stream: it served {ctype[:32] or 'no Content-Type'!r} with "
+                          f"{_what_is(first)}: {STREAM_FIX}")
+        self._marker = token
+        self._at_part = True
+        part = self._read_part()
+        if part is None:
+            raise OSError(f"the stream ({ctype[:32] or 'no Content-Type'!r}, boundary {token[:40].decode('latin-1')!r}) "
+                          "ended before its first part")
+        headers, data = part
+        if not data.startswith(JPEG_MAGIC):
+            declared = headers.get("content-type", "no Content-Type")[:32]
+            raise OSError(f"not an MJPEG stream: its first part ({declared!r}) is {_what_is(data)}, not JPEG: "
+                          f"{STREAM_FIX}")
+        self._pending = part  # the first frame, delivered by the first _read
 
     def _read(self) -> Optional[Tuple[np.ndarray, int]]:
         for _ in range(10):  # skip a few undecodable parts before calling it a failure
-            part = self._read_part()
+            part, self._pending = (self._pending or self._read_part()), None
             if part is None:
                 return None
             headers, data = part
@@ -463,6 +618,20 @@ class MjpegSource(CameraSource):
             resp.close()
 
 
+def _what_is(head: bytes) -> str:
+    """A few words on what ``head`` (a stream's or part's first bytes) is."""
+    if not head:
+        return "nothing"
+    for magic, what in _MAGIC:
+        if head.startswith(magic) and (magic != b"\x47" or len(head) < 189 or head[188] == 0x47):
+            return what
+    if head[4:8] == b"ftyp":
+        return "an MP4/QuickTime file"
+    if head.lstrip().startswith(b"<"):
+        return "an HTML/XML document"
+    return f"data starting {head[:12]!r}"
+
+
 def _read_exact(resp, n: int) -> Optional[bytes]:
     buf = bytearray()
     while len(buf) < n:
@@ -486,7 +655,8 @@ def open_camera(uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns,
     ``prepare``: the capture thread's preprocessing (module docstring), None for plain frames."""
     text = str(uri).strip()
     if not text:
-        raise UserError("camera source is empty: give --camera (0, /dev/video0, file.mp4, DIR, gst:..., http://...)")
+        raise UserError("camera source is empty: give --camera (0, /dev/video0, file.mp4, DIR, gst:..., http://..., "
+                        "rtsp://...)")
     if text.startswith("gst:"):
         pipeline = text[4:].strip()
         if not has_gstreamer():
@@ -498,6 +668,15 @@ def open_camera(uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns,
         return OpenCVSource(text, pipeline, cv2.CAP_GSTREAMER, cfg, clock, prepare=prepare)
     if text.startswith(("http://", "https://")):
         return MjpegSource(text, cfg, clock, prepare)
+    if text.lower().startswith("rtsp://"):
+        shown = _redacted(text)
+        if not has_ffmpeg():
+            raise UserError(f"camera {shown}: this OpenCV build has no FFmpeg backend for RTSP: install "
+                            "opencv-python-headless (deploy/jetson/requirements.txt) or give gst:rtspsrc location=...")
+        if not hasattr(cv2, "CAP_PROP_READ_TIMEOUT_MSEC"):
+            raise UserError(f"camera {shown}: OpenCV {cv2.__version__} cannot time out a stalled RTSP read "
+                            "(4.5.2 and later can): install opencv-python-headless (deploy/jetson/requirements.txt)")
+        return RtspSource(text, cfg, clock, prepare)
     if text.isdigit():
         return OpenCVSource(text, int(text), cv2.CAP_V4L2, cfg, clock, prepare=prepare)
     p = Path(text).expanduser()
@@ -514,5 +693,5 @@ def open_camera(uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns,
             raise UserError(f"camera {text}: a single image is not a camera: give the folder that holds it")
         return OpenCVSource(text, str(p), cv2.CAP_FFMPEG if p.suffix.lower() in VIDEO_SUFFIXES else cv2.CAP_ANY,
                             cfg, clock, finite=True, prepare=prepare)
-    raise UserError(f"camera {text}: no such file, folder or device: give 0, /dev/video0, file.mp4, DIR, gst:... "
-                    "or http://...")
+    raise UserError(f"camera {text}: no such file, folder or device: give 0, /dev/video0, file.mp4, DIR, gst:..., "
+                    "http://... or rtsp://...")
