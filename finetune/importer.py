@@ -1,9 +1,11 @@
 """``finetune import SRC --out RUN``: other people's driving data -> a recorded run (inference/recording.py).
 
-  finetune import ~/mycar/data/tub_3 --out runs/run_010                  a Donkeycar tub (v2 layout)
+  finetune import ~/mycar/data/tub_3 --out runs/run_010                  a Donkeycar tub (v2 or v1)
+  finetune import ~/mycar/data --out runs/day_1                          a folder of tubs: one run per tub
   finetune import photos/ --out runs/run_011 [--csv photos/labels.csv]  images + frame,steer,throttle[,...]
   finetune import drive.mp4 --csv inputs.csv --out runs/run_012         video + t_s,steer,throttle[,...]
-  finetune import drive.mp4 --tlog flight.tlog --vehicle maxx --video-start 1765000000.0 --out runs/run_013
+  finetune import drive.mp4 --log flight.tlog --vehicle maxx --video-start 1765000000.0 --out runs/run_013
+  finetune import drive.mp4 --log 00000042.BIN --out runs/run_014       video + the autopilot's SD-card log
 
 Then ``finetune label RUN --set LEFT 120:180 ...`` (or ``--propose ROUTE`` where the run has GPS) gives the
 frames their commands: imported frames are unlabelled unless the source carries a ``command`` column.
@@ -18,20 +20,33 @@ Sources:
   "local" rows were driven by Donkey's pilot (source policy, which finetune skips unless --include-policy).
   Donkey's angle is +1 = right like ours; a negative throttle (the ESC's brake/reverse) becomes brake.
   Speed is taken from ``car/speed`` or ``enc/speed`` (m/s) when the tub records one, else 0.
+- Donkeycar tub v1 (the archived ``donkeycar.parts.datastore.Tub``, still in Donkeycar 5.3): ``meta.json``
+  (``inputs``, ``types``, ``start``), one ``record_N.json`` per record (the same keys as v2, and
+  ``milliseconds`` since the tub's start as its time) and the images beside them; ``exclude.json``'s indexes
+  are left out. Records are read in index order.
+- A folder of tubs (a car's ``data/`` with AUTO_CREATE_NEW_TUB: ``tub_N_YY-MM-DD`` each): one run per tub,
+  ``--out/<tub name>``, written together (all or none).
 - Image folder: a CSV with the columns ``frame,steer,throttle`` and optionally ``brake,speed,command,t_s``
   (checked; any other column is an error). ``frame`` is an image file name in the folder, or a number
   matching an image's numeric stem (``000123.jpg``). ``speed`` is m/s; ``command`` a name or 2..5.
 - Video: a CSV with ``t_s`` (seconds from the first video frame, after ``--time-offset-s``) instead of
-  ``frame``, or a ``.tlog`` of the radio's inputs: RC_CHANNELS / RC_CHANNELS_RAW on the vehicle config's
-  steering and throttle channels, converted with its PWM calibration (firmware_bridge.pwm), and the
-  GLOBAL_POSITION_INT fixes (lat/lon, speed, course). Each frame gets the inputs linearly interpolated at its
-  time stamp; frames further than ``--max-gap-s`` from any input sample are dropped and counted.
+  ``frame``, or a flight log (``--log``, alias ``--tlog``; firmware_bridge.tlog_reader): a ``.tlog``
+  (RC_CHANNELS / RC_CHANNELS_RAW, GLOBAL_POSITION_INT, GPS_RAW_INT, HEARTBEAT) or the autopilot's dataflash
+  ``.BIN`` / text ``.log`` (RCIN, GPS, MODE; TimeUS on the log's GPS clock). The RC inputs on the vehicle
+  config's steering and throttle channels are converted with its PWM calibration (firmware_bridge.pwm).
+  Each frame gets the inputs linearly interpolated at its time stamp; frames further than ``--max-gap-s``
+  from any input sample are dropped and counted. Positions count only with a 3D fix (GPS_RAW_INT fix_type
+  or the dataflash GPS Status >= 3): a frame from before the fix, or next to a time without one, gets no
+  position (empty lat/lon; ``finetune label --propose`` leaves it unlabelled), never the 0, 0 ArduPilot
+  sends there. Frames while the autopilot drove (a mode other than MANUAL, ACRO, STEERING, SIMPLE: HOLD,
+  AUTO, RTL, ...) are dropped and counted; frames with the vehicle config's autonomy switch high are the
+  policy's (under RC override the autopilot logs the companion's commands as its RC inputs).
 
 Bad rows end the import with one line naming the file and the row (``--on-bad skip`` skips them with a
-warning each). A source's files must lie inside it: a tub's catalog or image name that is absolute, climbs
-out with ``..`` or is a symlink resolving outside the tub (likewise an image folder's symlinks) is a bad row
-(a catalog: an error), never read. Images are size-checked from their headers before they are decoded
-(``inference.imagefile``). The run is written into a hidden folder next to ``--out``
+warning each). A source's files must lie inside it: a tub's catalog, record or image name that is absolute,
+climbs out with ``..`` or is a symlink resolving outside the tub (likewise an image folder's symlinks) is a
+bad row (a catalog: an error), never read. Images are size-checked from their headers before they are
+decoded (``inference.imagefile``). The run is written into a hidden folder next to ``--out``
 (``inference.recording.partial_run_path``) and renamed into place only when complete, so neither an error
 nor a kill leaves a run that ``find_runs`` would read; the next import to the same ``--out`` removes what a
 killed one left. ``--out`` must be new or empty.
@@ -44,6 +59,7 @@ import json
 import logging
 import math
 import os
+import re
 import shutil
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -69,6 +85,12 @@ TUB_SPEED_KEYS = ("car/speed", "enc/speed")
 TUB_MODE_SOURCE = {"user": "human", "local_angle": "policy", "local": "policy", "pilot": "policy"}
 # A video frame further than this from every input sample gets no label (a 10 Hz RC stream: 0.1 s apart).
 DEFAULT_MAX_GAP_S = 0.25
+# ArduPilot Rover modes in which the radio's sticks drive (rover/mode.h: MANUAL 0, ACRO 1, STEERING 3,
+# SIMPLE 7). In the others (HOLD, AUTO, RTL, GUIDED, INITIALISING, ...) the autopilot drives and the sticks
+# say nothing about what the frame needed: such frames are dropped.
+STICK_MODES = frozenset((0, 1, 3, 7))
+# Times above this (2001-09-09) are Unix times; a dataflash log without GPS time counts from boot.
+UNIX_TIME_MIN_S = 1e9
 
 
 @dataclass
@@ -245,13 +267,37 @@ def _tub_manifest(tub: Path, tub_real: str) -> Dict:
             "metadata": parsed[2] if isinstance(parsed[2], dict) else {}}
 
 
+def _tub_sample(rec: Dict, where: str, ts_ms: float, t0_ms: float, image_key: str, speed_key: Optional[str],
+                tub_real: str, image_dir: Path) -> Tuple[Sample, Path]:
+    """One tub record (v1 or v2: the same keys) -> (sample, real path of its image); BadRow when bad."""
+    throttle, brake = _split_throttle(_number(rec.get(TUB_THROTTLE), TUB_THROTTLE, where, -1, 1), 0.0)
+    mode = rec.get(TUB_MODE, "user")
+    if not isinstance(mode, str) or mode not in TUB_MODE_SOURCE:
+        raise BadRow(where, "%s %s is not one of %s" % (TUB_MODE, _short(mode), ", ".join(TUB_MODE_SOURCE)))
+    image = rec.get(image_key)
+    if not isinstance(image, str) or not image:
+        raise BadRow(where, "no image file under %s" % image_key)
+    image_path, why = _inside(tub_real, image_dir, image)
+    if image_path is None:
+        raise BadRow(where, "image %s %s: a tub's images must lie inside it" % (_short(image), why))
+    speed = _number(rec[speed_key], speed_key, where, 0, 100) if speed_key and speed_key in rec else 0.0
+    s = Sample(where, (ts_ms - t0_ms) / 1000.0, _number(rec.get(TUB_ANGLE), TUB_ANGLE, where, -1, 1),
+               throttle, brake, speed, None, TUB_MODE_SOURCE[mode])
+    return s, image_path
+
+
+def _speed_key(tub: Path, inputs: Sequence) -> Optional[str]:
+    key = next((k for k in TUB_SPEED_KEYS if k in inputs), None)
+    if key is None:
+        log.warning("%s records no speed (%s): speed_mps is 0 in the run", tub, " or ".join(TUB_SPEED_KEYS))
+    return key
+
+
 def tub_samples(tub: Path, rows: _Rows) -> Iterator[Tuple[Sample, Path]]:
     """(sample, real path of its image) per record; nothing outside the tub is read or yielded."""
     tub_real = os.path.realpath(str(tub))
     man = _tub_manifest(tub, tub_real)
-    speed_key = next((k for k in TUB_SPEED_KEYS if k in man["inputs"]), None)
-    if speed_key is None:
-        log.warning("%s records no speed (%s): speed_mps is 0 in the run", tub, " or ".join(TUB_SPEED_KEYS))
+    speed_key = _speed_key(tub, man["inputs"])
     t0 = None
     deleted = 0
     for name, real in man["paths"]:
@@ -284,25 +330,139 @@ def tub_samples(tub: Path, rows: _Rows) -> Iterator[Tuple[Sample, Path]]:
                 # Milliseconds since 1970; the bound keeps the differences below finite (1e16 ms: year 318857).
                 ts = _number(rec.get("_timestamp_ms"), "_timestamp_ms", where, 0, 1e16)
                 t0 = ts if t0 is None else t0
-                throttle, brake = _split_throttle(_number(rec.get(TUB_THROTTLE), TUB_THROTTLE, where, -1, 1), 0.0)
-                mode = rec.get(TUB_MODE, "user")
-                if not isinstance(mode, str) or mode not in TUB_MODE_SOURCE:
-                    raise BadRow(where, "%s %s is not one of %s" % (TUB_MODE, _short(mode), ", ".join(TUB_MODE_SOURCE)))
-                image = rec.get(man["image_key"])
-                if not isinstance(image, str) or not image:
-                    raise BadRow(where, "no image file under %s" % man["image_key"])
-                image_path, why = _inside(tub_real, tub / "images", image)
-                if image_path is None:
-                    raise BadRow(where, "image %s %s: a tub's images must lie inside it" % (_short(image), why))
-                speed = _number(rec[speed_key], speed_key, where, 0, 100) if speed_key and speed_key in rec else 0.0
-                s = Sample(where, (ts - t0) / 1000.0, _number(rec.get(TUB_ANGLE), TUB_ANGLE, where, -1, 1),
-                           throttle, brake, speed, None, TUB_MODE_SOURCE[mode])
+                s, image_path = _tub_sample(rec, where, ts, t0, man["image_key"], speed_key, tub_real,
+                                            tub / "images")
             except BadRow as exc:
                 rows.bad(exc.where, exc.detail)
                 continue
             yield s, image_path
     if deleted:
         log.info("%s: %d deleted records left out", tub, deleted)
+
+
+# -- Donkeycar tub v1 (the archived donkeycar.parts.datastore.Tub, still shipped in Donkeycar 5.3) --------
+
+V1_RECORD = re.compile(r"record_(\d{1,12})\.json\Z")
+V1_JSON_MAX_BYTES = 1 << 20  # a v1 record or meta.json is a few hundred bytes of JSON
+
+
+def is_tub_v1(folder: Path) -> bool:
+    """meta.json beside record_N.json files (a recorded run has meta.json too, but labels.csv instead)."""
+    try:
+        return (folder / "meta.json").is_file() and any(V1_RECORD.match(p.name) for p in folder.iterdir())
+    except OSError:
+        return False
+
+
+def _v1_json(tub_real: str, tub: Path, name: str, what: str):
+    """A v1 tub's JSON file, parsed; BadRow naming it when it is outside the tub, too big or not JSON."""
+    where = str(tub / name)
+    real, why = _inside(tub_real, tub, name)
+    if real is None:
+        raise BadRow(where, "%s %s: a tub's files must lie inside it" % (what, why))
+    try:
+        size = real.stat().st_size
+        if size > V1_JSON_MAX_BYTES:
+            raise BadRow(where, "%s is %d bytes, a tub's JSON files are far below %d" % (what, size, V1_JSON_MAX_BYTES))
+        text = real.read_bytes().decode("utf-8")
+        return json.loads(text)
+    except OSError as exc:
+        raise BadRow(where, "cannot read it (%s)" % (exc.strerror or exc)) from None
+    except UnicodeDecodeError:
+        raise BadRow(where, "not UTF-8 text") from None
+    except (ValueError, RecursionError) as exc:
+        raise BadRow(where, "not valid JSON (%s)" % (
+            "nested too deep to parse" if isinstance(exc, RecursionError) else exc)) from None
+
+
+def _tub_v1_meta(tub: Path, tub_real: str) -> Dict:
+    try:
+        meta = _v1_json(tub_real, tub, "meta.json", "meta.json")
+    except BadRow as exc:
+        raise UserError("%s: %s: restore the tub's meta.json" % (exc.where, exc.detail)) from None
+    path = tub / "meta.json"
+    inputs, types = (meta.get("inputs"), meta.get("types")) if isinstance(meta, dict) else (None, None)
+    if not (isinstance(inputs, list) and isinstance(types, list) and len(inputs) == len(types)):
+        raise UserError("%s: 'inputs' and 'types' must be JSON lists of the same length: is this a Donkeycar "
+                        "tub?" % path)
+    bad = next((k for k in inputs + types if not isinstance(k, str)), None)
+    if bad is not None:
+        raise UserError("%s: input or type %s is not a name (a string): restore meta.json" % (path, _short(bad)))
+    for key in (TUB_ANGLE, TUB_THROTTLE):
+        if key not in inputs:
+            raise UserError("%s: the tub does not record %s (inputs: %s)" % (path, key, ", ".join(inputs)))
+    image_keys = [k for k, t in zip(inputs, types) if t == "image_array"]
+    if not image_keys:
+        raise UserError("%s: the tub records no image_array input: nothing to import" % path)
+    excluded = set()
+    if (tub / "exclude.json").exists():
+        try:
+            values = _v1_json(tub_real, tub, "exclude.json", "exclude.json")
+        except BadRow as exc:
+            raise UserError("%s: %s: restore it or delete it (it lists the records to leave out)"
+                            % (exc.where, exc.detail)) from None
+        indexes = [_index_value(v) for v in values] if isinstance(values, list) else [None]
+        if None in indexes:
+            raise UserError("%s: not a JSON list of record indexes (integers): restore it or delete it"
+                            % (tub / "exclude.json"))
+        excluded = set(indexes)
+    return {"inputs": inputs, "image_key": image_keys[0], "excluded": excluded}
+
+
+def tub_v1_samples(tub: Path, rows: _Rows) -> Iterator[Tuple[Sample, Path]]:
+    """(sample, real path of its image) per record_N.json in index order, exclude.json's indexes left out;
+    ``milliseconds`` (since the tub's start) is the time. Nothing outside the tub is read or yielded."""
+    tub_real = os.path.realpath(str(tub))
+    man = _tub_v1_meta(tub, tub_real)
+    speed_key = _speed_key(tub, man["inputs"])
+    records = sorted((int(m.group(1)), p.name) for p in tub.iterdir() for m in [V1_RECORD.match(p.name)] if m)
+    t0 = None
+    excluded = 0
+    for index, name in records:
+        where = str(tub / name)
+        if index in man["excluded"]:
+            excluded += 1
+            continue
+        try:
+            rec = _v1_json(tub_real, tub, name, "the record")
+            if not isinstance(rec, dict):
+                raise BadRow(where, "not a JSON object")
+            ts = _number(rec.get("milliseconds"), "milliseconds", where, 0, 1e16)
+            t0 = ts if t0 is None else t0
+            s, image_path = _tub_sample(rec, where, ts, t0, man["image_key"], speed_key, tub_real, tub)
+        except BadRow as exc:
+            rows.bad(exc.where, exc.detail)
+            continue
+        yield s, image_path
+    if excluded:
+        log.info("%s: %d records listed in exclude.json left out", tub, excluded)
+
+
+def tub_kind(folder: Path) -> Optional[str]:
+    """"donkeycar_tub_v2", "donkeycar_tub_v1" or None."""
+    if (folder / "manifest.json").is_file():
+        return "donkeycar_tub_v2"
+    if is_tub_v1(folder):
+        return "donkeycar_tub_v1"
+    return None
+
+
+def _natural(name: str) -> List:
+    """tub_2 before tub_10."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
+
+
+def tubs_in(folder: Path) -> List[Path]:
+    """The tubs directly inside ``folder`` (a car's data/ folder with AUTO_CREATE_NEW_TUB), in name order."""
+    try:
+        subs = [p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")]
+    except OSError as exc:
+        raise UserError("%s: cannot list it (%s)" % (folder, exc.strerror or exc)) from None
+    return sorted((p for p in subs if tub_kind(p)), key=lambda p: _natural(p.name))
+
+
+def tub_items(tub: Path, rows: _Rows) -> Iterator[Tuple[Sample, Path]]:
+    return tub_samples(tub, rows) if tub_kind(tub) == "donkeycar_tub_v2" else tub_v1_samples(tub, rows)
 
 
 # -- CSV (image folder, video) ---------------------------------------------------------------------------
@@ -454,38 +614,68 @@ def _csv_track(csv_path: Path, rows: _Rows) -> List[Sample]:
     return out
 
 
-def _tlog_tracks(tlog: Path, vehicle: Optional[str], video_start: Optional[float]):
-    """(input samples, position samples) on the video's clock (0 = first frame)."""
+def _log_tracks(path: Path, vehicle: Optional[str], video_start: Optional[float]):
+    """(input samples, position samples, mode samples) of a .tlog or dataflash log on the video's clock
+    (0 = first frame). Position samples without a 3D fix are kept with NaN positions (tlog_reader)."""
     from firmware_bridge.pwm import pwm_to_value
-    from firmware_bridge.tlog_reader import plausible, read_inputs
+    from firmware_bridge.tlog_reader import plausible, read_flight_log
     from inference.config import load_vehicle_config
 
     ch = load_vehicle_config(vehicle, []).channels
-    rc, pos = read_inputs(tlog)
+    flight = read_flight_log(path)
+    rc = flight.rc
     si, ti = ch.steering.channel - 1, ch.throttle.channel - 1
     usable = [r for r in rc if len(r.pwm) > max(si, ti) and plausible(r.pwm[si]) and plausible(r.pwm[ti])]
+    what = "RC_CHANNELS / RC_CHANNELS_RAW" if flight.kind == "tlog" else "RCIN"
     if not usable:
-        raise UserError("%s: no RC_CHANNELS / RC_CHANNELS_RAW with plausible pulses on channels %d (steering) and "
-                        "%d (throttle): check --vehicle's [channels] and that the tlog streams RC_CHANNELS"
-                        % (tlog, ch.steering.channel, ch.throttle.channel))
+        raise UserError("%s: no %s with plausible pulses on channels %d (steering) and %d (throttle): check "
+                        "--vehicle's [channels] and that the log records the RC inputs (%s)"
+                        % (path, what, ch.steering.channel, ch.throttle.channel,
+                           "the ground station's RC_CHAN stream" if flight.kind == "tlog" else "LOG_BITMASK: RC"))
     if len(usable) < len(rc):
         log.warning("%s: %d RC samples with a pulse outside %s-%s us on the steering/throttle channel left out",
-                    tlog, len(rc) - len(usable), 800, 2200)
+                    path, len(rc) - len(usable), 800, 2200)
     if video_start is None:
         video_start = usable[0].t_unix_s
-        log.warning("%s: no --video-start: assuming the video starts at the first RC sample (%.3f)", tlog, video_start)
+        log.warning("%s: no --video-start: assuming the video starts at the first RC sample (%.3f)", path, video_start)
+    elif not flight.unix_time and video_start > UNIX_TIME_MIN_S:
+        raise UserError("%s: the log has no GPS time (no fix with a time in it), so its times are seconds since "
+                        "boot: give --video-start in seconds since boot (the first RC sample is at %.3f), or leave "
+                        "it out" % (path, usable[0].t_unix_s))
+    switch, on_pwm = ch.autonomy_switch_channel - 1, ch.autonomy_switch_threshold_pwm
     samples = []
     for k, r in enumerate(usable):
         throttle, brake = _split_throttle(pwm_to_value(r.pwm[ti], ch.throttle), 0.0)
-        samples.append(Sample("%s:RC#%d" % (tlog, k), r.t_unix_s - video_start,
-                              pwm_to_value(r.pwm[si], ch.steering), throttle, brake))
-    fixes = [Sample("%s:GPS#%d" % (tlog, k), p.t_unix_s - video_start, 0.0, 0.0, 0.0, p.speed_mps,
-                    lat_deg=p.lat_deg, lon_deg=p.lon_deg, course_deg=p.course_deg) for k, p in enumerate(pos)]
-    return samples, fixes
+        # Under RC override the autopilot reports the companion's commands as its RC inputs (measured on
+        # ArduRover 4.7: RC_CHANNELS and RCIN carry the override), so the switch tells who drove.
+        source = "policy" if 0 <= switch < len(r.pwm) and plausible(r.pwm[switch]) and r.pwm[switch] >= on_pwm \
+            else "human"
+        samples.append(Sample("%s:RC#%d" % (path, k), r.t_unix_s - video_start,
+                              pwm_to_value(r.pwm[si], ch.steering), throttle, brake, source=source))
+    if not flight.fix_reported and flight.positions:
+        log.warning("%s: no GPS_RAW_INT in the tlog: its %d positions are left out (without the fix type a "
+                    "position from before the GPS fix cannot be told from a real one); record the autopilot's "
+                    "EXT_STAT stream too", path, len(flight.positions))
+    elif flight.positions and not flight.fixed_positions:
+        log.warning("%s: no position with a 3D GPS fix in the log: the run gets no GPS", path)
+    fixes = [Sample("%s:GPS#%d" % (path, k), p.t_unix_s - video_start, 0.0, 0.0, 0.0, p.speed_mps,
+                    lat_deg=p.lat_deg, lon_deg=p.lon_deg, course_deg=p.course_deg)
+             for k, p in enumerate(flight.positions)]
+    modes = [(m.t_unix_s - video_start, m.mode) for m in flight.modes]
+    return samples, fixes, modes, flight.kind
+
+
+def _mode_at(modes: Sequence[Tuple[float, int]], times: List[float], t: float) -> Optional[int]:
+    """The mode in force at ``t`` (the last change at or before it); None before the first."""
+    j = bisect.bisect_right(times, t)
+    return modes[j - 1][1] if j > 0 else None
 
 
 def video_samples(video: Path, track: List[Sample], fixes: List[Sample], offset_s: float, max_gap_s: float,
-                  stats: Dict[str, int]) -> Iterator[Tuple[Sample, np.ndarray]]:
+                  stats: Dict[str, int], modes: Sequence[Tuple[float, int]] = ()) -> Iterator[Tuple[Sample, np.ndarray]]:
+    """Frames with their inputs; ``fixes`` with NaN positions mark times without a GPS fix (never
+    interpolated across); frames in a mode where the autopilot drove (``modes``: (t, mode), not STICK_MODES)
+    are dropped and counted."""
     cap = cv2.VideoCapture(str(video))
     if not cap.isOpened():
         raise UserError("%s: OpenCV cannot open this video: convert it to MP4 (H.264) or give a folder of images"
@@ -496,6 +686,7 @@ def video_samples(video: Path, track: List[Sample], fixes: List[Sample], offset_
         raise UserError("%s: its frames are %s" % (video, problem))
     fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
     inputs, gps = _Track(track, max_gap_s), _Track(fixes, max_gap_s * 4)
+    mode_times = [m[0] for m in modes]
     k = 0
     try:
         while True:
@@ -510,11 +701,17 @@ def video_samples(video: Path, track: List[Sample], fixes: List[Sample], offset_
             if s is None:
                 stats["no_inputs"] += 1
                 continue
+            mode = _mode_at(modes, mode_times, t + offset_s)
+            if mode is not None and mode not in STICK_MODES:
+                stats["autopilot_mode"] = stats.get("autopilot_mode", 0) + 1
+                continue
             g = gps.at(t + offset_s)
-            if g is not None:
+            if g is not None and math.isfinite(g.lat_deg) and math.isfinite(g.lon_deg):
                 s.lat_deg, s.lon_deg, s.course_deg = g.lat_deg, g.lon_deg, g.course_deg
-                if s.speed_mps == 0.0:  # the RC inputs carry no speed; the fix does
+                if s.speed_mps == 0.0 and math.isfinite(g.speed_mps):  # the RC inputs carry no speed; the fix does
                     s.speed_mps = g.speed_mps
+            elif fixes:
+                stats["no_fix"] = stats.get("no_fix", 0) + 1
             s.t_s = t
             s.where = "%s:frame %d (%s)" % (video, k - 1, s.where)
             yield s, frame
@@ -614,13 +811,17 @@ def write_run(out: Path, items: Iterator[Tuple[Sample, object]], meta_extra: Dic
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="finetune import", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("src", help="a Donkeycar tub folder, a folder of images with a CSV, or a video file")
-    p.add_argument("--out", required=True, help="the new run folder (new or empty), e.g. runs/run_010")
+    p.add_argument("src", help="a Donkeycar tub (v1 or v2) or a folder of tubs, a folder of images with a CSV, "
+                               "or a video file")
+    p.add_argument("--out", required=True, help="the new run folder (new or empty), e.g. runs/run_010; for a "
+                                                "folder of tubs, the folder that gets one run per tub")
     p.add_argument("--csv", help="the labels CSV (image folder: default the folder's only .csv; video: t_s,...)")
-    p.add_argument("--tlog", help="video: a .tlog of the radio's inputs instead of --csv")
+    p.add_argument("--log", "--tlog", dest="log", metavar="LOG",
+                   help="video: the flight log with the radio's inputs instead of --csv: a .tlog, or the "
+                        "autopilot's dataflash .BIN / .log")
     p.add_argument("--vehicle", default="maxx", help="vehicle config whose [channels] PWM calibration converts "
-                                                     "the tlog's RC inputs (default %(default)s)")
-    p.add_argument("--video-start", type=float, help="video + tlog: Unix time (s) of the first video frame "
+                                                     "the log's RC inputs (default %(default)s)")
+    p.add_argument("--video-start", type=float, help="video + log: Unix time (s) of the first video frame "
                                                      "(default: the first RC sample)")
     p.add_argument("--time-offset-s", type=float, default=0.0,
                    help="video: add this to each frame's time before looking up its inputs")
@@ -634,6 +835,33 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def import_tubs(tubs: Sequence[Path], out: Path, on_bad: str, crop: Tuple[int, int]) -> List[Tuple[Path, Dict]]:
+    """Each tub -> the run ``out/<tub name>``; all or nothing: the runs are written inside a hidden folder
+    next to ``out`` that is renamed into place when the last is complete."""
+    tmp = _claim_out(out)
+    done: List[Tuple[Path, Dict]] = []
+    try:
+        tmp.mkdir()
+        for tub in tubs:
+            kind = tub_kind(tub)
+            rows = _Rows(on_bad)
+            try:
+                counts = write_run(tmp / tub.name, tub_items(tub, rows),
+                                   {"imported_from": str(tub), "import_format": kind}, crop, rows)
+            except UserError as exc:
+                if str(tub) in str(exc):
+                    raise
+                raise UserError("%s: %s" % (tub, exc)) from None
+            done.append((out / tub.name, counts))
+        if out.exists():
+            out.rmdir()  # new and empty (checked by _claim_out)
+        os.replace(str(tmp), str(out))
+    except BaseException:
+        shutil.rmtree(str(tmp), ignore_errors=True)
+        raise
+    return done
+
+
 def main(argv: List[str]) -> int:
     from inference.cliutil import setup_logging
 
@@ -644,34 +872,56 @@ def main(argv: List[str]) -> int:
         raise UserError("%s: no such file or folder: give a Donkeycar tub, an image folder or a video" % src)
     if args.crop_top < 0 or args.crop_bottom < 0:
         raise UserError("--crop-top / --crop-bottom must be >= 0")
+    crop = (args.crop_top, args.crop_bottom)
     rows = _Rows(args.on_bad)
     meta: Dict = {"imported_from": str(src)}
-    stats = {"no_inputs": 0}
-    if src.is_dir() and (src / "manifest.json").is_file():
-        meta["import_format"] = "donkeycar_tub_v2"
-        items: Iterator = tub_samples(src, rows)
+    stats: Dict[str, int] = {"no_inputs": 0}
+    kind = tub_kind(src) if src.is_dir() else None
+    if kind:
+        meta["import_format"] = kind
+        items: Iterator = tub_items(src, rows)
     elif src.is_dir():
+        has_images = any(p.suffix.lower() in IMAGE_SUFFIXES for p in src.iterdir())
+        tubs = [] if (has_images or args.csv) else tubs_in(src)
+        if tubs:
+            done = import_tubs(tubs, out, args.on_bad, crop)
+            print("imported %d tubs into %s, one run each (%s); label commands with: finetune label %s --set ..."
+                  % (len(done), out, ", ".join("%s: %d frames, %d bad rows skipped" % (
+                      run.name, c["frames"], c["bad_rows"]) for run, c in done), done[0][0]))
+            return 0
+        if not has_images and not args.csv and not any(src.glob("*.csv")):
+            raise UserError("%s: not a Donkeycar tub (manifest.json, or meta.json with record_N.json), nor a folder "
+                            "of tubs, nor images with a labels CSV: give one of those, or a video" % src)
         csv_path = _find_csv(src, args.csv)
         meta.update(import_format="image_folder_csv", labels_csv=str(csv_path))
         items = folder_samples(src, csv_path, rows, args.fps)
     elif src.suffix.lower() in VIDEO_SUFFIXES:
-        if bool(args.csv) == bool(args.tlog):
-            raise UserError("%s: a video needs exactly one of --csv FILE (t_s,steer,throttle,...) and --tlog FILE" % src)
+        if bool(args.csv) == bool(args.log):
+            raise UserError("%s: a video needs exactly one of --csv FILE (t_s,steer,throttle,...) and --log FILE "
+                            "(.tlog, .BIN or .log)" % src)
+        modes: Sequence[Tuple[float, int]] = ()
         if args.csv:
             track, fixes = _csv_track(Path(args.csv).expanduser(), rows), []
             meta.update(import_format="video_csv", labels_csv=args.csv)
         else:
-            track, fixes = _tlog_tracks(Path(args.tlog).expanduser(), args.vehicle, args.video_start)
-            meta.update(import_format="video_tlog", tlog=args.tlog, vehicle=args.vehicle)
-        items = video_samples(src, track, fixes, args.time_offset_s, args.max_gap_s, stats)
+            track, fixes, modes, log_kind = _log_tracks(Path(args.log).expanduser(), args.vehicle, args.video_start)
+            meta.update(import_format="video_" + log_kind, flight_log=args.log, vehicle=args.vehicle)
+        items = video_samples(src, track, fixes, args.time_offset_s, args.max_gap_s, stats, modes)
     else:
-        raise UserError("%s: not a Donkeycar tub (no manifest.json), a folder or a video (%s)" % (
+        raise UserError("%s: not a Donkeycar tub (no manifest.json or meta.json), a folder or a video (%s)" % (
             src, " ".join(VIDEO_SUFFIXES)))
-    counts = write_run(out, items, meta, (args.crop_top, args.crop_bottom), rows)
-    extra = ", %d video frames without inputs dropped" % stats["no_inputs"] if stats["no_inputs"] else ""
+    counts = write_run(out, items, meta, crop, rows)
+    extra = ""
+    if stats["no_inputs"]:
+        extra += ", %d video frames without inputs dropped" % stats["no_inputs"]
+    if stats.get("autopilot_mode"):
+        extra += ", %d frames in a mode where the autopilot drove (HOLD, AUTO, ...) dropped" % stats["autopilot_mode"]
+    if stats.get("no_fix"):
+        extra += ", %d frames without a GPS fix (no position)" % stats["no_fix"]
     print("imported %d frames into %s (%d bad rows skipped%s); label commands with: finetune label %s --set ..."
           % (counts["frames"], out, counts["bad_rows"], extra, out))
     return 0
 
 
-__all__ = ("main", "tub_samples", "folder_samples", "video_samples", "write_run")
+__all__ = ("main", "tub_samples", "tub_v1_samples", "tubs_in", "import_tubs", "folder_samples", "video_samples",
+           "write_run")

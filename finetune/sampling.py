@@ -53,8 +53,12 @@ def split_units(sizes: Sequence[int], val_fraction: float, seed: int) -> List[in
     if not 0.0 < val_fraction < 1.0:
         raise UserError("--val-fraction %g: use a value in (0, 1), or give --val-data" % val_fraction)
     if len(sizes) < 2:
-        raise UserError("only one run/episode: validation must not share a run with training; give more runs, "
-                        "--val-data RUN, or --split-block FRAMES to hold out contiguous blocks")
+        n = int(sum(sizes))
+        # about ten blocks, each well above the guard gaps around a held-out block, and at least two
+        block = max(1, min(n // 2, max(4 * DEFAULT_GAP_FRAMES, n // 10)))
+        raise UserError("only one run/episode (%d frames): validation must not share a run with training; hold "
+                        "out contiguous blocks of it with --split-block %d, or give more runs or --val-data RUN"
+                        % (n, block))
     order = np.random.default_rng(seed).permutation(len(sizes))
     want = val_fraction * float(sum(sizes))
     picked, n_val = [], 0

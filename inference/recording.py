@@ -301,10 +301,13 @@ def find_runs(paths: Iterable[Union[str, Path]]) -> List[Path]:
             continue
         inner = []
         for q in sorted(q.parent for q in p.rglob("labels.csv") if is_run(q.parent)):
-            if partial_run_pid(q) is not None:
+            rel = q.relative_to(p)
+            # the run itself, or a folder of runs it lies in (a folder of tubs imported at once)
+            part = next((p / a for a in [rel] + list(rel.parents)[:-1] if partial_run_pid(p / a) is not None), None)
+            if part is not None:
                 log.warning("%s: skipped, the partial run of a `finetune import` that has not finished (pid %d, "
                             "running or killed): if none is running, delete it or import to %s again", q,
-                            partial_run_pid(q), q.parent / _PARTIAL_DIR.match(q.name).group(1))
+                            partial_run_pid(part), part.parent / _PARTIAL_DIR.match(part.name).group(1))
                 continue
             inner.append(q)
         if not inner:

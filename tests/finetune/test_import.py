@@ -1,5 +1,7 @@
 """``finetune import``: a Donkeycar tub written in the tub v2 layout, an image folder + CSV, a video + CSV and a
-video + tlog become recorded runs; bad input is one line naming file and row; the imports fine-tune end to end."""
+video + tlog become recorded runs; bad input is one line naming file and row; the imports fine-tune end to end.
+Real producers' files: test_flight_logs.py (ArduRover's tlog and .BIN), test_donkeycar_tubs.py (Donkeycar's
+own tubs)."""
 import math
 import struct
 from pathlib import Path
@@ -139,7 +141,7 @@ def test_video_with_csv_aligned_by_time(tmp_path):
     assert RunReader(out2).rows[0].steer == pytest.approx(-0.5, abs=1e-3)
 
 
-def _tlog(path: Path, t0: float, n=40, rate_hz=20.0) -> Path:
+def _tlog(path: Path, t0: float, n=40, rate_hz=20.0, gps_raw=True) -> Path:
     from firmware_bridge.mavlink_helpers import new_codec
 
     class Sink:
@@ -160,6 +162,10 @@ def _tlog(path: Path, t0: float, n=40, rate_hz=20.0) -> Path:
         mav.rc_channels_send(int(k * 50), 8, steer_pwm, 1500, thr_pwm, 1500, 1500, 1500, 1000, 1000,
                              *([65535] * 10), 255)
         out += struct.pack(">Q", int(t * 1e6)) + sink.buf
+        if gps_raw:  # the fix type that makes the next position count (3 = 3D)
+            sink.buf = b""
+            mav.gps_raw_int_send(int(t * 1e6), 3, 470000000 + k * 10, 80000000, 0, 100, 100, 150, 0, 10)
+            out += struct.pack(">Q", int((t + 0.005) * 1e6)) + sink.buf
         sink.buf = b""
         mav.global_position_int_send(int(k * 50), 470000000 + k * 10, 80000000, 0, 0, 150, 0, 0, 9000)
         out += struct.pack(">Q", int((t + 0.01) * 1e6)) + sink.buf
@@ -192,6 +198,20 @@ def test_video_with_tlog_uses_the_vehicle_pwm_calibration(tmp_path):
         assert r.lat_deg == pytest.approx(47.0, abs=1e-4) and r.speed_mps == pytest.approx(1.5, abs=1e-6)
         assert r.course_deg == pytest.approx(0.0, abs=1e-6)  # moving north
     assert k > 0
+
+
+def test_tlog_without_gps_raw_int_gives_no_positions(tmp_path, caplog):
+    """Without GPS_RAW_INT the fix type is unknown, and a position from before the fix (ArduPilot sends 0, 0
+    there) cannot be told from a real one: the positions are left out, with a warning saying why."""
+    video = _video(tmp_path / "drive.mp4", n=20)
+    t0 = 1765000000.0
+    tlog = _tlog(tmp_path / "radio.tlog", t0, gps_raw=False)
+    out = tmp_path / "run_t"
+    assert cli_main(["import", str(video), "--tlog", str(tlog), "--video-start", str(t0), "--out", str(out)]) == 0
+    rows = RunReader(out).rows
+    assert len(rows) == 20 and all(math.isnan(r.lat_deg) and math.isnan(r.course_deg) for r in rows)
+    assert all(r.speed_mps == 0.0 for r in rows)
+    assert any("no GPS_RAW_INT" in r.getMessage() for r in caplog.records)
 
 
 def test_imports_label_and_finetune_end_to_end(tmp_path):
