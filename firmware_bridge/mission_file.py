@@ -1,12 +1,15 @@
 """QGC WPL 110 mission files (Mission Planner's and QGroundControl's plain-text ``.waypoints``).
 
-Format: the header line ``QGC WPL 110``, then one item per line, tab separated:
+Format: the header line ``QGC WPL 110``, then one item per line:
 ``INDEX CURRENT FRAME COMMAND P1 P2 P3 P4 LAT LON ALT AUTOCONTINUE``. By convention line 1 (index 0)
 is the home position, which ArduPilot overwrites; ``read_qgc_wpl`` leaves it out unless asked.
+Mission Planner and QGroundControl separate the fields with tabs; files edited by hand (ArduPilot's own
+``Tools/autotest/ArduRover_Tests/PauseContinue/rover_mission.txt``) mix tabs and spaces, and pymavlink's
+``mavwp`` (what MAVProxy's ``wp load`` uses) splits on any whitespace and skips ``#`` lines: so do we.
 """
 import math
 from pathlib import Path
-from typing import List, Optional, Union
+from typing import List, Optional, Tuple, Union
 
 from firmware_bridge.errors import UserError
 from firmware_bridge.types import MissionItem
@@ -22,6 +25,14 @@ _HOME_FRAME = 0
 def read_qgc_wpl(path: Union[str, Path], include_home: bool = False) -> List[MissionItem]:
     """Items of the file in order, home (index 0) left out unless ``include_home``. UserError naming
     the file and line on anything malformed."""
+    items = [it for _, it in read_qgc_wpl_lines(path)]
+    if not include_home and items and items[0].seq == 0:
+        items = items[1:]
+    return items
+
+
+def read_qgc_wpl_lines(path: Union[str, Path]) -> List[Tuple[int, MissionItem]]:
+    """(line number, item) for every item of the file, home included, for messages that name the line."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8-sig")
@@ -33,13 +44,14 @@ def read_qgc_wpl(path: Union[str, Path], include_home: bool = False) -> List[Mis
     if not lines or lines[0].strip() != HEADER:
         first = lines[0].strip()[:40] if lines else ""
         raise UserError(f"{p}:1: not a QGC WPL 110 file (first line {first!r}): save the mission as .waypoints")
-    items = []
+    rows: List[Tuple[int, MissionItem]] = []
     for lineno, line in enumerate(lines[1:], start=2):
-        if not line.strip():
+        if not line.strip() or line.lstrip().startswith("#"):
             continue
-        parts = line.strip().split("\t") if "\t" in line else line.split()
+        parts = line.split()
         if len(parts) != len(_FIELDS):
-            raise UserError(f"{p}:{lineno}: expected {len(_FIELDS)} tab-separated fields, got {len(parts)}")
+            raise UserError(f"{p}:{lineno}: expected {len(_FIELDS)} fields separated by tabs or spaces "
+                            f"(index current frame command p1 p2 p3 p4 lat lon alt autocontinue), got {len(parts)}")
         vals = []
         for i, raw in enumerate(parts):
             try:
@@ -56,16 +68,14 @@ def read_qgc_wpl(path: Union[str, Path], include_home: bool = False) -> List[Mis
         lat, lon = vals[8], vals[9]
         if not -90.0 <= lat <= 90.0 or not -180.0 <= lon <= 180.0:
             raise UserError(f"{p}:{lineno}: latitude/longitude {lat}, {lon} out of range (degrees expected)")
-        items.append(MissionItem(
+        rows.append((lineno, MissionItem(
             seq=vals[0], current=vals[1], frame=vals[2], command=vals[3], param1=vals[4], param2=vals[5],
             param3=vals[6], param4=vals[7], lat_deg=lat, lon_deg=lon, alt_m=vals[10], autocontinue=vals[11],
-        ))
-    for expected, it in enumerate(items):
+        )))
+    for expected, (_, it) in enumerate(rows):
         if it.seq != expected:
             raise UserError(f"{p}: item indices must run 0, 1, 2, ...; found {it.seq} at position {expected}")
-    if not include_home and items and items[0].seq == 0:
-        items = items[1:]
-    return items
+    return rows
 
 
 def _fmt(x: float) -> str:

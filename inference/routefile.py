@@ -3,11 +3,13 @@
 Role: read what people plan routes with, check it, and say exactly what is wrong when it is wrong
 (one line: file, line or feature, the problem). Formats, chosen by extension, else by content:
 
-* ``.waypoints`` / ``.txt`` / ``.mission``: QGC WPL 110, as Mission Planner and QGroundControl write it
-  (tab-separated ``seq current frame command p1 p2 p3 p4 lat lon alt autocontinue``; row 0 is home),
-  read and written by ``firmware_bridge.mission_file``.
+* ``.waypoints`` / ``.txt`` / ``.mission``: QGC WPL 110, as Mission Planner, QGroundControl and MAVProxy
+  write it (``seq current frame command p1 p2 p3 p4 lat lon alt autocontinue``, tabs or spaces; row 0 is
+  home), read and written by ``firmware_bridge.mission_file``.
 * ``.plan``: QGroundControl plan JSON (``mission.items`` of ``SimpleItem`` / ``ComplexItem`` with
-  ``params[4..6]`` = lat, lon, alt; ``mission.plannedHomePosition``).
+  ``params[4..6]`` = lat, lon, alt; ``mission.plannedHomePosition``), and QGC's older item form
+  (``coordinate: [lat, lon, alt]`` with four ``params`` or ``param1..param4``), which QGC still opens; also
+  QGC's pre-plan ``.mission`` JSON (the same items at the top level).
 * ``.geojson`` / ``.json``: a LineString (optional ``properties.commands``: one per vertex), or Points in
   file order with an optional ``properties.command``; Points with a ``command`` may also mark vertices of
   a LineString in the same file. Coordinates are GeoJSON's ``[lon, lat(, alt)]``.
@@ -25,9 +27,14 @@ ASCII "BP") and P1 (param2) = the command code 2..5. Why this item: Mission Plan
 (AP_Mission keeps param1 as uint16 and param2..4 as floats), so it survives an upload and a download;
 and in AUTO it does nothing unless a Lua script listens for that ID. A waypoint's own params do not
 work: ArduPilot Rover keeps only param1 (the delay, which would also stop the truck in AUTO).
-Other DO_/CONDITION_ items are ignored; ``DO_JUMP`` is refused (unroll the loop); ``RETURN_TO_LAUNCH``
-adds home as the last waypoint. A mission with a home starts at home, as ArduPilot drives it
-(``Route.starts_at_home``; the rules are in docs/routes.md).
+The route takes what ArduPilot Rover drives in AUTO (``ROVER_NAV``: WAYPOINT and the LOITERs);
+``RETURN_TO_LAUNCH`` adds home as the last waypoint. Navigation commands Rover skips (TAKEOFF, LAND,
+SPLINE_WAYPOINT, ...: planners write them, often at 0,0) and DO_/CONDITION_ items are skipped and listed in
+``Route.notes``; ``DO_JUMP`` is refused (unroll the loop). A mission with a home starts at home, as ArduPilot
+drives it (``Route.starts_at_home``; the rules are in docs/routes.md).
+
+Geofence and rally point files (MAVProxy's and Mission Planner's text files, ``.fen``, fence or rally items
+in QGC WPL, a ``.plan`` holding only a geofence or rally points) are refused, naming what they are.
 """
 import csv
 import io
@@ -50,9 +57,18 @@ MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
 MAV_CMD_NAV_SPLINE_WAYPOINT = 82
 MAV_CMD_DO_JUMP = 177
 MAV_CMD_DO_SEND_SCRIPT_MESSAGE = 217
-# Navigation commands with a position a rover drives to (the rest of MAV_CMD_NAV_* has none or is not
-# for rovers): WAYPOINT, LOITER_UNLIM/TURNS/TIME, LAND, TAKEOFF, LOITER_TO_ALT, SPLINE_WAYPOINT.
-NAV_WITH_POSITION = (16, 17, 18, 19, 21, 22, 31, 82)
+# What ArduPilot Rover drives to in AUTO (Rover/mode_auto.cpp, ModeAuto::start_command): WAYPOINT,
+# LOITER_UNLIM, LOITER_TURNS, LOITER_TIME. Every other MAV_CMD_NAV_* (TAKEOFF, LAND, SPLINE_WAYPOINT,
+# LOITER_TO_ALT, ...) Rover skips ("Skipping invalid cmd"), and so do we.
+ROVER_NAV = (16, 17, 18, 19)
+# NAV_GUIDED_ENABLE and NAV_DELAY: Rover runs them, but they have no position to drive to.
+ROVER_NAV_NO_POSITION = (92, 93)
+# MAV_CMD_NAV_FENCE_RETURN_POINT .. NAV_FENCE_CIRCLE_EXCLUSION and NAV_RALLY_POINT: what MAVProxy's
+# `fence save` / `rally save` write as QGC WPL; never mission items.
+FENCE_CMDS = (5000, 5001, 5002, 5003, 5004)
+RALLY_CMD = 5100
+GIVE_MISSION = ("give the mission to drive instead: a .waypoints (Mission Planner 'Save WP File', MAVProxy "
+                "'wp save', QGroundControl 'Save As' .waypoints) or a QGroundControl .plan with mission items")
 # DO_SEND_SCRIPT_MESSAGE ID that marks a branchpilot command: ASCII "BP" = 0x4250, a uint16 as AP_Mission
 # stores param1; unlikely to clash with the small IDs Lua scripts use.
 SCRIPT_MESSAGE_ID = 0x4250
@@ -82,6 +98,8 @@ class Route:
     # where the truck stands when it first engages, see inference.route.MissionFollower) to the first
     # waypoint. False: the first waypoint is the start (GeoJSON, CSV, a mission without a home).
     starts_at_home: bool = False
+    # Items of the source left out, each "where: what and why" (a mission's TAKEOFF, DO_ items, ...).
+    notes: Tuple[str, ...] = ()
 
     @property
     def origin(self) -> Tuple[float, float, float]:
@@ -166,6 +184,21 @@ def _finish(points: List[Waypoint], home: Optional[Tuple[float, float, float]], 
 
 # --------------------------------------------------------------------------- missions (autopilot, WPL, plan)
 
+def _cmd_name(cmd: int) -> str:
+    from firmware_bridge.mavlink_helpers import enum_name  # local: pymavlink only when a name is needed
+
+    return f"{enum_name('MAV_CMD', cmd)} ({cmd})"
+
+
+def _refuse_fence_or_rally(cmd: int, where: str, fail: _Fail) -> None:
+    if cmd in FENCE_CMDS:
+        raise fail(where, f"{_cmd_name(cmd)} is a geofence item: this is a geofence file (as MAVProxy's "
+                          f"'fence save' writes it), not a mission: {GIVE_MISSION}")
+    if cmd == RALLY_CMD:
+        raise fail(where, f"{_cmd_name(cmd)} is a rally point: this is a rally point file (as MAVProxy's "
+                          f"'rally save' writes it), not a mission: {GIVE_MISSION}")
+
+
 def route_from_mission(items: Sequence[MissionItem], source: str = "autopilot mission",
                        home: Optional[Tuple[float, float, float]] = None,
                        where_of=None) -> Route:
@@ -174,13 +207,17 @@ def route_from_mission(items: Sequence[MissionItem], source: str = "autopilot mi
     With a ``home`` the route starts there (``Route.starts_at_home``): the waypoints are the mission's,
     and the leg to the first one is added when the truck's start is known (``inference.route``).
     ``where_of(index) -> str`` names item ``index`` in messages (a file line); default "mission item SEQ".
+    What the route leaves out is in ``Route.notes``; the navigation commands among it are logged.
     """
     fail = _Fail(source)
     points: List[Waypoint] = []
+    notes: List[str] = []
+    skipped_nav: List[str] = []
     for i, item in enumerate(items):
         where = where_of(i) if where_of is not None else f"mission item {item.seq}"
         cmd = int(item.command)
-        if cmd in NAV_WITH_POSITION:
+        _refuse_fence_or_rally(cmd, where, fail)
+        if cmd in ROVER_NAV:
             lat = _coord(item.lat_deg, "latitude", where, fail)
             lon = _coord(item.lon_deg, "longitude", where, fail)
             points.append(Waypoint(lat, lon, float(item.alt_m) if math.isfinite(item.alt_m) else 0.0, None, where))
@@ -203,14 +240,22 @@ def route_from_mission(items: Sequence[MissionItem], source: str = "autopilot mi
             points[-1] = Waypoint(prev.lat_deg, prev.lon_deg, prev.alt_m, code, prev.where)
         elif cmd == MAV_CMD_DO_JUMP:
             raise fail(where, "DO_JUMP is not supported by the route follower: unroll the loop into waypoints")
+        elif cmd < 100 and cmd not in ROVER_NAV_NO_POSITION:
+            # The rest of MAV_CMD_NAV_* (ids below 100): a planner's TAKEOFF or LAND, often at 0,0, that Rover skips.
+            notes.append(f"{where}: {_cmd_name(cmd)} skipped: ArduPilot Rover does not drive it")
+            skipped_nav.append(f"{where} {_cmd_name(cmd)}")
         else:
-            log.debug("%s: %s: MAV_CMD %d has no position; ignored", source, where, cmd)
+            notes.append(f"{where}: {_cmd_name(cmd)} ignored: not a position to drive to")
+    if skipped_nav:
+        log.warning("%s: skipped %d navigation item(s) ArduPilot Rover does not drive: %s", source,
+                    len(skipped_nav), ", ".join(skipped_nav))
     if home is not None:
         if not points:
             raise fail("", "the mission has no waypoint after home: add the waypoints to drive")
         route = _finish(points, home, source, min_waypoints=1)
-        return Route(route.waypoints, home, source, starts_at_home=True)
-    return _finish(points, home, source)
+        return Route(route.waypoints, home, source, starts_at_home=True, notes=tuple(notes))
+    route = _finish(points, home, source)
+    return Route(route.waypoints, route.home, source, notes=tuple(notes))
 
 
 def route_from_autopilot(items: Sequence[MissionItem], source: str = "autopilot mission") -> Route:
@@ -228,32 +273,50 @@ def route_from_autopilot(items: Sequence[MissionItem], source: str = "autopilot 
 def read_qgc_wpl(path: Path) -> Route:
     """QGC WPL 110 through the bridge's reader (``firmware_bridge.mission_file``); row 0 is home."""
     source = str(path)
-    text = _read_text(path)  # our messages for a missing or binary file
-    items = mission_file.read_qgc_wpl(path, include_home=True)
-    # The reader skips blank lines: map items back to their line numbers for our messages.
-    line_of = [n for n, raw in enumerate(text.splitlines()[1:], start=2) if raw.strip()]
+    fail = _Fail(source)
+    _read_text(path)  # our messages for a missing or binary file
+    rows = mission_file.read_qgc_wpl_lines(path)
+    for lineno, it in rows:  # before taking row 0 as home: a fence file's row 0 is a fence vertex
+        _refuse_fence_or_rally(int(it.command), f"line {lineno}", fail)
     home = None
-    if items and items[0].seq == 0:
-        h = items.pop(0)
-        line_of.pop(0)
+    if rows and rows[0][1].seq == 0:
+        h = rows.pop(0)[1]
         if not (h.lat_deg == 0.0 and h.lon_deg == 0.0):  # QGC writes an all-zero row when none was set
             home = (h.lat_deg, h.lon_deg, h.alt_m)
-    return route_from_mission(items, source, home, where_of=lambda i: f"line {line_of[i]}")
+    line_of = [n for n, _ in rows]
+    return route_from_mission([it for _, it in rows], source, home, where_of=lambda i: f"line {line_of[i]}")
+
+
+def _plan_params(item: Dict[str, Any], where: str, fail: _Fail) -> List[Any]:
+    """The item's seven MAV_CMD params. QGC writes ``params`` with all seven; its older form (QGC's
+    MissionItem JSON V1/V2, still opened by QGC) has ``coordinate: [lat, lon, alt]`` with four ``params``,
+    or with ``param1`` .. ``param4``."""
+    params = item.get("params")
+    if isinstance(params, list) and len(params) == 7:
+        return params
+    coord = item.get("coordinate")
+    if coord is None:
+        raise fail(where, f"'params' must be a list of 7 values (or 4 with a 'coordinate'), got {params!r}")
+    if not isinstance(coord, list) or not 2 <= len(coord) <= 3:
+        raise fail(where, f"'coordinate' must be [lat, lon, alt], got {coord!r}")
+    if params is None and all(f"param{k}" in item for k in range(1, 5)):
+        params = [item[f"param{k}"] for k in range(1, 5)]
+    if not isinstance(params, list) or len(params) != 4:
+        raise fail(where, f"with a 'coordinate', 'params' must be a list of 4 values, got {params!r}")
+    return list(params) + [coord[0], coord[1], coord[2] if len(coord) > 2 else 0.0]
 
 
 def _plan_item(item: Any, where: str, fail: _Fail) -> MissionItem:
     if not isinstance(item, dict):
         raise fail(where, "expected an object")
     cmd = item.get("command")
-    params = item.get("params")
     if not isinstance(cmd, int) or isinstance(cmd, bool):
         raise fail(where, f"'command' must be an integer MAV_CMD, got {cmd!r}")
-    if not isinstance(params, list) or len(params) != 7:
-        raise fail(where, f"'params' must be a list of 7 values, got {params!r}")
+    params = _plan_params(item, where, fail)
     # QGC writes NaN params (e.g. an unset yaw) as null.
     vals = [_number(v, f"params[{k}]", where, fail, default=math.nan) for k, v in enumerate(params)]
     lat, lon, alt = vals[4], vals[5], vals[6]
-    if cmd in NAV_WITH_POSITION:
+    if cmd in ROVER_NAV:
         lat = _coord(params[4], "latitude (params[4])", where, fail) if params[4] is not None else math.nan
         lon = _coord(params[5], "longitude (params[5])", where, fail) if params[5] is not None else math.nan
         if not (math.isfinite(lat) and math.isfinite(lon)):
@@ -267,31 +330,63 @@ def _plan_item(item: Any, where: str, fail: _Fail) -> MissionItem:
                        autocontinue=1 if item.get("autoContinue", True) else 0)
 
 
+def _count(doc: Dict[str, Any], section: str, *keys: str) -> int:
+    part = doc.get(section)
+    if not isinstance(part, dict):
+        return 0
+    return sum(len(part[k]) for k in keys if isinstance(part.get(k), list))
+
+
+def _refuse_plan_without_mission(doc: Dict[str, Any], fail: _Fail) -> None:
+    """A plan with no mission items: say what it holds (QGC saves a geofence or rally points alone so)."""
+    polygons = _count(doc, "geoFence", "polygons", "polygon")
+    circles = _count(doc, "geoFence", "circles")
+    rally = _count(doc, "rallyPoints", "points")
+    held = [f"{n} {what}" for n, what in ((polygons, "geofence polygon(s)"), (circles, "geofence circle(s)"),
+                                          (rally, "rally point(s)")) if n]
+    if held:
+        raise fail("", f"a QGroundControl plan with no mission items, only {' and '.join(held)}: "
+                       f"a geofence / rally point plan, not a route: {GIVE_MISSION}")
+    raise fail("mission.items", "no mission items: add the waypoints to drive in QGroundControl's Plan view")
+
+
 def read_plan(path: Path) -> Route:
+    """A QGroundControl ``.plan`` (or QGC's older ``.mission`` JSON) -> Route from its planned home."""
     source = str(path)
     fail = _Fail(source)
     doc = _read_json(path)
-    if not isinstance(doc, dict) or doc.get("fileType") != "Plan":
+    file_type = doc.get("fileType") if isinstance(doc, dict) else None
+    if file_type in ("GeoFence", "RallyPoints"):  # QGC 3.x saved these apart from the mission
+        what = "geofence" if file_type == "GeoFence" else "rally point"
+        raise fail("", f"a QGroundControl {what} file (\"fileType\": \"{file_type}\"), not a route: {GIVE_MISSION}")
+    if isinstance(doc, dict) and file_type is None and isinstance(doc.get("items"), list):
+        mission, dot = doc, ""  # QGC's .mission of before the .plan: the mission object at the top level
+    elif file_type != "Plan":
         raise fail("", "not a QGroundControl plan: expected \"fileType\": \"Plan\"")
-    mission = doc.get("mission")
-    if not isinstance(mission, dict) or not isinstance(mission.get("items"), list):
-        raise fail("mission", "expected an object with an 'items' list")
+    else:
+        mission, dot = doc.get("mission"), "mission."
+        if mission is None or (isinstance(mission, dict) and mission.get("items") == []):
+            _refuse_plan_without_mission(doc, fail)
+        if not isinstance(mission, dict) or not isinstance(mission.get("items"), list):
+            raise fail("mission", "expected an object with an 'items' list")
+    if not mission["items"]:
+        raise fail("items", "no mission items: add the waypoints to drive in QGroundControl's Plan view")
     home = None
     hp = mission.get("plannedHomePosition")
     if hp is not None:
+        where = dot + "plannedHomePosition"
         if not isinstance(hp, list) or len(hp) < 2:
-            raise fail("mission.plannedHomePosition", f"expected [lat, lon, alt], got {hp!r}")
-        home = (_coord(hp[0], "latitude", "mission.plannedHomePosition", fail),
-                _coord(hp[1], "longitude", "mission.plannedHomePosition", fail),
-                _number(hp[2] if len(hp) > 2 else 0.0, "altitude", "mission.plannedHomePosition", fail))
+            raise fail(where, f"expected [lat, lon, alt], got {hp!r}")
+        home = (_coord(hp[0], "latitude", where, fail), _coord(hp[1], "longitude", where, fail),
+                _number(hp[2] if len(hp) > 2 else 0.0, "altitude", where, fail))
         if home[0] == 0.0 and home[1] == 0.0:
             home = None
     items: List[MissionItem] = []
     wheres: List[str] = []
     for i, item in enumerate(mission["items"]):
-        where = f"mission.items[{i}]"
+        where = f"{dot}items[{i}]"
         kind = item.get("type") if isinstance(item, dict) else None
-        if kind == "SimpleItem":
+        if kind in ("SimpleItem", "missionItem"):  # "missionItem": QGC's V1 name of a simple item
             items.append(_plan_item(item, where, fail))
             wheres.append(where)
         elif kind == "ComplexItem":
@@ -442,14 +537,6 @@ def read_csv(path: Path) -> Route:
     return _finish(points, None, source)
 
 
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-        return True
-    except ValueError:
-        return False
-
-
 # --------------------------------------------------------------------------- dispatch and helpers
 
 def _read_text(path: Path) -> str:
@@ -474,12 +561,45 @@ def _read_json(path: Path) -> Any:
         raise UserError(f"{path}: line {exc.lineno}: invalid JSON ({exc.msg} at column {exc.colno})") from None
 
 
+# Extensions of geofence and rally point files: Mission Planner's .fen (and its rally .ral), QGC 3.x's
+# .fence / .rally (JSON).
+_FENCE_EXTENSIONS = {".fen": "a Mission Planner geofence file (.fen)", ".fence": "a QGroundControl geofence file",
+                     ".ral": "a Mission Planner rally point file (.ral)", ".rally": "a QGroundControl rally point file"}
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+        return True
+    except ValueError:
+        return False
+
+
+def _refuse_fence_or_rally_text(path: Path, text: str) -> None:
+    """The plain-text geofence and rally files of MAVProxy and Mission Planner: refused, named."""
+    rows = [ln.split() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if not rows:
+        return
+    if any(r[0].upper() == "RALLY" for r in rows):
+        raise UserError(f"{path}: a rally point file ('RALLY lat lon alt break_alt land_dir flags' lines, as "
+                        f"MAVProxy's 'rally save' and Mission Planner write it), not a route: {GIVE_MISSION}")
+    if "," not in text and all(len(r) == 2 and _is_number(r[0]) and _is_number(r[1]) for r in rows):
+        raise UserError(f"{path}: a geofence file ('lat lon' per line, return point first, as MAVProxy's "
+                        f"'fence save' and Mission Planner's .fen write it), not a route: {GIVE_MISSION}; "
+                        "a route of plain points is a CSV of lat,lon lines")
+
+
 def read_route(path) -> Route:
     """Read any supported route file (by extension; unknown extensions by content)."""
     p = Path(path).expanduser()
     ext = p.suffix.lower()
-    if ext in (".waypoints", ".mission"):
+    if ext in _FENCE_EXTENSIONS:
+        _read_text(p)  # a missing file is a missing file
+        raise UserError(f"{p}: {_FENCE_EXTENSIONS[ext]}, not a route: {GIVE_MISSION}")
+    if ext == ".waypoints":
         return read_qgc_wpl(p)
+    if ext == ".mission":  # Mission Planner's QGC WPL, or QGroundControl's JSON of before the .plan
+        return read_plan(p) if _read_text(p).lstrip().startswith("{") else read_qgc_wpl(p)
     if ext == ".plan":
         return read_plan(p)
     if ext == ".geojson":
@@ -491,10 +611,12 @@ def read_route(path) -> Route:
         return read_qgc_wpl(p)
     if text.startswith("{"):
         doc = _read_json(p)
-        if isinstance(doc, dict) and doc.get("fileType") == "Plan":
+        if isinstance(doc, dict) and (doc.get("fileType") in ("Plan", "GeoFence", "RallyPoints")
+                                      or (doc.get("groundStation") == "QGroundControl" and "items" in doc)):
             return read_plan(p)
         return read_geojson(p)
     if ext in (".txt", ""):
+        _refuse_fence_or_rally_text(p, text)
         return read_csv(p)
     raise UserError(f"{p}: unknown route format {ext!r}: use .waypoints (QGC WPL 110), .plan, .geojson or .csv")
 

@@ -138,7 +138,7 @@ def test_write_read_round_trip(tmp_path):
     "body, match",
     [
         ("QGC WPL 120\n", r":1: not a QGC WPL 110 file"),
-        ("QGC WPL 110\n0\t1\t0\t16\t0\t0\n", r":2: expected 12 tab-separated fields, got 6"),
+        ("QGC WPL 110\n0\t1\t0\t16\t0\t0\n", r":2: expected 12 fields separated by tabs or spaces .*, got 6"),
         ("QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\tabc\t149\t0\t1\n", r":2: latitude 'abc' is not a number"),
         ("QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t-95\t149\t0\t1\n", r":2: latitude/longitude -95.0, 149.0 out of range"),
         ("QGC WPL 110\n0\t1\t0\t16.5\t0\t0\t0\t0\t1\t2\t0\t1\n", r":2: command '16.5' must be a non-negative integer"),

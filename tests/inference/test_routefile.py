@@ -196,7 +196,7 @@ def _write(tmp_path, name, text):
     ("r.csv", "47.3769\n47.3773,8.5417\n", ["line 1", "expected lat,lon"]),
     ("r.csv", "lat;lon\n47,3769;8,5417\n", ["line 1", "semicolons"]),
     ("r.waypoints", "QGC WPL 110\n0\t1\t0\t16\t0\t0\t0\t0\t47.3\t8.5\t400\n",
-     [":2:", "expected 12 tab-separated fields, got 11"]),
+     [":2:", "expected 12 fields separated by tabs or spaces", "got 11"]),
     ("r.waypoints", "QGC WPL 120\n", [":1:", "not a QGC WPL 110 file"]),
     ("r.waypoints", "hello\n", [":1:", "not a QGC WPL 110 file"]),
     ("r.waypoints", "QGC WPL 110\n1\t0\t3\t16\t0\t0\t0\t0\t47.3\t8.5\t0\t1\n", ["item indices must run 0, 1, 2"]),
