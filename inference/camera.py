@@ -340,15 +340,21 @@ FFMPEG_OPTIONS_ENV = "OPENCV_FFMPEG_CAPTURE_OPTIONS"
 # - analyzeduration 0, probesize 32: the open takes 0.08-0.2 s instead of 1.1-1.5 s (a reopen too).
 RTSP_FFMPEG_OPTIONS = "rtsp_transport;tcp|fflags;nobuffer|flags;low_delay|analyzeduration;0|probesize;32"
 _FFMPEG_ENV_LOCK = threading.Lock()
+# A failed read that returns sooner than this read nothing: the capture is dead (OpenCV 4.10 after a read
+# timeout answers every read at once, in 0-16 ms measured; 5.1 waiting for a keyframe fails after >= 46 ms).
+DEAD_READ_S = 0.005
 
 
 class RtspSource(OpenCVSource):
     """An RTSP stream through OpenCV's FFmpeg backend, with the demuxer options above.
 
-    Reads time out after ``max(0.5, stall_timeout_s)`` (OpenCV's default is 30 s), and the stream is then
-    reopened with the backoff like any live source. An H.264 stream decodes only from its next keyframe, so a
-    new connection may wait a whole GOP (1-4 s on IP cameras) for its first frame: its read timeouts are
-    waited through for up to ``dead_timeout_s``. Frames are stamped on arrival (``t_source_ns`` 0): the
+    The open times out after ``dead_timeout_s`` and a read after half of it (OpenCV's default is 30 s for
+    both); a stream that ends, fails or stays silent that long is reopened with the backoff like any live
+    source (stalled, hence neutral, after ``stall_timeout_s`` as ever). The read timeout is that long because
+    an H.264 stream decodes only from its next keyframe: a new connection may wait a whole GOP (1-4 s on IP
+    cameras) for its first frame, and OpenCV 4.10's FFmpeg read cannot go on after a timeout (5.1's can:
+    there a new connection's failed reads are waited through for up to ``dead_timeout_s``; a capture that
+    fails at once is dead and is reopened). Frames are stamped on arrival (``t_source_ns`` 0): the
     encoder's, the network's and the decoder's delay before that are not seen (docs/interfaces.md).
     Credentials in the URL are kept out of every message (``uri`` has the password as ``***``).
     """
@@ -356,7 +362,7 @@ class RtspSource(OpenCVSource):
     def __init__(self, uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns,
                  prepare: Optional[PrepareHook] = None) -> None:
         super().__init__(_redacted(uri), uri, cv2.CAP_FFMPEG, cfg, clock, prepare=prepare)
-        self._read_timeout_s = max(0.5, cfg.stall_timeout_s)
+        self._read_timeout_s = max(0.5, cfg.stall_timeout_s, cfg.dead_timeout_s / 2)
         # cv2.VideoCapture is not safe to release while another thread is in its read().
         self._cap_lock = threading.Lock()
         self._opened_s = 0.0
@@ -390,9 +396,9 @@ class RtspSource(OpenCVSource):
                 if ok and image is not None:
                     self._delivered = True
                     return (cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image), 0
-                timed_out = time.monotonic() - t >= 0.9 * self._read_timeout_s
+                dead = time.monotonic() - t < DEAD_READ_S
                 waiting_s = time.monotonic() - self._opened_s
-                if self._delivered or not timed_out or waiting_s >= self.cfg.dead_timeout_s:
+                if self._delivered or dead or waiting_s >= self.cfg.dead_timeout_s:
                     return None  # ended, failed, or silent past the read timeout: reopen
                 log.debug("camera %s: no keyframe yet after %.1f s", self.uri, waiting_s)
         return None

@@ -264,6 +264,16 @@ def test_rtsp_stream_from_gst_rtsp_server_arrives_at_the_stream_pace(rtsp, launc
 
 
 @needs_rtsp_server
+def test_rtsp_h264_with_a_3_s_gop_waits_for_its_first_keyframe_on_one_connection(rtsp):
+    # A new client of a shared H.264 stream decodes from the next keyframe: up to one GOP (here 3 s, 60 frames).
+    srv = rtsp(H264.replace("key-int-max=20", "key-int-max=60"))
+    with open_camera(srv.url, CameraConfig(stall_timeout_s=0.5, dead_timeout_s=8.0)) as src:
+        frames = _collect(src, 3, 8.0)
+        assert src.stats()["reopens"] == 0 and src.stats()["failures"] == 0
+    assert len(frames) == 3
+
+
+@needs_rtsp_server
 def test_rtsp_server_restart_is_a_stall_then_a_reopen(rtsp, monkeypatch):
     import inference.camera as camera
 
@@ -328,5 +338,5 @@ def test_the_users_ffmpeg_options_are_used_as_they_are(monkeypatch):
             open_camera("rtsp://cam.local/stream", CameraConfig(stall_timeout_s=0.2, dead_timeout_s=3.0)).start()
         assert os.environ.get(FFMPEG_OPTIONS_ENV) == env
     assert [s[1] for s in seen] == [camera.RTSP_FFMPEG_OPTIONS, "rtsp_transport;udp"]
-    # Open timeout = dead_timeout_s; read timeout = max(0.5 s, stall_timeout_s), never OpenCV's 30 s default.
-    assert seen[0][2] == [camera.cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, 3000, camera.cv2.CAP_PROP_READ_TIMEOUT_MSEC, 500]
+    # Open timeout = dead_timeout_s, read timeout half of it, never OpenCV's 30 s default.
+    assert seen[0][2] == [camera.cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, 3000, camera.cv2.CAP_PROP_READ_TIMEOUT_MSEC, 1500]
