@@ -163,7 +163,9 @@ def test_ffmpeg_mpjpeg_over_its_http_server_drives(declared):
 @pytest.mark.parametrize("muxer, what", [
     (["-f", "mjpeg"], "bare JPEG, no multipart boundary (a snapshot, or ffmpeg -f mjpeg)"),
     (["-c:v", "mpeg2video", "-f", "mpegts"], "an MPEG-TS stream"),
-], ids=["mjpeg", "mpegts"])
+    (["-f", "flv"], "an FLV stream"),
+    (["-c:v", "mjpeg", "-f", "matroska"], "a Matroska/WebM stream"),
+], ids=["mjpeg", "mpegts", "flv", "matroska"])
 def test_ffmpeg_streams_that_are_not_mjpeg_are_refused_in_one_line(muxer, what):
     port = _free_port()
     url = f"http://127.0.0.1:{port}/stream"
