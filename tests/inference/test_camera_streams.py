@@ -165,7 +165,8 @@ def test_ffmpeg_mpjpeg_over_its_http_server_drives(declared):
     (["-c:v", "mpeg2video", "-f", "mpegts"], "an MPEG-TS stream"),
     (["-f", "flv"], "an FLV stream"),
     (["-c:v", "mjpeg", "-f", "matroska"], "a Matroska/WebM stream"),
-], ids=["mjpeg", "mpegts", "flv", "matroska"])
+    (["-c:v", "mjpeg", "-f", "mp4", "-movflags", "frag_keyframe+empty_moov"], "an MP4/QuickTime file"),
+], ids=["mjpeg", "mpegts", "flv", "matroska", "mp4"])
 def test_ffmpeg_streams_that_are_not_mjpeg_are_refused_in_one_line(muxer, what):
     port = _free_port()
     url = f"http://127.0.0.1:{port}/stream"
