@@ -35,9 +35,9 @@ log = logging.getLogger(__name__)
 def build_parser() -> argparse.ArgumentParser:
     from finetune.augment import STRENGTHS
     from finetune.loss import LOSS_KINDS, PRESETS
+    from finetune.options import FINETUNE, FREEZE_MODES, PERTURBED_MODES, PRECISIONS, RECIPES, SCRATCH
     from finetune.rehearse import DEFAULT_RATIO
     from finetune.sampling import BALANCE_MODES, BATCHINGS
-    from finetune.train import FINETUNE, FREEZE_MODES, PERTURBED_MODES, PRECISIONS, RECIPES, SCRATCH
 
     p = argparse.ArgumentParser(prog="finetune", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", nargs="+", help="recorded-run folders (or folders of runs) and/or CARLA .h5 files/folders")
@@ -247,6 +247,9 @@ def _shown(value: Any) -> str:
 def _train_main(argv: List[str]) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(0 if args.quiet else args.verbose)
+    from finetune.options import require_train_extra
+
+    require_train_extra("finetune (training)")
     from finetune.loss import weights_named
     from finetune.train import train
 

@@ -17,12 +17,15 @@ SPEED_FACTOR) so that a 1 m/s error does not outweigh the controls, which live i
 ``kind="mse"`` squares the errors instead (source thesis 7.2: the SuperCam variants were trained with an
 MSE loss; its CIL section 5.6 keeps the absolute error), with the same weights and masking.
 """
-from dataclasses import asdict, dataclass
-from typing import Dict, Optional
+from __future__ import annotations
 
-import torch
+from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING, Dict, Optional
 
 from inference.errors import UserError
+
+if TYPE_CHECKING:  # the functions below take tensors but call no torch function: the presets and
+    import torch  # weights_named import without torch (finetune --help without the train extra)
 
 
 @dataclass(frozen=True)

@@ -446,11 +446,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: List[str]) -> int:
+    from finetune.options import require_train_extra
     from inference.cliutil import setup_logging
-    from models.onnx_load import load_from_onnx
 
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
+    require_train_extra("finetune rehearsal-set")
+    from models.onnx_load import load_from_onnx
+
     out = Path(args.out).expanduser()
     if out.exists() and any(out.iterdir()):
         raise UserError("--out %s exists and is not empty: give a new folder" % out)

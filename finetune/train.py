@@ -33,6 +33,8 @@ from finetune import rehearse as rehearsal
 from finetune.augment import augment, build_augmenter
 from finetune.data import DataSummary, FrameSet, combine_hashes, load_groups, scan_groups
 from finetune.loss import LOSS_KINDS, branch_masked_loss, select_branch, weights_named
+from finetune.options import FINETUNE, FREEZE_MODES, PERTURBED_MODES, PRECISIONS, RECIPES, SCRATCH
+from finetune.progress import Progress
 from finetune.sampling import (
     BATCHINGS,
     assign_shards,
@@ -49,21 +51,12 @@ from inference.types import CommandCode
 
 log = logging.getLogger(__name__)
 
-FREEZE_MODES = ("none", "convs", "perception", "perception+speed", "heads")
-PERTURBED_MODES = ("keep", "drop-steer", "drop")
-PRECISIONS = ("auto", "fp32", "bf16")
 # Parameter-name prefixes of the image pathway of every architecture in models/ (cil: image, image_fc;
 # supercam: image, image_fc, lstm, attn_*) and of the speed pathway (input embedding and speed head).
 PERCEPTION_PREFIXES = ("image.", "image_fc.", "lstm.", "attn_")
 CONV_PREFIXES = ("image.",)  # --freeze convs: the conv stack only (a sequence model started from a cil's convs)
 SPEED_PREFIXES = ("speed_fc.", "speed_head.")
 
-# Defaults, scratch vs fine-tuning. coiltraine trains CIL with Adam at 2e-4, batch 120 (the thesis used
-# batch 120 too); fine-tuning a trained model on a few hundred frames uses a quarter of that rate, smaller
-# batches (700 frames at 120 are only 6 steps an epoch) and "a few more epochs" (thesis 8.2).
-SCRATCH = {"lr": 2e-4, "batch_size": 120, "epochs": 30}
-FINETUNE = {"lr": 5e-5, "batch_size": 32, "epochs": 10}
-RECIPES = ("coiltraine", "thesis")
 # --recipe thesis: the source thesis's options where they differ from coiltraine's. Adam at 1e-3 with batch
 # 120 (7.2; from scratch only: the thesis gives no fine-tuning rate, so --init keeps FINETUNE's), its loss
 # weights 0.45/0.45/0.45 (5.6), one command per batch (5.5), rain among the augmentations (6.6.4), and MSE
@@ -1197,8 +1190,6 @@ def train(cfg: TrainConfig, resume: Optional[Dict[str, Any]] = None,
     ckpt_path = out / "ckpt.pt"
     if dist_.main:
         out.mkdir(parents=True, exist_ok=True)
-    from tqdm import tqdm
-
     from models.checkpoint import save_checkpoint
     from models.registry import arch_of, config_of
 
@@ -1279,8 +1270,8 @@ def train(cfg: TrainConfig, resume: Optional[Dict[str, Any]] = None,
                                              worker_init_fn=_worker_init if cfg.workers else None,
                                              generator=loader_gen)
         set_train(module, frozen)
-        bar = tqdm(loader, desc="epoch %d/%d" % (epoch, cfg.epochs), disable=not (cfg.progress and dist_.main),
-                   leave=False, unit="batch")
+        bar = Progress(loader, len(batches), "epoch %d/%d" % (epoch, cfg.epochs), cfg.progress and dist_.main,
+                       unit="batch")  # a live bar on a terminal, plain lines in a log
         t_fetch = time.perf_counter()
         for img, ctl, spd, cmd, tmask in bar:
             t_step = time.perf_counter()
