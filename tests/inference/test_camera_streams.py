@@ -37,7 +37,10 @@ def _has_rtsp_server() -> bool:
     probe = ("import gi; gi.require_version('Gst', '1.0'); gi.require_version('GstRtspServer', '1.0'); "
              "from gi.repository import Gst, GstRtspServer; Gst.init(None); "
              "assert all(Gst.ElementFactory.find(e) for e in ('videotestsrc', 'x264enc', 'jpegenc'))")
-    return subprocess.run([SYSTEM_PYTHON, "-c", probe], capture_output=True, timeout=30).returncode == 0
+    try:
+        return subprocess.run([SYSTEM_PYTHON, "-c", probe], capture_output=True, timeout=30).returncode == 0
+    except subprocess.TimeoutExpired:
+        return False
 
 
 HAS_RTSP_SERVER = _has_rtsp_server()

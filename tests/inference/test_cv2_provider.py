@@ -12,5 +12,6 @@ def test_exactly_one_distribution_provides_cv2():
     for dist in distributions():
         if any(f.parts[:1] == ("cv2",) for f in dist.files or ()):
             providers.add(dist.metadata["Name"])
-    assert len(providers) == 1, (f"cv2 is provided by {sorted(providers)}: keep opencv-python-headless alone "
-                                 "(see the Makefile's setup recipe)")
+    assert len(providers) == 1, (f"cv2 is provided by {sorted(providers)}: keep opencv-python-headless alone, as "
+                                 "make setup does: pip uninstall -y opencv-python && pip install --force-reinstall "
+                                 "--no-deps opencv-python-headless==<its version>")
