@@ -112,14 +112,14 @@ def run(segment_s: float = None) -> List[dict]:
                     arm = "AB"[k % 2]
                     if arm == "B":
                         busy0 = view.busy_s
-                        view.attach(loop)
+                        loop.observers.append(view)  # the loop copies the list each step
                         flag.touch()
                     current["arm"], current["seg"] = arm, k
                     time.sleep(seg)
                     current["arm"] = "-"
                     if arm == "B":
                         flag.unlink()
-                        loop.publish = None
+                        loop.observers.remove(view)
                         time.sleep(0.15)  # let the last requests finish outside both arms
                         served[2] += view.busy_s - busy0
                         chunks.extend(view.chunks_s)

@@ -149,11 +149,12 @@ def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int
                 # The step log (raw prediction, applied and sent controls) belongs with the frames it explains.
                 step_log = str(recorder.path / "drive.jsonl")
                 cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, run_log=step_log))
-        loop = DriveLoop(camera, policy, route, link, config=cfg, recorder=recorder,
-                         status=lambda line: print("drive: " + line, file=sys.stderr, flush=True))
         from inference.web import start_live_view
 
-        view = start_live_view(args.web, cfg, route, loop)
+        view = start_live_view(args.web, cfg, route)
+        loop = DriveLoop(camera, policy, route, link, config=cfg, recorder=recorder,
+                         status=lambda line: print("drive: " + line, file=sys.stderr, flush=True),
+                         observers=[view] if view is not None else [])
 
         def on_signal(signum, _frame):
             loop.stop(f"signal {signal.Signals(signum).name}")

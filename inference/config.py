@@ -244,8 +244,9 @@ def build(cls: Any, data: Mapping[str, Any], where: str, prefix: str = "") -> An
 def to_dict(obj: Any) -> Dict[str, Any]:
     """Dataclass -> plain dict with lists for tuples (what TOML holds)."""
     out: Dict[str, Any] = {}
+    values = vars(obj)
     for f in dataclasses.fields(obj):
-        v = getattr(obj, f.name)
+        v = values[f.name]
         if dataclasses.is_dataclass(v):
             out[f.name] = to_dict(v)
         elif isinstance(v, tuple):

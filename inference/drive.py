@@ -15,7 +15,8 @@
                   step's work (inference), must still be fresh (stale_at_send), and a loop that cannot keep
                   its rate holds neutral (OverrunMonitor)
     _send         link.send_controls -> what was actually sent (released unless engaged)
-    _log          rolling per-stage timings, JSONL run log, ground-station values, recording, live view
+    _log          rolling per-stage timings, then the step to each observer (inference/observers.py: JSONL
+                  run log, recording, ground-station values, status line, live view)
 
 The parts (camera, policy, route, link) are the typed interfaces of inference/interfaces.py.
 ``run()`` only repeats ``step()`` at ``config.loop_rate_hz`` (paced on new camera frames when the rate
@@ -23,41 +24,32 @@ is the camera's) and counts overruns. Any exception inside ``step()`` sends neut
 channels first, then logs, then re-raises (the CLI exits non-zero so systemd restarts it).
 """
 import gc
-import json
 import logging
 import math
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable, Deque, Dict, List, Optional, TextIO, Tuple
+from typing import Callable, Deque, Dict, List, Optional, Sequence, TextIO, Tuple
 
 import numpy as np
 
 from firmware_bridge.errors import UserError
-from firmware_bridge.pwm import pwm_to_value
 from firmware_bridge.safety import NeutralReason, SafetyInputs, frame_stale, judge, reason_text, stale_at_send
 from firmware_bridge.types import NEUTRAL, Controls, Telemetry, age_s
 from inference.config import VehicleConfig
-from inference.interfaces import CommandSource, ControlLink, DrivePolicy, FrameSource
+from inference.interfaces import CommandSource, ControlLink, DrivePolicy, FrameSource, StepObserver
 from inference.monitors import BackwardsMonitor, OverrunMonitor
+from inference.observers import StepRecord, standard_observers, status_text
 from inference.postprocess import PostProcessor, output_fault
 from inference.preprocess import FrameBuffer, Preprocessor
-from inference.recording import LabelRow, RunWriter
+from inference.recording import RunWriter
 from inference.route import FixedCommand  # noqa: F401 - re-exported: drive --command, tests, bench
-from inference.route import describe as describe_command
-from inference.route import gcs_values as command_gcs_values
 from inference.timing import Rolling
 from inference.types import Command, Frame, Prediction, PreparedFrame
 
 log = logging.getLogger(__name__)
 
-# Ground-station values (NAMED_VALUE_FLOAT) at 5 Hz: enough to watch, a few hundred bytes/s on a 57600-baud radio.
-GCS_PERIOD_S = 0.2
-# Each snapshot of those values goes out over the next steps, at most this many messages per step: each
-# message is one MAVLink encode + send, and a whole snapshot (9+ messages) in one step would make that step
-# the slowest of every 0.2 s (it would set the overhead's p99).
-GCS_SENDS_PER_STEP = 2
 STAGES = ("frame_age", "preprocess", "inference", "post", "send", "step", "latency")
 
 
@@ -143,31 +135,25 @@ def capture_preprocessor(policy: Optional[DrivePolicy], config: VehicleConfig) -
     return model_preprocessor(policy, config)
 
 
-def _controls_json(c: Controls) -> Dict[str, Any]:
-    return {"steer": _num(c.steer), "throttle": _num(c.throttle), "engaged": bool(c.engaged)}
-
-
-def _num(x: float, nd: int = 5) -> Optional[float]:
-    return round(float(x), nd) if x is not None and math.isfinite(x) else None
-
-
 class DriveLoop:
     """One drive process's loop. Hardware and clock are constructor arguments so tests inject fakes.
 
-    ``policy`` may be None (record-only: the human drives, nothing is overridden).
+    ``policy`` may be None (record-only: the human drives, nothing is overridden). Each finished step goes
+    to the observers (inference/observers.py): the standard ones, built from ``recorder``, ``run_log`` (else
+    ``config.loop.run_log``) and ``status``, then ``observers`` (a live view, a shadow report...).
     """
 
     def __init__(self, camera: FrameSource, policy: Optional[DrivePolicy], route: Optional[CommandSource],
                  link: ControlLink, clock: Callable[[], int] = time.monotonic_ns,
                  config: Optional[VehicleConfig] = None, recorder: Optional[RunWriter] = None,
-                 run_log: Optional[TextIO] = None, status: Optional[Callable[[str], None]] = None) -> None:
+                 run_log: Optional[TextIO] = None, status: Optional[Callable[[str], None]] = None,
+                 observers: Sequence[StepObserver] = ()) -> None:
         self.camera = camera
         self.policy = policy
         self.route = route
         self.link = link
         self.clock = clock
         self.config = config or VehicleConfig()
-        self.recorder = recorder
         self.status = status or (lambda line: log.info("%s", line))
         cfg = self.config
         self.period_s = 1.0 / cfg.loop_rate_hz
@@ -186,11 +172,9 @@ class DriveLoop:
             # the camera's rate: every new frame is pushed with its capture time and the buffer picks from them.
             if meta.layout == "NTCHW":
                 self._seq = FrameBuffer(meta.sequence_length, meta.frame_spacing_s)
-        self._run_log = run_log
-        self._own_run_log = False
-        if run_log is None and cfg.loop.run_log:
-            self._run_log = open(cfg.loop.run_log, "a", encoding="utf-8")
-            self._own_run_log = True
+        self.observers: List[StepObserver] = standard_observers(
+            cfg, link, drives=policy is not None, recorder=recorder, run_log=run_log, status=self.status)
+        self.observers.extend(observers)
         self.timings: Dict[str, Rolling] = {k: Rolling() for k in STAGES}
         self.steps = 0
         self.overruns = 0
@@ -199,24 +183,14 @@ class DriveLoop:
         self._previous = NEUTRAL
         self._prev_step_ns = 0
         self._last_frame_id = -1
-        self._last_recorded_id = -1
-        self._was_engaged = False
-        self._intervening = False
         self._t0_ns = 0
-        self._next_status_ns = 0
-        self._next_gcs_ns = 0
-        self._gcs_pending: List[Tuple[str, float]] = []  # the current snapshot's values not yet sent
         self._finished = False
         self._speed_mps = float("nan")
         self._step_times: Deque[int] = deque(maxlen=64)  # for the loop rate on the status line
-        self._warned_no_rc = False
         self._overrun = OverrunMonitor(self.period_s)
         self._backwards = BackwardsMonitor(cfg.channels.throttle.channel, cfg.channels.throttle.reversed)
         # What the model declares its outputs to be (output_fault refuses what lies far outside).
         self._output_ranges = dict(policy.meta.output_ranges) if policy is not None else {}
-        # The live view's snapshot handoff (inference.web.LiveView.publish), or None: called once per step
-        # with the step's immutable result, telemetry and frame; it only appends to a deque.
-        self.publish: Optional[Callable[[StepResult, Telemetry, Optional[Frame]], None]] = None
 
     # ------------------------------------------------------------------ control
     def stop(self, reason: str = "stopped") -> None:
@@ -441,69 +415,26 @@ class DriveLoop:
                             f"(camera.dead_timeout_s = {limit_s:g}): check the camera's cable or stream; "
                             "drive exits so that systemd restarts it")
 
-    # ------------------------------------------------------------------ logging, recording, status
+    # ------------------------------------------------------------------ publishing to the observers
     def _log(self, r: StepResult, tel: Telemetry, frame: Optional[Frame]) -> None:
+        """The loop's own rolling timings, then the step to every observer (inference/observers.py)."""
         for k, v in r.timings_s.items():
             if k != "frame_age" or r.new_frame:
                 self.timings[k].add(v)
-        if self._run_log is not None:
-            row = {"t_s": round((r.t_mono_ns - self._t0_ns) / 1e9, 4), "step": self.steps, "frame": r.frame_id,
-                   "new_frame": r.new_frame, "frame_age_ms": _num(1e3 * r.frame_age_s, 2),
-                   "telemetry_age_ms": _num(1e3 * r.telemetry_age_s, 2), "speed_mps": _num(tel.ground_speed_mps, 3),
-                   "lat_deg": _num(tel.lat_deg, 8), "lon_deg": _num(tel.lon_deg, 8),
-                   "dist_turn_m": _num(r.command.distance_to_turn_m, 2) if r.command is not None else None,
-                   "command": int(r.command.code) if r.command is not None else None,
-                   "raw": None if r.prediction is None else {
-                       "steer": _num(r.prediction.steer), "gas": _num(r.prediction.gas),
-                       "brake": _num(r.prediction.brake), "speed_pred_mps": _num(r.prediction.speed_pred_mps, 3),
-                       "branch": r.prediction.branch},
-                   "policy_ran": r.policy_ran,
-                   "fired": list(r.fired), "requested": _controls_json(r.requested),
-                   "applied": _controls_json(r.applied), "sent": _controls_json(r.sent), "reason": r.reason,
-                   "ms": {k: _num(1e3 * v, 3) for k, v in r.timings_s.items()}}
-            self._run_log.write(json.dumps(row, separators=(",", ":")) + "\n")
-            self._run_log.flush()
-        if self.recorder is not None and frame is not None and frame.frame_id != self._last_recorded_id:
-            self._record(r, tel, frame)
-        self._was_engaged = bool(r.sent.engaged)
-        now = r.t_mono_ns
-        if now >= self._next_gcs_ns and not self._gcs_pending:  # a slow loop: every snapshot goes out whole
-            self._next_gcs_ns = now + int(GCS_PERIOD_S * 1e9)
-            self._gcs_pending = self._gcs_snapshot(r)
-        if self._gcs_pending:
-            self._to_gcs()
-        if now >= self._next_status_ns:
-            if self._next_status_ns:
-                self.status(self.status_line(r))
-            self._next_status_ns = now + int(self.config.loop.status_period_s * 1e9)
-        if self.publish is not None:
+        record = self._record_of(r, tel, frame)
+        for obs in list(self.observers):
+            if not obs.best_effort:
+                obs.on_step(record)  # the run log, the recording: a failure is the step's (neutral, exit)
+                continue
             try:
-                self.publish(r, tel, frame)
-            except Exception:  # noqa: BLE001 - the live view is best effort, never stops the truck
-                self.publish = None
-                log.exception("live view publish failed: the live view is off for the rest of the run")
+                obs.on_step(record)
+            except Exception:  # noqa: BLE001 - a view or a status line never stops the truck
+                self.observers.remove(obs)
+                log.exception("%s failed: it is off for the rest of the run", type(obs).__name__)
 
-    def _gcs_snapshot(self, r: StepResult) -> List[Tuple[str, float]]:
-        """The ground-station values now (sent over the next steps, ``GCS_SENDS_PER_STEP`` at a time)."""
-        # NAMED_VALUE_FLOAT names are at most 10 characters.
-        values = [("bp_steer", r.sent.steer), ("bp_thr", r.sent.throttle), ("bp_eng", float(r.sent.engaged)),
-                  ("bp_lat_ms", 1e3 * self.timings["latency"].pct(50)),
-                  ("bp_inf_ms", 1e3 * self.timings["inference"].pct(50)), ("bp_ovr", float(self.overruns))]
-        if r.command is not None:
-            values.extend(command_gcs_values(r.command))
-        # Reversed: pop() from the end sends them in the order above.
-        return [(name, float(value)) for name, value in reversed(values) if math.isfinite(value)]
-
-    def _to_gcs(self) -> None:
-        try:
-            for _ in range(GCS_SENDS_PER_STEP):
-                if not self._gcs_pending:
-                    break
-                name, value = self._gcs_pending.pop()
-                self.link.send_named_float(name, value)
-        except Exception:  # noqa: BLE001 - telemetry to the GCS is best effort, never stops the truck
-            self._gcs_pending = []
-            log.debug("send_named_float failed", exc_info=True)
+    def _record_of(self, r: StepResult, tel: Telemetry, frame: Optional[Frame]) -> StepRecord:
+        return StepRecord(result=r, telemetry=tel, frame=frame, t0_ns=self._t0_ns, step=self.steps,
+                          overruns=self.overruns, timings=self.timings, loop_rate_hz=self.loop_rate_hz())
 
     def loop_rate_hz(self) -> float:
         """Steps per second over the last few dozen steps."""
@@ -511,61 +442,9 @@ class DriveLoop:
             return 0.0
         return (len(self._step_times) - 1) / ((self._step_times[-1] - self._step_times[0]) / 1e9)
 
-    def status_line(self, r: Optional[StepResult] = None) -> str:
-        def ms(k: str) -> str:
-            p50, p99 = self.timings[k].pcts(50, 99)
-            return f"{k} {1e3 * p50:.1f}/{1e3 * p99:.1f}"
-
-        parts = [f"step {self.steps}", f"overruns {self.overruns}"]
-        if r is not None:
-            parts.append("cmd %s" % (describe_command(r.command) if r.command is not None else "-"))
-            parts.append("%.1f m/s" % self._speed_mps if math.isfinite(self._speed_mps) else "speed -")
-            parts.append("%.1f Hz" % self.loop_rate_hz())
-            parts.append("sent {} steer {:+.2f} thr {:+.2f}".format("ENGAGED" if r.sent.engaged else "released",
-                                                            r.sent.steer, r.sent.throttle))
-            if r.reason:
-                parts.append(f"({r.reason})")
-        parts.append("ms p50/p99: " + ", ".join(ms(k) for k in ("latency", "frame_age", "preprocess", "inference",
-                                                                "step")))
-        return " | ".join(parts)
-
-    def _human_controls(self, tel: Telemetry) -> Tuple[float, float, float]:
-        ch = self.config.channels
-        steer_pwm = tel.rc_pwm(ch.steering.channel)
-        thr_pwm = tel.rc_pwm(ch.throttle.channel)
-        steer = pwm_to_value(steer_pwm, ch.steering) if steer_pwm is not None else float("nan")
-        thr = pwm_to_value(thr_pwm, ch.throttle) if thr_pwm is not None else float("nan")
-        return steer, max(thr, 0.0) if math.isfinite(thr) else thr, max(-thr, 0.0) if math.isfinite(thr) else thr
-
-    def _record(self, r: StepResult, tel: Telemetry, frame: Frame) -> None:
-        driving = bool(r.sent.engaged)
-        if driving:
-            self._intervening = False
-            steer, thr = r.sent.steer, r.sent.throttle
-            label = (steer, max(thr, 0.0), max(-thr, 0.0))
-            source = "policy"
-        else:
-            # The human drives: labels are the radio's sticks read back through the same calibration.
-            # A takeover during autonomy marks every row until autonomy resumes (the human's correction).
-            if self._was_engaged and self.policy is not None:
-                self._intervening = True
-            label = self._human_controls(tel)
-            source = "human"
-        if not all(math.isfinite(v) for v in label):
-            if not self._warned_no_rc:
-                self._warned_no_rc = True
-                log.warning("recording: no RC input readback for ch%d/ch%d yet: frames are skipped until it "
-                            "arrives (is RC_CHANNELS streamed?)", self.config.channels.steering.channel,
-                            self.config.channels.throttle.channel)
-            return  # an unlabelled frame is worse than none
-        fix = tel.has_fix
-        row = LabelRow(t_s=(frame.t_mono_ns - self._t0_ns) / 1e9, steer=label[0], throttle=label[1], brake=label[2],
-                       speed_mps=tel.ground_speed_mps if math.isfinite(tel.ground_speed_mps) else 0.0,
-                       command=int(r.command.code) if r.command is not None and r.command.valid else None,
-                       lat_deg=tel.lat_deg if fix else float("nan"), lon_deg=tel.lon_deg if fix else float("nan"),
-                       course_deg=tel.course_deg, source=source, intervention=self._intervening and not driving)
-        self.recorder.write(frame.image, row)
-        self._last_recorded_id = frame.frame_id
+    def status_line(self, r: StepResult) -> str:
+        """The status line the StatusLine observer prints, for step ``r`` with the loop's counters now."""
+        return status_text(self._record_of(r, Telemetry(), None), self._speed_mps)
 
     # ------------------------------------------------------------------ the loop
     def run(self, max_steps: Optional[int] = None, duration_s: Optional[float] = None,
@@ -632,9 +511,8 @@ class DriveLoop:
             self.link.release()
         except Exception:  # noqa: BLE001 - still close the files
             log.exception("release at finish failed")
-        if self.recorder is not None:
-            self.recorder.close()
-        if self._run_log is not None:
-            self._run_log.flush()
-            if self._own_run_log:
-                self._run_log.close()
+        for obs in self.observers:
+            try:
+                obs.close()
+            except Exception:  # noqa: BLE001 - close the others (the recording above all)
+                log.exception("closing %s failed", type(obs).__name__)

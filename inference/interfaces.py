@@ -10,17 +10,19 @@ as mypy checks it, and the tests build the loop from fakes that implement each o
   DrivePolicy   the model's metadata and one prediction from a model input
   CommandSource the route's ``Command`` for now
   ControlLink   telemetry in, controls and ground-station values out, release
+  MissionSource what the route needs from the autopilot link: its mission, kept current, and engagement
+  StepObserver  what each finished step is handed to (run log, recording, ground station, status, live view)
 
 ``PrepareHook`` is the preprocessing a camera runs in its capture thread. It is given to the camera when it
 is built (``open_camera(..., prepare=...)``); the camera then publishes ``PreparedFrame`` objects, which
 carry the model input beside the image. The hook is ``inference.preprocess.Preprocessor``, the same object
 the drive loop uses for frames that come without one: one preprocessing path.
 """
-from typing import Callable, Dict, Optional, Protocol
+from typing import Any, Callable, Dict, List, Optional, Protocol, Tuple
 
 import numpy as np
 
-from firmware_bridge.types import Controls, Telemetry
+from firmware_bridge.types import Controls, MissionItem, Telemetry
 from inference.metadata import ModelMetadata
 from inference.types import Command, CommandCode, Frame, Prediction
 
@@ -85,4 +87,49 @@ class ControlLink(Protocol):
 
     def send_named_float(self, name: str, value: float) -> None:
         """One ground-station value (NAMED_VALUE_FLOAT, ``name`` at most 10 characters); best effort."""
+        ...
+
+
+class MissionSource(Protocol):
+    """The autopilot's mission as the route reads it (``firmware_bridge.link.VehicleLink``): downloaded once,
+    then watched (a new ``mission_version`` after a ground station changed it or the autopilot restarted;
+    ``mission_recheck_pending`` while the link re-reads it), and whether the companion may drive now (the
+    route starts where the truck first engages)."""
+
+    @property
+    def mission_version(self) -> int:
+        ...
+
+    @property
+    def mission_recheck_pending(self) -> bool:
+        ...
+
+    def download_mission(self, timeout_s: float = 30.0, navigation_only: bool = True,
+                         include_home: bool = False) -> List[MissionItem]:
+        """The whole mission (home and non-navigation items too, with the keywords) or raise UserError."""
+        ...
+
+    def mission_items(self) -> Optional[List[MissionItem]]:
+        """The mission as last read (None before the first download)."""
+        ...
+
+    def engagement(self) -> Tuple[bool, str]:
+        """(the companion may drive now, why not)."""
+        ...
+
+
+class StepObserver(Protocol):
+    """Acts on each finished step (inference/observers.py; ``inference.web.LiveView``). Given to the loop at
+    construction; runs in the loop's thread, so it keeps slow work for a thread of its own."""
+
+    # True: a failure drops this observer for the rest of the run (a view); False: it fails the step, which
+    # sends neutral first (the run log, the recording: a run that cannot be recorded must not go on).
+    best_effort: bool
+
+    def on_step(self, step: Any) -> None:
+        """``step``: ``inference.observers.StepRecord``."""
+        ...
+
+    def close(self) -> None:
+        """The loop finished: flush and close what it holds."""
         ...

@@ -160,7 +160,8 @@ class ModelMetadata:
 
     def validate(self, where: str = "model") -> None:
         """UserError naming the first field that breaks the contract (types, ranges, finiteness)."""
-        problem, fix = _problem({f.name: getattr(self, f.name) for f in fields(self)})
+        values = vars(self)
+        problem, fix = _problem({f.name: values[f.name] for f in fields(self)})
         if problem:
             raise UserError("%s: metadata %s: %s" % (where, problem, fix))
 

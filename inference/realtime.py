@@ -19,9 +19,13 @@ loop starts) and runs at normal priority.
 """
 import logging
 import os
+import sys
 from typing import Optional, Tuple
 
 log = logging.getLogger(__name__)
+
+# os.sched_setscheduler and SCHED_FIFO exist on Linux (the TX2, every CI machine) and not on macOS/Windows.
+_POSIX_SCHED = sys.platform.startswith("linux")
 
 
 class Scheduling:
@@ -55,7 +59,7 @@ def enter_realtime(priority: int) -> Scheduling:
     sched = Scheduling(priority)
     if priority <= 0:
         return sched
-    if not hasattr(os, "sched_setscheduler"):
+    if not _POSIX_SCHED:
         sched.refused = "realtime priority %d: not available on this OS; running at normal priority" % priority
         return sched
     try:
@@ -64,7 +68,7 @@ def enter_realtime(priority: int) -> Scheduling:
     except (OSError, ValueError) as exc:
         sched.refused = ("realtime priority %d not permitted (%s): running at normal priority; allow it with "
                          "LimitRTPRIO=%d in the systemd unit, CAP_SYS_NICE, or set loop.realtime_priority = 0"
-                         % (priority, getattr(exc, "strerror", None) or exc, priority))
+                         % (priority, (exc.strerror if isinstance(exc, OSError) else None) or exc, priority))
         return sched
     sched._old = old
     sched.active = True
@@ -81,7 +85,7 @@ def report(sched: Scheduling) -> None:
 
 def normal_scheduling() -> None:
     """Put the calling thread (a process's first thread: the process) back on SCHED_OTHER."""
-    if hasattr(os, "sched_setscheduler"):
+    if _POSIX_SCHED:
         try:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         except OSError:

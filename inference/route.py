@@ -36,13 +36,13 @@ import dataclasses
 import logging
 import math
 from dataclasses import dataclass
-from typing import Iterable, List, Optional, Sequence, Tuple
+from typing import Callable, Iterable, List, Optional, Sequence, Tuple
 
 from firmware_bridge.errors import UserError
 from firmware_bridge.types import NAN, Telemetry, age_s
 from inference.config import RouteConfig
 from inference.geodesy import LocalFrame, wrap_180_deg
-from inference.interfaces import CommandSource
+from inference.interfaces import CommandSource, MissionSource
 from inference.route_plan import BEND_MIN_DEG, Manoeuvre, RoutePlan, plan_summary  # noqa: F401 - re-exported
 from inference.routefile import DUPLICATE_M, Route, Waypoint, read_route, route_from_autopilot
 from inference.types import Command, CommandCode
@@ -337,7 +337,8 @@ class MissionFollower(CommandSource):
       The old route is never driven again.
     """
 
-    def __init__(self, route: Route, cfg: RouteConfig, engaged=None, mission=None) -> None:
+    def __init__(self, route: Route, cfg: RouteConfig, engaged: Optional[Callable[[], bool]] = None,
+                 mission: Optional[MissionSource] = None) -> None:
         if route.home is None:
             raise UserError(f"{route.source or 'route'}: a mission needs a home position (item 0)")
         self.cfg = cfg
@@ -414,7 +415,7 @@ class MissionFollower(CommandSource):
             return None
         if self._failed:
             return self._stop(now_ns, self._failed)
-        if getattr(m, "mission_recheck_pending", False):
+        if m.mission_recheck_pending:
             return self._stop(now_ns, "re-reading the autopilot's mission")
         version = m.mission_version
         if version == self._version:
@@ -422,7 +423,7 @@ class MissionFollower(CommandSource):
         self._version = version
         items = m.mission_items()
         try:
-            if not items:
+            if not items:  # None (never read) or empty (cleared)
                 raise UserError("the autopilot's mission was cleared")
             route = route_from_autopilot(items, "autopilot mission")
             self._plan_from(route)
@@ -435,26 +436,29 @@ class MissionFollower(CommandSource):
         return None
 
 
-def load_route_source(spec: str, link, cfg: RouteConfig):
+def planned_route(source: Optional[CommandSource]) -> Optional[Route]:
+    """The route a command source follows (a route file's, the autopilot's mission), None for a fixed command."""
+    if isinstance(source, (RouteFollower, MissionFollower)):
+        return source.route
+    return None
+
+
+def load_route_source(spec: str, link: Optional[MissionSource], cfg: RouteConfig) -> CommandSource:
     """``autopilot`` (the mission on the Pixhawk, through ``link``), ``fixed:NAME`` (one command
     throughout) or a route file path -> a command source. A mission (the autopilot's, a ``.waypoints``
     or ``.plan`` with a home) is a ``MissionFollower``: it starts at home or where the truck first
-    engages, and the autopilot's is replanned when it changes."""
+    engages (``link.engagement()``; without a link, at the first fresh fix), and the autopilot's is
+    replanned when it changes."""
     text = spec.strip()
-    engaged = None
-    if link is not None and hasattr(link, "engagement"):
+    engaged: Optional[Callable[[], bool]] = None
+    if link is not None:
         def engaged() -> bool:
             return bool(link.engagement()[0])
     if text.lower() == "autopilot":
         if link is None:
             raise UserError("--route autopilot needs the vehicle link: connect to the autopilot, "
                             "or give a route file (.waypoints, .plan, .geojson, .csv)")
-        try:
-            items = link.download_mission(navigation_only=False, include_home=True)
-        except TypeError:  # a link without the keywords: home and the command marks are lost, geometry still works
-            log.warning("this link gives no home and drops non-navigation items (explicit route commands are "
-                        "ignored): the route starts at WP1")
-            items = link.download_mission()
+        items = link.download_mission(navigation_only=False, include_home=True)
         if not [it for it in items if it.seq != 0]:
             raise UserError("the autopilot has no mission: upload a route in QGroundControl or Mission Planner, "
                             "or give a route file")
@@ -463,8 +467,7 @@ def load_route_source(spec: str, link, cfg: RouteConfig):
                  " from home" if route.starts_at_home else "")
         if route.home is None:
             return RouteFollower(route, cfg)
-        watch = link if hasattr(link, "mission_items") else None
-        return MissionFollower(route, cfg, engaged=engaged, mission=watch)
+        return MissionFollower(route, cfg, engaged=engaged, mission=link)
     if text.lower().startswith("fixed:"):
         return FixedCommand(text.split(":", 1)[1])
     route = read_route(text)

@@ -1,7 +1,7 @@
 """The live view: ``drive --web [HOST:]PORT`` serves one read-only page of what the truck sees and thinks.
 
 Threads, and what the drive loop pays:
-  * the loop calls ``LiveView.publish(result, telemetry, frame)`` once per step: one ``deque.append`` of
+  * the loop calls ``LiveView.on_step(step)`` once per step (it is one of the loop's observers): one ``deque.append`` of
     three references it already has (immutable step result and telemetry, the frame it used);
   * an aggregator thread (``AGG_PERIOD_S``) drains that deque, keeps short histories (latency, step time,
     loop rate, the GPS trail) and, only while a page is watching, builds the state document;
@@ -45,6 +45,8 @@ from urllib.parse import urlsplit
 
 from firmware_bridge.errors import UserError
 from inference.config import VehicleConfig
+from inference.interfaces import CommandSource
+from inference.route import planned_route
 from inference.types import CommandCode
 
 log = logging.getLogger(__name__)
@@ -245,7 +247,7 @@ class _Server(ThreadingHTTPServer):
 
 
 def make_server(host: str, port: int, handler: type, what: str = "--web",
-                max_connections: int = MAX_CONNECTIONS) -> ThreadingHTTPServer:
+                max_connections: int = MAX_CONNECTIONS) -> "_Server":
     try:
         return _Server((host, port), handler, max_connections)
     except OSError as exc:
@@ -352,7 +354,7 @@ class StaticHandler(BaseHTTPRequestHandler):
                                  % ("no" if not hosts else "more than one"))
             return False
         host_hdr = hosts[0].strip()
-        rule = getattr(self.server, "host_rule", None) or HostRule(str(self.server.server_address[0]))
+        rule = self.server.host_rule
         name = _host_of(host_hdr)
         if name is None or not rule.allows(name):
             self._refuse_request(403, "refused: Host %s is not an address of this server (a page elsewhere "
@@ -458,13 +460,16 @@ def static_file(name: str) -> bytes:
 class LiveView:
     """The live view of one drive loop. ``attach(loop)``, ``start()``, ``close()``."""
 
-    def __init__(self, config: Any, route: Any = None, host: str = "127.0.0.1", port: int = 0,
+    def __init__(self, config: VehicleConfig, route: Optional[CommandSource] = None, host: str = "127.0.0.1",
+                 port: int = 0,
                  map_dir: Optional[Path] = None, title: str = "", clock: Callable[[], int] = time.monotonic_ns) -> None:
         self.config = config
         self._clock = clock
         self._inbox: Deque[Tuple[Any, Any, Any]] = deque(maxlen=INBOX)
-        self._loop: Any = None
-        self._title = title or getattr(config, "name", "") or "truck"
+        self._overruns = 0
+        self._started = False
+        self._closed = False
+        self._title = title or config.name or "truck"
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._watch_until = 0.0
@@ -508,13 +513,13 @@ class LiveView:
         self._threads: List[threading.Thread] = []
 
     # ------------------------------------------------------------------ the loop's side
-    def attach(self, loop: Any) -> None:
-        self._loop = loop
-        loop.publish = self.publish
+    # An observer of the drive loop (inference/interfaces.py StepObserver), given to it at construction.
+    best_effort = True  # a failing view is dropped by the loop; it never stops the truck
 
-    def publish(self, result: Any, telemetry: Any, frame: Any) -> None:
-        """Called by the drive loop once per step: a deque append, nothing else."""
-        self._inbox.append((result, telemetry, frame))
+    def on_step(self, step: Any) -> None:
+        """Called by the drive loop once per step (``inference.observers.StepRecord``): a deque append."""
+        self._inbox.append((step.result, step.telemetry, step.frame))
+        self._overruns = step.overruns
 
     # ------------------------------------------------------------------ life cycle
     @property
@@ -530,14 +535,16 @@ class LiveView:
         return self
 
     def close(self) -> None:
+        """Stop serving (idempotent: the drive loop closes its observers when it finishes, the CLI again)."""
+        if self._closed:
+            return
+        self._closed = True
         self._stop.set()
-        if getattr(self, "_started", False):
+        if self._started:
             self._server.shutdown()  # blocks until serve_forever returns: only once it runs
         self._server.server_close()
         for t in self._threads:
             t.join(timeout=2)
-        if self._loop is not None and getattr(self._loop, "publish", None) == self.publish:
-            self._loop.publish = None
 
     def _chunk_since(self, t: float) -> float:
         now = time.thread_time()
@@ -553,13 +560,11 @@ class LiveView:
         return time.monotonic() < self._watch_until
 
     # ------------------------------------------------------------------ aggregation
-    def _route_json(self, route: Any, map_dir: Optional[Path]) -> bytes:
+    def _route_json(self, route: Optional[CommandSource], map_dir: Optional[Path]) -> bytes:
         from inference.geodesy import LocalFrame
 
-        wps = []
-        r = getattr(route, "route", None)
-        if r is not None and getattr(r, "waypoints", None):
-            wps = [(w.lat_deg, w.lon_deg) for w in r.waypoints]
+        r = planned_route(route)
+        wps = [(w.lat_deg, w.lon_deg) for w in r.waypoints] if r is not None else []
         geo = None
         if map_dir is not None and (map_dir / "map.json").is_file():
             try:
@@ -635,11 +640,11 @@ class LiveView:
             self._engaged_since = t_s
         elif not r.sent.engaged:
             self._engaged_since = None
-        if self._frame is None and getattr(tel, "has_fix", False):
+        if self._frame is None and tel.has_fix:
             from inference.geodesy import LocalFrame
 
             self._frame = LocalFrame(tel.lat_deg, tel.lon_deg)  # no route (--command): the map starts here
-        if self._frame is not None and getattr(tel, "has_fix", False):
+        if self._frame is not None and tel.has_fix:
             e, n = self._frame.to_enu(tel.lat_deg, tel.lon_deg)
             if not self._trail or math.hypot(e - self._trail[-1][0], n - self._trail[-1][1]) >= TRAIL_STEP_M:
                 self._trail.append((round(e, 2), round(n, 2)))
@@ -665,7 +670,7 @@ class LiveView:
     def _timing(self, spark: bool = True) -> Dict[str, Any]:
         lat_hist, step_hist, rate_hist = list(self._lat_ms), list(self._step_ms), list(self._rate_hz)
         doc = {"latency_ms": _pcts(lat_hist), "step_ms": _pcts(step_hist),
-               "rate_hz": dict(_pcts(rate_hist), target=_num(getattr(self.config, "loop_rate_hz", None), 1))}
+               "rate_hz": dict(_pcts(rate_hist), target=_num(self.config.loop_rate_hz, 1))}
         if spark:
             for key, hist in (("latency_ms", lat_hist), ("step_ms", step_hist), ("rate_hz", rate_hist)):
                 doc[key]["spark"] = hist
@@ -675,9 +680,7 @@ class LiveView:
         """The page's document: everything shown, SI units, None for unknown (``parts=False``: without
         ``timing`` and ``trail``, which ``_state_json`` serialises apart)."""
         latest = self._latest
-        loop = self._loop
-        doc: Dict[str, Any] = {"title": self._title, "steps": self._steps_seen,
-                               "overruns": int(getattr(loop, "overruns", 0)) if loop is not None else 0}
+        doc: Dict[str, Any] = {"title": self._title, "steps": self._steps_seen, "overruns": int(self._overruns)}
         if parts:
             doc["timing"] = self._timing()
             doc["trail"] = list(self._trail)
@@ -705,21 +708,20 @@ class LiveView:
         pred = pred if ran else None
         doc["raw"] = None if pred is None else {"steer": _num(pred.steer), "gas": _num(pred.gas),
                                                "brake": _num(pred.brake), "branch": int(pred.branch)}
-        branches = getattr(pred, "branches", None) if pred is not None else None
+        branches = pred.branches if pred is not None else None
         doc["branches"] = None if branches is None else [
             {"name": c.name, "steer": _num(branches[c.branch][0]), "gas": _num(branches[c.branch][1]),
              "brake": _num(branches[c.branch][2]), "active": pred.branch == c.branch} for c in CommandCode]
         doc["speed"] = {"measured_mps": _num(tel.ground_speed_mps, 2),
                         "predicted_mps": _num(pred.speed_pred_mps, 2) if pred is not None else None}
-        ch = getattr(self.config, "channels", None)
-        switch = tel.rc_pwm(ch.autonomy_switch_channel) if ch is not None and hasattr(tel, "rc_pwm") else None
+        switch = tel.rc_pwm(self.config.channels.autonomy_switch_channel)
         doc["engagement"] = {"engaged": bool(r.sent.engaged), "armed": bool(tel.armed), "mode": tel.mode,
                              "link_alive": bool(tel.link_alive), "autonomy_switch_pwm": switch,
                              "reason": r.reason, "engaged_for_s": _num(t_s - self._engaged_since, 1)
                              if self._engaged_since is not None else None}
         heading = tel.heading_deg if math.isfinite(tel.heading_deg) else tel.course_deg
         pos = None
-        if self._frame is not None and getattr(tel, "has_fix", False):
+        if self._frame is not None and tel.has_fix:
             e, n = self._frame.to_enu(tel.lat_deg, tel.lon_deg)
             pos = {"east_m": round(e, 2), "north_m": round(n, 2), "heading_deg": _num(heading, 1),
                    "lat_deg": _num(tel.lat_deg, 7), "lon_deg": _num(tel.lon_deg, 7)}
@@ -791,13 +793,14 @@ class LiveView:
         return Handler
 
 
-def start_live_view(spec: Optional[str], cfg: VehicleConfig, route: Any, loop: Any, map_dir: Any = None):
-    """``--web [HOST:]PORT``: the live view attached to ``loop`` and started, its URL printed; None if off."""
+def start_live_view(spec: Optional[str], cfg: VehicleConfig, route: Optional[CommandSource],
+                    map_dir: Optional[Path] = None) -> Optional[LiveView]:
+    """``--web [HOST:]PORT``: the live view started and its URL printed, to be given to the drive loop as an
+    observer; None if off."""
     if not spec or spec.strip().lower() == "off":
         return None
     host, port = parse_address(spec)
     view = LiveView(cfg, route, host=host, port=port, map_dir=map_dir)
-    view.attach(loop)
     view.start()
     print("drive: live view at %s (read-only)" % view.url, file=sys.stderr, flush=True)
     return view

@@ -328,11 +328,12 @@ def main(args: Any, cfg: VehicleConfig) -> int:
         route = load_route_source("autopilot", link, cfg.route)
         camera = open_camera(cfg.camera.source, cfg.camera, prepare=capture_preprocessor(policy, cfg))
         camera.start()
-        loop = DriveLoop(camera, policy, route, link, config=cfg,
-                         status=lambda line: print("drive: " + line, file=sys.stderr, flush=True))
         from inference.web import start_live_view
 
-        view = start_live_view(getattr(args, "web", None) or "127.0.0.1:0", cfg, route, loop, map_dir=out)
+        view = start_live_view(getattr(args, "web", None) or "127.0.0.1:0", cfg, route, map_dir=out)
+        loop = DriveLoop(camera, policy, route, link, config=cfg,
+                         status=lambda line: print("drive: " + line, file=sys.stderr, flush=True),
+                         observers=[view] if view is not None else [])
         summary = loop.run(duration_s=duration_s)
         summary_in.update({"reason": summary.reason, "overruns": summary.overruns,
                            "duration_s": round(summary.duration_s, 2),

@@ -50,9 +50,8 @@ def make(policy, level_fn=slow_wave, config=None, **kw):
 
 
 def test_pwm_follows_the_model_for_hundreds_of_steps():
-    loop, cam, link, clock = make(probe("probe_cil"))
     log = io.StringIO()
-    loop._run_log = log
+    loop, cam, link, clock = make(probe("probe_cil"), run_log=log)
     summary = loop.run(max_steps=300, sleep=clock.sleep)
     assert summary.steps == 300 and summary.reason == "max steps" and summary.overruns == 0
     steer_cap = loop.config.limits.throttle_cap
@@ -337,7 +336,7 @@ def test_rolling_percentiles_match_numpy():
 
 
 def test_ground_station_values_are_spread_over_steps():
-    from inference.drive import GCS_PERIOD_S, GCS_SENDS_PER_STEP
+    from inference.observers import GCS_PERIOD_S, GCS_SENDS_PER_STEP
 
     loop, cam, link, clock = make(probe("probe_cil"))
     per_step = []

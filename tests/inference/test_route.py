@@ -579,18 +579,26 @@ def test_a_real_jump_is_taken_after_three_fixes():
 # --------------------------------------------------------------------------- sources
 
 class FakeLink:
-    def __init__(self, items, keyword=True):
+    """A MissionSource (inference/interfaces.py) in full: the mission it was given, never changing."""
+
+    mission_version = 0
+    mission_recheck_pending = False
+
+    def __init__(self, items):
         self.items = items
-        self.keyword = keyword
         self.calls = []
 
-    def download_mission(self, timeout_s=10.0, **kw):
-        if kw and not self.keyword:
-            raise TypeError("unexpected keyword")
-        self.calls.append(kw)
-        if kw.get("navigation_only", True):
+    def download_mission(self, timeout_s=30.0, navigation_only=True, include_home=False):
+        self.calls.append({"navigation_only": navigation_only, "include_home": include_home})
+        if navigation_only:
             return [i for i in self.items if i.command == 16]
         return list(self.items)
+
+    def mission_items(self):
+        return list(self.items)
+
+    def engagement(self):
+        return True, "engaged"
 
 
 def _mission():
@@ -603,13 +611,6 @@ def test_load_route_source_autopilot_reads_command_marks():
     src = load_route_source("autopilot", link, CFG)
     assert link.calls == [{"navigation_only": False, "include_home": True}]
     assert [m.code for m in src.plan.manoeuvres] == [S]
-
-
-def test_load_route_source_autopilot_with_a_navigation_only_link(caplog):
-    link = FakeLink(_mission(), keyword=False)
-    with caplog.at_level("WARNING"):
-        src = load_route_source("autopilot", link, CFG)
-    assert src.plan.manoeuvres == [] and "explicit route commands are ignored" in caplog.text
 
 
 def test_load_route_source_errors_and_other_specs(tmp_path):

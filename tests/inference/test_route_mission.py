@@ -170,7 +170,7 @@ def test_plan_file_with_home_starts_at_home(tmp_path):
 # --------------------------------------------------------------------------- a mission that changes
 
 class FakeMissionLink:
-    """What MissionFollower reads from firmware_bridge.link.VehicleLink."""
+    """A MissionSource (inference/interfaces.py) in full, as firmware_bridge.link.VehicleLink is one."""
 
     def __init__(self, items):
         self.items = list(items)
@@ -179,6 +179,13 @@ class FakeMissionLink:
 
     def mission_items(self):
         return list(self.items)
+
+    def download_mission(self, timeout_s=30.0, navigation_only=True, include_home=False):
+        assert include_home and not navigation_only  # the route asks for the whole mission
+        return list(self.items)
+
+    def engagement(self):
+        return True, "engaged"
 
 
 def test_a_mission_changed_while_the_link_was_down_is_replanned_never_the_old_route():
@@ -226,15 +233,7 @@ def test_a_mission_that_cannot_be_driven_stops_the_truck_for_good():
 def test_load_route_source_autopilot_watches_the_link():
     frame = _frame()
 
-    class Link(FakeMissionLink):
-        def download_mission(self, timeout_s=30.0, navigation_only=True, include_home=False):
-            assert include_home and not navigation_only
-            return list(self.items)
-
-        def engagement(self):
-            return True, "engaged"
-
-    link = Link(_mission_items(frame, [(0.0, 40.0), (30.0, 40.0)]))
+    link = FakeMissionLink(_mission_items(frame, [(0.0, 40.0), (30.0, 40.0)]))
     src = load_route_source("autopilot", link, CFG)
     assert isinstance(src, MissionFollower) and src.route.home is not None
     link.mission_recheck_pending = True

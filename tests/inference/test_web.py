@@ -63,10 +63,9 @@ def test_live_view_serves_the_loops_state_read_only_and_encodes_only_when_watche
     cam = StillCamera()
     clock = [10 ** 9]
     link = DryRunLink(cfg, clock=lambda: clock[0], speed_mps=1.5)
-    loop = DriveLoop(cam, pol, FixedCommand("LEFT"), link, clock=lambda: clock[0], config=cfg,
-                     status=lambda line: None)
     view = LiveView(cfg, None, host="127.0.0.1", port=0)
-    view.attach(loop)
+    loop = DriveLoop(cam, pol, FixedCommand("LEFT"), link, clock=lambda: clock[0], config=cfg,
+                     status=lambda line: None, observers=[view])
     view.start()
     try:
         for i in range(30):
@@ -101,7 +100,8 @@ def test_live_view_serves_the_loops_state_read_only_and_encodes_only_when_watche
             assert err.value.code == 405
     finally:
         view.close()
-    assert loop.publish is None  # detached: the loop goes on without it
+    loop.step()  # the view closed: the loop goes on, the view takes a step into its inbox and nothing else
+    loop.finish()  # closes its observers again: the view's close is idempotent
 
 
 class _StopThenGo:
@@ -138,9 +138,9 @@ def test_snapshot_says_whether_the_policy_ran_and_why_not(has_branches):
     cam = StillCamera()
     clock = [10 ** 9]
     link = DryRunLink(cfg, clock=lambda: clock[0], speed_mps=1.5)
-    loop = DriveLoop(cam, pol, _StopThenGo(2), link, clock=lambda: clock[0], config=cfg, status=lambda line: None)
     view = LiveView(cfg, None, host="127.0.0.1", port=0)
-    view.attach(loop)
+    loop = DriveLoop(cam, pol, _StopThenGo(2), link, clock=lambda: clock[0], config=cfg, status=lambda line: None,
+                     observers=[view])
     try:
         # a route stop: the loop brakes through post-processing with a made-up Prediction, the model never runs
         s = _snapshot_after(loop, view, cam, clock, 2)
@@ -158,18 +158,40 @@ def test_snapshot_says_whether_the_policy_ran_and_why_not(has_branches):
         view.close()
 
 
-def test_a_failing_publish_never_stops_the_loop():
-    cfg = load_vehicle_config("sim", [])
-    cam = StillCamera()
-    loop = DriveLoop(cam, None, FixedCommand("FOLLOW"), DryRunLink(cfg), config=cfg, status=lambda line: None)
+class _BrokenView:
+    best_effort = True
+    calls = 0
 
-    def boom(*a):
+    def on_step(self, step):
+        self.calls += 1
         raise RuntimeError("view broke")
 
-    loop.publish = boom
+    def close(self):
+        pass
+
+
+def test_a_failing_best_effort_observer_never_stops_the_loop():
+    cfg = load_vehicle_config("sim", [])
+    cam = StillCamera()
+    view = _BrokenView()
+    loop = DriveLoop(cam, None, FixedCommand("FOLLOW"), DryRunLink(cfg), config=cfg, status=lambda line: None,
+                     observers=[view])
     loop.step()
     loop.step()
-    assert loop.steps == 2 and loop.publish is None
+    assert loop.steps == 2 and view.calls == 1 and view not in loop.observers  # dropped after its failure
+
+
+def test_a_failing_recording_fails_the_step_after_neutral():
+    cfg = load_vehicle_config("sim", [])
+    cam = StillCamera()
+    link = DryRunLink(cfg)
+    view = _BrokenView()
+    view.best_effort = False
+    loop = DriveLoop(cam, None, FixedCommand("FOLLOW"), link, config=cfg, status=lambda line: None,
+                     observers=[view])
+    with pytest.raises(RuntimeError, match="view broke"):
+        loop.step()
+    assert link.sent and not link.sent[-1].engaged  # fail_safe: neutral sent before the error went up
 
 
 def test_busy_port_is_one_line():

@@ -45,10 +45,9 @@ def drive(request):
         pol.has_branches = False
         pol._out_names = ["controls", "speed_pred"]
     cam, clock = StillCamera(), [10 ** 9]
-    loop = DriveLoop(cam, pol, _StopThenLeft(3), DryRunLink(cfg, clock=lambda: clock[0], speed_mps=1.0),
-                     clock=lambda: clock[0], config=cfg, status=lambda line: None)
     view = LiveView(cfg, None, host="127.0.0.1", port=0, title="branches test")
-    view.attach(loop)
+    loop = DriveLoop(cam, pol, _StopThenLeft(3), DryRunLink(cfg, clock=lambda: clock[0], speed_mps=1.0),
+                     clock=lambda: clock[0], config=cfg, status=lambda line: None, observers=[view])
 
     def step(n):
         for _ in range(n):
