@@ -32,6 +32,8 @@ GPS_FIX_3D = 3  # GPS_FIX_TYPE / dataflash GPS Status: 0 no GPS, 1 no fix, 2 2D,
 # GPS_RAW_INT comes in the EXT_STAT stream, 1-5 Hz from the common ground stations; a fix state older than
 # this says nothing about the position that follows it.
 GPS_FIX_MAX_AGE_S = 3.0
+# Vehicles whose HEARTBEAT custom_mode is ArduPilot Rover's mode number (the Rover firmware drives boats too).
+ROVER_TYPES = (mh.mavlink2.MAV_TYPE_GROUND_ROVER, mh.mavlink2.MAV_TYPE_SURFACE_BOAT)
 # The dataflash header byte pair (ArduPilot AP_Logger HEAD_BYTE1/2) and FMT's message id.
 DATAFLASH_MAGIC = b"\xa3\x95\x80"
 NAN = math.nan
@@ -63,7 +65,7 @@ class FlightLog:
     kind: str  # "tlog" | "dataflash"
     rc: List[RcSample]
     positions: List[PositionSample]  # in file order; NaN positions where there was no 3D fix
-    modes: List[ModeSample]  # each mode change (and the first mode), in file order
+    modes: List[ModeSample]  # each mode change (and the first mode), in file order; ArduPilot Rover's only
     unix_time: bool = True  # False: a dataflash log without GPS time, times are seconds since boot
     fix_reported: bool = True  # False: a tlog without GPS_RAW_INT (every position NaN: the fix is unknown)
 
@@ -131,8 +133,10 @@ def _read_tlog(p: Path) -> FlightLog:
                 seen_gps_raw = True
                 fix = (t, int(msg.fix_type))
             elif kind == "HEARTBEAT":
-                # the autopilot's own (component 1), not a ground station's or a companion's
-                if msg.get_srcComponent() != 1 or msg.autopilot == mavutil.mavlink.MAV_AUTOPILOT_INVALID:
+                # The autopilot's own (component 1), not a ground station's or a companion's; the mode numbers
+                # are ArduPilot Rover's, so another autopilot's or vehicle's modes are not read.
+                if msg.get_srcComponent() != 1 or msg.autopilot != mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA \
+                        or msg.type not in ROVER_TYPES:
                     continue
                 mode = int(msg.custom_mode)
                 if not modes or modes[-1].mode != mode:

@@ -102,3 +102,32 @@ def test_a_file_that_is_no_flight_log_is_one_line(tmp_path):
         read_flight_log(cut)
     with pytest.raises(UserError, match="no such log"):
         read_flight_log(tmp_path / "missing.tlog")
+
+
+def test_modes_are_read_from_an_ardupilot_rover_only(tmp_path):
+    """custom_mode numbers are ArduPilot Rover's: a PX4 vehicle's (MANUAL = 1 << 16), a ground station's or
+    an ArduCopter's heartbeat says nothing about them."""
+    import struct
+
+    from firmware_bridge.mavlink_helpers import new_codec
+
+    class Sink:
+        buf = b""
+
+        def write(self, b):
+            self.buf += b
+
+    frames = b""
+    m = mavutil.mavlink
+    for k, (sysid, comp, mav_type, autopilot, mode) in enumerate([
+            (1, 1, m.MAV_TYPE_GROUND_ROVER, m.MAV_AUTOPILOT_PX4, 1 << 16),
+            (255, 190, m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0),
+            (2, 1, m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_ARDUPILOTMEGA, 5),
+            (3, 1, m.MAV_TYPE_GROUND_ROVER, m.MAV_AUTOPILOT_ARDUPILOTMEGA, HOLD)]):
+        sink = Sink()
+        new_codec(sink, sysid, comp).heartbeat_send(mav_type, autopilot, 0, mode, 0)
+        frames += struct.pack(">Q", int((1765000000.0 + k) * 1e6)) + sink.buf
+    path = tmp_path / "mixed.tlog"
+    path.write_bytes(frames)
+    log = read_flight_log(path)
+    assert [(s.mode, s.t_unix_s) for s in log.modes] == [(HOLD, pytest.approx(1765000003.0))]
