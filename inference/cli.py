@@ -98,7 +98,8 @@ def _route_source(args: argparse.Namespace, cfg: VehicleConfig, link: Any, polic
     return None  # record-only: no command labels unless a route is given
 
 
-def _drive(args: argparse.Namespace, cfg: VehicleConfig) -> int:
+def drive(args: argparse.Namespace, cfg: VehicleConfig) -> int:
+    """The drive on the truck (or against any autopilot link): model, camera, route, link, loop."""
     from inference.realtime import enter_realtime
 
     if not args.model and not args.record:
@@ -196,26 +197,19 @@ def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int
             link.close()
 
 
-def _main(argv: List[str]) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
-    cfg = config_from_args(args)
-    if args.sim:
-        # The one place inference imports sitl (docs/interfaces.md, departures): only with --sim.
-        from sitl import drive_sim
+def run_on_vehicle(argv: Optional[List[str]] = None) -> int:
+    """``drive`` without the simulator or the preflight (``python -m inference.cli``): what the truck runs.
+    The ``drive`` command itself is ``branchpilot.drive`` (it adds ``--sim`` and ``--check``)."""
+    def _main(argv: List[str]) -> int:
+        args = build_parser().parse_args(argv)
+        setup_logging(args.verbose)
+        if args.sim or args.check:
+            raise UserError("--sim and --check belong to the drive command (branchpilot.drive), not to "
+                            "python -m inference.cli: run drive %s" % ("--sim" if args.sim else "--check"))
+        return drive(args, config_from_args(args))
 
-        return int(drive_sim.main(args, cfg) or 0)
-    if args.check:
-        # The preflight is the deployment's (deploy/preflight.py); like --sim, imported only when asked for.
-        from deploy.preflight import run_preflight
-
-        return int(run_preflight(cfg, args.model, record_dir=args.record) or 0)
-    return _drive(args, cfg)
-
-
-def main(argv: Optional[List[str]] = None) -> int:
     return run_cli("drive", _main, argv)
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_on_vehicle())

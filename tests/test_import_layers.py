@@ -1,5 +1,5 @@
 """The import graph of the project's packages: no cycle between modules, and each package imports only the
-packages ARCHITECTURE.md allows (docs/interfaces.md "Import layering" lists the one lazy departure).
+packages ARCHITECTURE.md allows (no departures: the command lines that combine packages are the top floor, branchpilot/).
 
 Every ``import`` / ``from ... import`` is read from the source with ``ast`` (module level and inside
 functions alike: a lazy import is still a dependency), nothing is executed, so this runs without torch.
@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Dict, List, Set
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("firmware_bridge", "inference", "models", "finetune", "sitl", "deploy", "bench")
+PACKAGES = ("firmware_bridge", "inference", "models", "finetune", "sitl", "deploy", "bench", "branchpilot")
 
 # Which project packages each package may import (ARCHITECTURE.md, "Packages and what each may import").
 ALLOWED = {
@@ -19,16 +19,15 @@ ALLOWED = {
     "models": {"firmware_bridge", "inference"},
     "sitl": {"firmware_bridge", "inference"},
     "finetune": {"firmware_bridge", "inference", "models"},
-    "bench": set(PACKAGES) - {"bench"},
+    "bench": set(PACKAGES) - {"bench", "branchpilot"},
+    # The top floor: the command lines that combine packages (drive --sim needs sitl, --check deploy).
+    "branchpilot": set(PACKAGES) - {"branchpilot", "bench"},
 }
 # Recipes and benchmarks are scripts, not layers: they may run anything (models/zoo trains with finetune and
 # benchmarks with sitl).
 SCRIPTS = ("bench", "models.zoo")
-# The departures, each lazy (inside the one function that needs it) and documented in docs/interfaces.md.
-LAZY_DEPARTURES = {
-    ("inference.cli", "sitl.drive_sim"),  # drive --sim starts the simulator: only with --sim
-    ("inference.cli", "deploy.preflight"),  # drive --check: the preflight lives with the deployment
-}
+# No departures: what combines packages lives on the top floor (branchpilot/), nothing reaches upwards.
+LAZY_DEPARTURES: Set[tuple] = set()
 
 
 def _module_name(path: Path) -> str:

@@ -64,7 +64,7 @@ def test_drive_without_route_drives_the_first_leg_and_says_right_before_wp1(tmp_
         assert fw.command(m.MAV_CMD_DO_SET_MODE, m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0) == m.MAV_RESULT_ACCEPTED
         assert fw.arm(True), "the firmware did not arm"
         run_log = tmp_path / "drive.jsonl"
-        cmd = [sys.executable, "-m", "inference.cli", "--model", str(MODEL), "--mavlink", f"tcp:127.0.0.1:{fw.serial2}",
+        cmd = [sys.executable, "-m", "branchpilot.drive", "--model", str(MODEL), "--mavlink", f"tcp:127.0.0.1:{fw.serial2}",
                "--camera", str(camera), "--camera-fps", str(FPS), "--duration", str(DURATION_S),
                "--run-log", str(run_log), "--set", "policy.providers=[\"CPUExecutionProvider\"]",
                "--set", "loop.realtime_priority=0"]

@@ -14,7 +14,7 @@ pytestmark = pytest.mark.e2e
 
 def test_drive_sim_runs_and_reports(root, tmp_path):
     out = tmp_path / "report"
-    r = subprocess.run([sys.executable, "-m", "inference.cli", "--sim", "--model", str(root / "tests/data/tiny_cil.onnx"),
+    r = subprocess.run([sys.executable, "-m", "branchpilot.drive", "--sim", "--model", str(root / "tests/data/tiny_cil.onnx"),
                         "--duration", "6", "--out", str(out)], capture_output=True, text=True, timeout=180, cwd=root)
     assert r.returncode == 1, r.stderr[-2000:]  # goal not reached in 6 s with a random model
     summary = json.loads((out / "summary.json").read_text())
@@ -29,7 +29,7 @@ def test_drive_sim_runs_and_reports(root, tmp_path):
 
 
 def test_drive_sim_refuses_to_overwrite_and_names_missing_model(root, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "inference.cli", "--sim", "--model", str(tmp_path / "nope.onnx")],
+    r = subprocess.run([sys.executable, "-m", "branchpilot.drive", "--sim", "--model", str(tmp_path / "nope.onnx")],
                        capture_output=True, text=True, timeout=60, cwd=root)
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and "nope.onnx" in r.stderr and "Traceback" not in r.stderr

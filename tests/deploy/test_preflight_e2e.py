@@ -50,7 +50,7 @@ def test_drive_check_against_the_sitl_process(tmp_path):
         ready, lines = _wait_ready(sim, READY_TIMEOUT_S)
         assert ready, "sitl did not print READY:\n" + "".join(lines[-30:])
         proc = subprocess.run(
-            [sys.executable, "-m", "inference.cli", "--check", "--vehicle", "sim", "--model", str(MODEL),
+            [sys.executable, "-m", "branchpilot.drive", "--check", "--vehicle", "sim", "--model", str(MODEL),
              "--record", str(tmp_path), "--set", f"link.connection=udp:127.0.0.1:{udp}",
              "--set", f"camera.source=http://127.0.0.1:{cam}/stream.mjpg",
              # A 5 Hz loop (200 ms period): the timing verdict is tested on a simulated clock in

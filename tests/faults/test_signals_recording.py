@@ -39,7 +39,7 @@ def _start(tmp_path):
         cv2.imwrite(str(frames / ("%04d.jpg" % i)), np.full((120, 160, 3), 100 + (i % 50), np.uint8))
     port = _free_udp_port()
     ep = FaultEndpoint(port)
-    args = [sys.executable, "-m", "inference.cli", "--vehicle", "sim", "--model", str(MODEL),
+    args = [sys.executable, "-m", "branchpilot.drive", "--vehicle", "sim", "--model", str(MODEL),
             "--mavlink", "udp:127.0.0.1:%d" % port, "--camera", str(frames), "--camera-fps", "20",
             "--command", "FOLLOW", "--record", str(tmp_path / "rec")]
     for s in BASE_SET:

@@ -180,7 +180,7 @@ def test_drive_cli_on_a_folder_of_corrupt_jpegs_is_one_line_and_exit_2(tmp_path,
     for i in range(3):
         (tmp_path / f"{i:03d}.jpg").write_bytes(b"\xff\xd8 truncated")
     env = dict(os.environ, PYTHONPATH=str(root))
-    p = subprocess.run([sys.executable, "-m", "inference.cli", "--vehicle", "sim", "--model", str(model),
+    p = subprocess.run([sys.executable, "-m", "branchpilot.drive", "--vehicle", "sim", "--model", str(model),
                         "--camera", str(tmp_path), "--command", "FOLLOW", "--dry-run", "--set",
                         'policy.providers=["CPUExecutionProvider"]', "--set", "policy.warmup_runs=1"],
                        capture_output=True, text=True, env=env, timeout=120)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from probe_models import DATA
 
-from inference.cli import main
+from branchpilot.drive import main
 
 MODEL = DATA / "probe_cil.onnx"
 CPU = ["--set", 'policy.providers=["CPUExecutionProvider"]', "--set", "policy.warmup_runs=1"]
@@ -27,7 +27,7 @@ def _frames(tmp_path, n=40, shape=(120, 160, 3)):
 
 def _drive(args, root, timeout=60, **kw):
     env = dict(os.environ, PYTHONPATH=str(root))
-    return subprocess.Popen([sys.executable, "-m", "inference.cli"] + args, stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "branchpilot.drive"] + args, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env, **kw)
 
 

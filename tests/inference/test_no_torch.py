@@ -14,9 +14,9 @@ def test_importing_vehicle_packages_does_not_import_torch():
 
 
 def test_drive_help_does_not_import_torch():
-    code = ("import sys; from inference.cli import main\n"
+    code = ("import sys; from branchpilot.drive import main\n"
             "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
-            "sys.exit(1 if 'torch' in sys.modules else 0)")
+            "sys.exit(1 if [m for m in ('torch', 'sitl', 'finetune', 'models') if m in sys.modules] else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "usage: drive" in r.stdout

@@ -18,7 +18,7 @@ pytestmark = pytest.mark.e2e
 @pytest.fixture(scope="module")
 def live_drive(root, tmp_path_factory):
     out = tmp_path_factory.mktemp("live") / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "inference.cli", "--sim", "--web", "127.0.0.1:0",
+    proc = subprocess.Popen([sys.executable, "-m", "branchpilot.drive", "--sim", "--web", "127.0.0.1:0",
                              "--duration", "30", "--out", str(out)], cwd=root, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     lines = []
