@@ -55,10 +55,24 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-params", action="store_true", help="start from the built-in defaults, no .parm file")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="set one parameter after the file")
     p.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes or a passphrase): unsigned input is rejected")
+    p.add_argument("--gcs-sysid", type=_gcs_sysid, metavar="N",
+                   help="system id of the ground station the autopilot takes RC override from and watches for the GCS "
+                        "failsafe (SYSID_MYGCS; MAV_GCS_SYSID on the firmware); default the .parm file's, 255 = drive "
+                        "and MAVProxy; MAVSDK is 245 (docs/ground_stations.md)")
     p.add_argument("--gps-noise", type=float, help="GPS horizontal noise standard deviation in m (SIM_GPS_NOISE)")
     p.add_argument("--seed", type=int, default=0)
     _add_ardupilot_arg(p)
     add_config_args(p, default_vehicle="sim")
+
+
+def _gcs_sysid(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= 255:
+        raise argparse.ArgumentTypeError("%r: give a MAVLink system id 1..255 (MAVSDK's is 245)" % text)
+    return n
 
 
 def _add_ardupilot_arg(p: argparse.ArgumentParser) -> None:
@@ -234,6 +248,8 @@ def main_run_firmware(args: argparse.Namespace) -> int:
             extra[name.strip().upper()] = float(value)
         except ValueError:
             raise UserError("--param %r: expected NAME=NUMBER, e.g. --param RC_OVERRIDE_TIME=0.5" % item) from None
+    if args.gcs_sysid is not None:  # both names: Rover 4.7 renamed SYSID_MYGCS, each version takes its own
+        extra["SYSID_MYGCS"] = extra["MAV_GCS_SYSID"] = float(args.gcs_sysid)
     cfg = load_vehicle_config(args.vehicle, args.overrides)
     town = load_town(args.town)
     weather = get_weather(args.weather)
@@ -332,6 +348,8 @@ def main_run(args: argparse.Namespace) -> int:
     ap = SimAutopilot(vehicle, town.home_lat_deg, town.home_lon_deg, params_file=parm, clock=clock,
                       signing_key=key, seed=args.seed)
     _apply_param_args(ap, args.param)
+    if args.gcs_sysid is not None:
+        ap.params.set("SYSID_MYGCS", args.gcs_sysid)
     if args.gps_noise is not None:
         ap.params.set("SIM_GPS_NOISE", max(0.0, args.gps_noise))
     ap.rc.set(cfg.channels.mode_channel, 1100)

@@ -2,7 +2,7 @@
 simulated RC transmitter, the clock and the per-link state."""
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable, Deque, Dict, List, Optional, Tuple
+from typing import Callable, Deque, Dict, List, Tuple
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -57,7 +57,9 @@ _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSO
             | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
 
 _GLOBAL_FRAMES = (0, 3, 5, 6, 10, 11)  # MAV_FRAME_GLOBAL*, *_INT, TERRAIN_ALT(_INT)
-_NAV_WITH_POSITION = (16, 17, 18, 19, 21, 31, 82)
+# What ArduPilot Rover drives to in AUTO (Rover/mode_auto.cpp ModeAuto::start_command): WAYPOINT and the
+# LOITERs. TAKEOFF, LAND, SPLINE_WAYPOINT, ... it skips (planners write TAKEOFF and LAND at 0,0).
+_NAV_WITH_POSITION = (16, 17, 18, 19)
 
 
 def load_signing_key(path: str) -> bytes:
@@ -160,7 +162,9 @@ class _Link:
         self.intervals_s: Dict[int, float] = {}
         self.next_due_ns: Dict[int, int] = {}
         self.param_queue: Deque[int] = deque()
-        self.upload: Optional[_Upload] = None
+        # One upload per mission type, as ArduPilot keeps a MissionItemProtocol per type: a ground station
+        # may send the fence and the rally points at once (MAVProxy's `fence load; rally load`).
+        self.uploads: Dict[int, _Upload] = {}
         self.rx_messages = 0
         self.rx_rejected = 0
         self.seen_sysids: set = set()

@@ -54,11 +54,10 @@ class MissionsSide:
             self._clear(mt)
             link.mav.mission_ack_send(msg.get_srcSystem(), msg.get_srcComponent(), mavlink.MAV_MISSION_ACCEPTED, mt)
             return
-        link.upload = _Upload(mt, msg.count, msg.get_srcSystem(), msg.get_srcComponent(), now)
-        self._request_next(link, now)
+        link.uploads[mt] = _Upload(mt, msg.count, msg.get_srcSystem(), msg.get_srcComponent(), now)
+        self._request_next(link, link.uploads[mt], now)
 
-    def _request_next(self, link: _Link, now: int) -> None:
-        up = link.upload
+    def _request_next(self, link: _Link, up: _Upload, now: int) -> None:
         link.mav.mission_request_int_send(up.sysid, up.compid, len(up.items), up.mission_type)
         up.last_request_ns = now
 
@@ -69,23 +68,23 @@ class MissionsSide:
         self._upload_item(link, msg, now, False)
 
     def _upload_item(self, link: _Link, msg, now: int, is_int: bool) -> None:
-        up = link.upload
         mt = getattr(msg, "mission_type", 0)
-        if up is None or mt != up.mission_type:
+        up = link.uploads.get(mt)
+        if up is None:
             return
         if msg.seq != len(up.items):
-            self._request_next(link, now)  # out of order or a duplicate: ask again for the one we need
+            self._request_next(link, up, now)  # out of order or a duplicate: ask again for the one we need
             return
         up.items.append(self._item_from_msg(msg, is_int))
         up.last_progress_ns = now
         if len(up.items) < up.count:
-            self._request_next(link, now)
+            self._request_next(link, up, now)
             return
         items = up.items
         if mt == 0:
             items = [self._home_item()] + [dataclasses.replace(it, seq=i) for i, it in enumerate(items) if i > 0]
         self.missions[mt] = items
-        link.upload = None
+        del link.uploads[mt]
         if mt == 0:
             self.mission_current = 0
             self.mission_complete = False
@@ -93,15 +92,13 @@ class MissionsSide:
         log.info("%s: received %d %s items", link.name, len(items), ("mission", "fence", "rally")[mt])
 
     def _mission_upload_timer(self, link: _Link, now: int) -> None:
-        up = link.upload
-        if up is None:
-            return
-        if now - up.last_progress_ns > _MISSION_UPLOAD_TIMEOUT_S * 1e9:
-            link.mav.mission_ack_send(up.sysid, up.compid, mavlink.MAV_MISSION_OPERATION_CANCELLED, up.mission_type)
-            link.upload = None
-            log.info("%s: mission upload timed out", link.name)
-        elif now - up.last_request_ns > _MISSION_REREQUEST_S * 1e9:
-            self._request_next(link, now)
+        for mt, up in list(link.uploads.items()):
+            if now - up.last_progress_ns > _MISSION_UPLOAD_TIMEOUT_S * 1e9:
+                link.mav.mission_ack_send(up.sysid, up.compid, mavlink.MAV_MISSION_OPERATION_CANCELLED, mt)
+                del link.uploads[mt]
+                log.info("%s: %s upload timed out", link.name, ("mission", "fence", "rally")[mt])
+            elif now - up.last_request_ns > _MISSION_REREQUEST_S * 1e9:
+                self._request_next(link, up, now)
 
     def _on_mission_request_list(self, link: _Link, msg, now: int) -> None:
         mt = getattr(msg, "mission_type", 0)

@@ -119,7 +119,9 @@ class StreamsSide:
         return self.gps is not None and self.gps.fix_type >= 3
 
     def _send_sys_status(self, link: _Link, now: int) -> bool:
-        health = _SENSORS
+        # GEOFENCE is healthy while the fence is not breached, present or not (GCS::update_sensor_status_flags);
+        # without the bit MAVProxy announces "fence breach".
+        health = _SENSORS | mavlink.MAV_SYS_STATUS_GEOFENCE
         if not self._gps_ok():
             health &= ~mavlink.MAV_SYS_STATUS_SENSOR_GPS
         if not self.rc.connected:

@@ -448,6 +448,57 @@ def test_auto_drives_the_mission_and_reports_reached(sim):
     assert ap.state.speed_mps == 0.0
 
 
+def test_fence_and_rally_uploads_at_once_on_one_link(sim):
+    """ArduPilot keeps one MissionItemProtocol per mission type: MAVProxy's `fence load; rally load` sends both
+    MISSION_COUNTs before answering either."""
+    ap, g = sim
+    fence, rally = _route(ap, [(-50, -50), (50, -50), (50, 50)]), _route(ap, [(5, 5)])
+    g.inbox.clear()
+    g.mav.mission_count_send(1, 1, len(fence), 1)
+    g.mav.mission_count_send(1, 1, len(rally), 2)
+    acks = {}
+    for _ in range(300):
+        g.pump(DT)
+        for m in list(g.inbox):
+            g.inbox.remove(m)
+            if m.get_type() == "MISSION_ACK":
+                acks[m.mission_type] = m.type
+            elif m.get_type() == "MISSION_REQUEST_INT":
+                lat, lon = (fence, rally)[m.mission_type - 1][m.seq]
+                g.mav.mission_item_int_send(1, 1, m.seq, 0, 5001 if m.mission_type == 1 else 5100, 0, 1,
+                                            3, 0, 0, 0, int(lat * 1e7), int(lon * 1e7), 0, m.mission_type)
+        if len(acks) == 2:
+            break
+    assert acks == {1: mavlink.MAV_MISSION_ACCEPTED, 2: mavlink.MAV_MISSION_ACCEPTED}
+    assert len(ap.mission_items(1)) == 3 and len(ap.mission_items(2)) == 1
+
+
+def test_auto_skips_what_rover_does_not_drive(sim):
+    """A Mission Planner mission: TAKEOFF and LAND at 0,0 around the waypoint. Rover's ModeAuto::start_command
+    has no case for them and skips them; driving to 0,0 would head for the Gulf of Guinea."""
+    from firmware_bridge.types import MissionItem
+
+    ap, g = sim
+    g.pump(0.3)
+    ap.params.set("WP_SPEED", 2.0)
+    (lat, lon), = _route(ap, [(12, 0)])
+    ap.missions[0] = [ap.mission_items(0)[0],
+                      MissionItem(seq=1, command=mavlink.MAV_CMD_NAV_TAKEOFF, lat_deg=0.0, lon_deg=0.0, alt_m=30),
+                      MissionItem(seq=2, command=mavlink.MAV_CMD_NAV_WAYPOINT, lat_deg=lat, lon_deg=lon),
+                      MissionItem(seq=3, command=mavlink.MAV_CMD_NAV_LAND, lat_deg=0.0, lon_deg=0.0)]
+    assert g.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
+    assert g.command(mavlink.MAV_CMD_DO_SET_MODE, 1, MODE_NUMBERS["AUTO"]) == 0
+    reached = []
+    for _ in range(30):
+        g.inbox.clear()
+        g.pump(1.0)
+        reached += [m.seq for m in g.inbox if m.get_type() == "MISSION_ITEM_REACHED"]
+        if ap.mission_complete:
+            break
+    assert reached == [2] and ap.mission_complete
+    assert math.hypot(ap.state.x_m - 12, ap.state.y_m) < 3.0
+
+
 def test_set_current_and_clear(sim):
     ap, g = sim
     g.pump(0.3)

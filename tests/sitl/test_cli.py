@@ -46,6 +46,14 @@ def test_bad_rc_is_one_line(capsys):
     assert "--rc '7:1900'" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("value", ["0", "256", "mavsdk"])
+def test_gcs_sysid_must_be_a_system_id(value, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["--link", "udpout:127.0.0.1:9", "--camera-port", "0", "--gcs-sysid", value])
+    assert info.value.code == 2
+    assert "--gcs-sysid: %r: give a MAVLink system id 1..255" % value in capsys.readouterr().err
+
+
 def test_run_serves_mavlink_over_udp_and_drives(venv_bin):
     """The real-time process: READY, heartbeat, arm, override -> the truck moves (GLOBAL_POSITION_INT)."""
     gcs = mavutil.mavlink_connection("udpin:127.0.0.1:14591", source_system=255)

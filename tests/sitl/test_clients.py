@@ -134,3 +134,161 @@ def test_mavproxy_uploads_a_qgc_wpl_mission_non_interactively(tmp_path, venv_bin
         out = proc.communicate(timeout=15)[0]
         sim.close()
     assert "MISSION_ACK: TYPE_MISSION: ACCEPTED" in out
+
+
+# ---------------------------------------------------------------- ground stations as users start them (issue 33)
+
+DATA = __import__("pathlib").Path(__file__).resolve().parent.parent / "data" / "missions"
+
+
+def _town_mission(tmp_path):
+    from inference.routefile import write_qgc_wpl
+    from sitl.world import load_town, to_inference_route
+
+    town = load_town("town1")
+    wpl = tmp_path / "route.waypoints"
+    write_qgc_wpl(wpl, to_inference_route(town.route(*sorted(town.places)[:2])))
+    return wpl, len(wpl.read_text().splitlines()) - 1  # rows after the header, home included
+
+
+def _mavproxy(exe, port, tmp_path, *args, stdin=None):
+    return subprocess.Popen([str(exe), "--master=tcp:127.0.0.1:%d" % port, "--state-basedir=%s" % tmp_path, *args],
+                            stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=str(tmp_path))
+
+
+def test_mavproxy_cmd_loads_mission_fence_and_rally_with_only_the_target_system(tmp_path, venv_bin):
+    """`--cmd "wp load F"` runs before MAVProxy has seen the vehicle: it files the mission under target system 0,
+    and the vehicle's requests, answered after its heartbeat made the target 1, find nothing ("Request for bad
+    waypoint 0 (max 0)"); ArduPilot Rover 4.7 cancels the upload the same way (docs/ground_stations.md).
+    With --target-system=1 alone it works, and fence and rally uploads may run at the same time."""
+    exe = venv_bin / "mavproxy.py"
+    if not exe.exists():
+        pytest.skip("MAVProxy is not installed in this environment (dev extra)")
+    wpl, n_items = _town_mission(tmp_path)
+    fence, rally = DATA / "ardupilot_cmac_fence.txt", DATA / "ardupilot_rover_test_rally.txt"
+    port = _free_port(socket.SOCK_STREAM)
+    sim = RealTimeAutopilot("tcpin:127.0.0.1:%d" % port)
+    proc = _mavproxy(exe, port, tmp_path, "--non-interactive", "--target-system=1",
+                     "--cmd=wp load %s;fence load %s;rally load %s" % (wpl, fence, rally))
+    try:
+        def loaded():
+            return [len(sim.ap.mission_items(t)) for t in (0, 1, 2)] == [n_items, 5, 2]
+        assert sim.wait_for(loaded, 45.0), [len(sim.ap.mission_items(t)) for t in (0, 1, 2)]
+    finally:
+        proc.terminate()
+        out = proc.communicate(timeout=15)[0]
+        sim.close()
+    for kind in ("MISSION", "FENCE", "RALLY"):
+        assert "MISSION_ACK: TYPE_%s: ACCEPTED" % kind in out
+    # The fence's SYS_STATUS health bit is set as ArduPilot sets it (no fence breached).
+    assert "fence breach" not in out and "Request for bad" not in out
+
+
+def test_mavproxy_wp_load_typed_once_connected_needs_no_ids(tmp_path, venv_bin):
+    exe = venv_bin / "mavproxy.py"
+    if not exe.exists():
+        pytest.skip("MAVProxy is not installed in this environment (dev extra)")
+    wpl, n_items = _town_mission(tmp_path)
+    port = _free_port(socket.SOCK_STREAM)
+    sim = RealTimeAutopilot("tcpin:127.0.0.1:%d" % port)
+    proc = _mavproxy(exe, port, tmp_path, stdin=subprocess.PIPE)
+    try:
+        assert sim.wait_for(lambda: 255 in sim.ap.links[0].seen_sysids, 30.0), "MAVProxy never connected"
+        time.sleep(1.5)  # past its first heartbeat from the vehicle: the target system is 1 now
+        proc.stdin.write("wp load %s\n" % wpl)
+        proc.stdin.flush()
+        assert sim.wait_for(lambda: len(sim.ap.mission_items(0)) == n_items, 30.0)
+    finally:
+        proc.terminate()
+        out = proc.communicate(timeout=15)[0]
+        sim.close()
+    assert "MISSION_ACK: TYPE_MISSION: ACCEPTED" in out
+
+
+def _sitl_with_mavsdk(venv_bin, *extra):
+    """`sitl run` with two links: MAVSDK (its own id, 245) on one, a pymavlink station as system 255 on the other.
+    GCS failsafe timings shortened: 2 s without the GCS, then 0.5 s, then FS_ACTION (HOLD in our .parm)."""
+    mavsdk = pytest.importorskip("mavsdk")
+    from mavsdk.plugins.action import Action
+    from mavsdk.plugins.telemetry import Telemetry
+    from pymavlink import mavutil
+
+    p_sdk, p_gcs = _free_port(), _free_port()
+    gcs = mavutil.mavlink_connection("udpin:127.0.0.1:%d" % p_gcs, source_system=255, source_component=190)
+    proc = subprocess.Popen([str(venv_bin / "sitl"), "--link", "udpout:127.0.0.1:%d" % p_sdk,
+                             "--link", "udpout:127.0.0.1:%d" % p_gcs, "--camera-port", "0", "--duration", "60",
+                             "--param", "FS_GCS_TIMEOUT=2", "--param", "FS_TIMEOUT=0.5", *extra],
+                            stdout=subprocess.PIPE, text=True)
+    m = None
+    try:
+        assert proc.stdout.readline().strip() == "READY"
+        assert gcs.wait_heartbeat(timeout=10) is not None  # and pymavlink's udpin now knows where to answer
+        m = mavsdk.Mavsdk(mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION))
+        assert m.add_any_connection("udpin://127.0.0.1:%d" % p_sdk) == mavsdk.ConnectionResult.SUCCESS
+        system = m.first_autopilot(10.0)
+        assert system is not None, "MAVSDK did not discover sitl"
+        tel = Telemetry(system)
+        deadline = time.monotonic() + 10
+        while not tel.health().is_global_position_ok and time.monotonic() < deadline:
+            time.sleep(0.1)
+        Action(system).arm()
+        deadline = time.monotonic() + 5
+        while not tel.armed() and time.monotonic() < deadline:  # the next heartbeat says so
+            time.sleep(0.1)
+        assert tel.armed()
+    except BaseException:
+        if m is not None:
+            m.destroy()
+        proc.kill()
+        proc.wait(5)
+        gcs.close()
+        raise
+    return proc, m, gcs
+
+
+def _mode_after(gcs, seconds, beat=False):
+    """The vehicle's mode as its heartbeats say after ``seconds`` (pymavlink station heartbeating or not)."""
+    from pymavlink import mavutil
+
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if beat:
+            gcs.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+    return gcs.flightmode
+
+
+def test_mavsdk_is_not_the_gcs_of_the_failsafe_unless_sitl_is_told(venv_bin):
+    """ArduPilot (Rover::gcs_failsafe_check) watches only SYSID_MYGCS (MAV_GCS_SYSID): a station with
+    another id, MAVSDK's 245, neither keeps the failsafe away nor starts it. So once the 255 station was
+    heard and went quiet, the rover holds though MAVSDK is connected: what the issue saw."""
+    proc, m, gcs = _sitl_with_mavsdk(venv_bin)
+    try:
+        assert _mode_after(gcs, 2.0, beat=True) == "MANUAL"
+        assert _mode_after(gcs, 5.0) == "HOLD"
+    finally:
+        m.destroy()
+        proc.kill()
+        proc.wait(5)
+        gcs.close()
+
+
+def test_sitl_run_gcs_sysid_makes_mavsdk_the_gcs(venv_bin):
+    proc, m, gcs = _sitl_with_mavsdk(venv_bin, "--gcs-sysid", "245")
+    try:
+        gcs.mav.param_request_read_send(1, 1, b"SYSID_MYGCS", -1)
+        p = gcs.recv_match(type="PARAM_VALUE", blocking=True, timeout=5)
+        assert p is not None and p.param_value == 245
+        # The 255 station comes and goes: no failsafe while MAVSDK's heartbeats arrive.
+        assert _mode_after(gcs, 2.0, beat=True) == "MANUAL"
+        assert _mode_after(gcs, 5.0) == "MANUAL"
+        m.destroy()  # MAVSDK gone: now the GCS is lost
+        m = None
+        assert _mode_after(gcs, 5.0) == "HOLD"
+    finally:
+        if m is not None:
+            m.destroy()
+        proc.kill()
+        proc.wait(5)
+        gcs.close()
