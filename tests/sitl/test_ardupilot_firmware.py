@@ -147,6 +147,37 @@ def _free_udp() -> int:
 
 
 @pytest.mark.e2e
+def test_sitl_run_ardupilot_gcs_sysid_sets_the_firmware_gcs_id(tmp_path):
+    """``--gcs-sysid`` reaches Rover 4.7 as MAV_GCS_SYSID (SYSID_MYGCS, the old name, is in the defaults file too
+    and skipped by the firmware that does not know it)."""
+    from pymavlink import mavutil
+
+    port = _free_udp()
+    gcs = mavutil.mavlink_connection("udpin:127.0.0.1:%d" % port, source_system=250)
+    log = open(tmp_path / "sitl.log", "w")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.Popen([sys.executable, "-m", "sitl", "run", "--ardupilot", str(BIN), "--camera-port", "0",
+                          "--link", "udpout:127.0.0.1:%d" % port, "--gcs-sysid", "245", "--duration", "120"],
+                         stdout=subprocess.PIPE, stderr=log, text=True, cwd=str(ROOT), env=env, start_new_session=True)
+    try:
+        assert p.stdout.readline().strip() == "READY", (tmp_path / "sitl.log").read_text()[-2000:]
+        assert gcs.wait_heartbeat(timeout=20) is not None
+        value = None
+        for _ in range(5):
+            gcs.mav.param_request_read_send(1, 1, b"MAV_GCS_SYSID", -1)
+            m = gcs.recv_match(type="PARAM_VALUE", blocking=True, timeout=2)
+            if m is not None and m.param_id == "MAV_GCS_SYSID":
+                value = m.param_value
+                break
+        assert value == 245
+    finally:
+        os.killpg(p.pid, signal.SIGTERM)
+        p.wait(timeout=30)
+        log.close()
+        gcs.close()
+
+
+@pytest.mark.e2e
 @pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL])
 def test_sitl_run_ardupilot_ends_its_firmware_however_it_is_stopped(tmp_path, how):
     log = open(tmp_path / "sitl.log", "w")
