@@ -213,10 +213,10 @@ def engagement_gate(*, connected: bool, link_alive: bool, armed: bool, mode: str
     if not link_alive:
         return False, "link lost"
     if not armed:
-        return False, "disarmed"
+        return False, "not armed"
     allowed = tuple(m.upper() for m in allowed_modes)
     if mode.upper() not in allowed:
-        return False, f"mode {mode} not in {'/'.join(allowed)}"
+        return False, f"mode {mode or 'unknown'}, not {'/'.join(allowed)}"
     # RC input older than the timeout is as good as none (receiver or stream lost).
     if not (rc_t_ns and (now_ns - rc_t_ns) <= rc_timeout_s * 1e9):
         return False, f"no RC input on autonomy switch ch{switch_channel}"

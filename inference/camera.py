@@ -43,6 +43,10 @@ from inference.imagefile import MAX_FILE_BYTES, ImageRefused, decode_image, read
 from inference.interfaces import PrepareHook
 from inference.types import Frame, PreparedFrame
 
+# What a source's ``_read`` delivers: the BGR image, the source's own time stamp (0 = none) and the encoded
+# bytes it was decoded from (None for a raw source).
+Captured = Tuple[np.ndarray, int, Optional[bytes]]
+
 log = logging.getLogger(__name__)
 
 Clock = Callable[[], int]
@@ -104,7 +108,7 @@ class CameraSource:
     def _open(self) -> None:
         raise NotImplementedError
 
-    def _read(self) -> Optional[Tuple[np.ndarray, int]]:
+    def _read(self) -> Optional[Captured]:
         raise NotImplementedError
 
     def _release(self) -> None:
@@ -174,7 +178,7 @@ class CameraSource:
         self.close()
 
     # ------------------------------------------------------------------ thread
-    def _publish(self, image: np.ndarray, t_source_ns: int) -> None:
+    def _publish(self, image: np.ndarray, t_source_ns: int, encoded: Optional[bytes] = None) -> None:
         now = self._clock()  # capture time: before ``prepare``, so frame age and latency include it
         prepared = None
         if self.prepare is not None:
@@ -189,10 +193,11 @@ class CameraSource:
                 self.dropped += 1
             frame_id = self._next_id
             if prepared is None:
-                self._frame = Frame(image=image, t_mono_ns=now, frame_id=frame_id, t_source_ns=t_source_ns)
+                self._frame = Frame(image=image, t_mono_ns=now, frame_id=frame_id, t_source_ns=t_source_ns,
+                                    encoded=encoded)
             else:
                 self._frame = PreparedFrame(image=image, t_mono_ns=now, frame_id=frame_id, t_source_ns=t_source_ns,
-                                            model_input=prepared, prepare_s=took)
+                                            encoded=encoded, model_input=prepared, prepare_s=took)
             self._next_id += 1
             self.frames += 1
             self._cond.notify_all()
@@ -310,7 +315,7 @@ class OpenCVSource(CameraSource):
             raise OSError(f"its frames are {problem}")
         self._cap = cap
 
-    def _read(self) -> Optional[Tuple[np.ndarray, int]]:
+    def _read(self) -> Optional[Captured]:
         cap = self._cap
         if cap is None:
             return None
@@ -321,7 +326,7 @@ class OpenCVSource(CameraSource):
             return None
         if image.ndim == 2:
             image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-        return image, 0
+        return image, 0, None
 
     def _release(self) -> None:
         cap, self._cap = self._cap, None
@@ -388,14 +393,14 @@ class RtspSource(OpenCVSource):
         return (f"OpenCV's FFmpeg backend found no video stream there within {self.cfg.dead_timeout_s:g} s: "
                 "check the host, port, path and credentials")
 
-    def _read(self) -> Optional[Tuple[np.ndarray, int]]:
+    def _read(self) -> Optional[Captured]:
         with self._cap_lock:
             while not self._closed.is_set() and self._cap is not None:
                 t = time.monotonic()
                 ok, image = self._cap.read()
                 if ok and image is not None:
                     self._delivered = True
-                    return (cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image), 0
+                    return (cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image), 0, None
                 dead = time.monotonic() - t < DEAD_READ_S
                 waiting_s = time.monotonic() - self._opened_s
                 if self._delivered or dead or waiting_s >= self.cfg.dead_timeout_s:
@@ -454,7 +459,7 @@ class FolderSource(CameraSource):
             raise OSError("no images ({}) in the folder".format(", ".join(IMAGE_SUFFIXES)))
         self._index = 0
 
-    def _read(self) -> Optional[Tuple[np.ndarray, int]]:
+    def _read(self) -> Optional[Captured]:
         while self._index < len(self._files):
             p = self._files[self._index]
             self._index += 1
@@ -465,7 +470,7 @@ class FolderSource(CameraSource):
                 self.unreadable += 1
                 continue
             self._pacer.wait()
-            return image, 0
+            return image, 0, None
         return None
 
     def _release(self) -> None:
@@ -537,7 +542,7 @@ class MjpegSource(CameraSource):
                           f"{STREAM_FIX}")
         self._pending = part  # the first frame, delivered by the first _read
 
-    def _read(self) -> Optional[Tuple[np.ndarray, int]]:
+    def _read(self) -> Optional[Captured]:
         for _ in range(10):  # skip a few undecodable parts before calling it a failure
             part, self._pending = (self._pending or self._read_part()), None
             if part is None:
@@ -551,7 +556,7 @@ class MjpegSource(CameraSource):
                 (log.debug if self._warned_refused else log.warning)("%s: skipped", exc)
                 self._warned_refused = True
                 continue
-            return image, self._source_time_ns(headers.get(TIMESTAMP_HEADER))
+            return image, self._source_time_ns(headers.get(TIMESTAMP_HEADER)), bytes(data)
         return None
 
     def _source_time_ns(self, stamp: Optional[str]) -> int:

@@ -76,6 +76,10 @@ class StepResult:
     # Whether the model ran on this step's frame. When it did not (route stop, goal, no model, no valid
     # command, stale frame or stalled camera), ``reason`` says why.
     policy_ran: bool = False
+    # The loop's clock when the command was judged at the send, and just after it was sent (a replay
+    # reproduces the step's timing from them).
+    t_send_ns: int = 0
+    t_sent_ns: int = 0
 
 
 @dataclass(frozen=True)
@@ -121,6 +125,12 @@ class DryRunLink:
     def send_named_float(self, name: str, value: float) -> None:
         """No ground station without MAVLink: nothing to send."""
 
+    def statustext(self, text: str, severity: int = 6) -> None:
+        """No ground station without MAVLink: nothing to send."""
+
+    def engagement(self) -> Tuple[bool, str]:
+        return True, "engaged (dry run)"
+
 
 def model_preprocessor(policy: DrivePolicy, config: VehicleConfig) -> Preprocessor:
     """The one preprocessing of this model on this vehicle (its metadata, the vehicle's crop rows)."""
@@ -147,7 +157,7 @@ class DriveLoop:
                  link: ControlLink, clock: Callable[[], int] = time.monotonic_ns,
                  config: Optional[VehicleConfig] = None, recorder: Optional[RunWriter] = None,
                  run_log: Optional[TextIO] = None, status: Optional[Callable[[str], None]] = None,
-                 observers: Sequence[StepObserver] = ()) -> None:
+                 observers: Sequence[StepObserver] = (), shadow: bool = False) -> None:
         self.camera = camera
         self.policy = policy
         self.route = route
@@ -155,6 +165,8 @@ class DriveLoop:
         self.clock = clock
         self.config = config or VehicleConfig()
         self.status = status or (lambda line: log.info("%s", line))
+        # Shadow mode (drive --shadow): everything runs, nothing is sent; the human drives by radio.
+        self.shadow = shadow
         cfg = self.config
         self.period_s = 1.0 / cfg.loop_rate_hz
         self.post = PostProcessor(cfg.postprocess, cfg.limits)
@@ -180,7 +192,8 @@ class DriveLoop:
         self.overruns = 0
         self._stop = threading.Event()
         self.stop_reason = ""
-        self._previous = NEUTRAL
+        self._previous = NEUTRAL  # what the steer rate limit starts from (the applied controls, last step)
+        self._sent_last = NEUTRAL  # what really went out last step (the truck answers that)
         self._prev_step_ns = 0
         self._last_frame_id = -1
         self._t0_ns = 0
@@ -207,6 +220,7 @@ class DriveLoop:
             except Exception:  # noqa: BLE001 - the fail-safe path must not raise over the original error
                 log.exception("fail-safe: %s failed", what)
         self._previous = NEUTRAL
+        self._sent_last = NEUTRAL
 
     # ------------------------------------------------------------------ one step
     def step(self) -> StepResult:
@@ -234,7 +248,8 @@ class DriveLoop:
         elif self.policy is None:
             pred, requested, reason = None, NEUTRAL, reason or "no model (record only)"
         elif cmd is None or not cmd.valid:
-            pred, requested, reason = None, NEUTRAL, reason or "no valid command from the route"
+            why = cmd.reason if cmd is not None and cmd.reason else "no valid command from the route"
+            pred, requested, reason = None, NEUTRAL, reason or why
         elif reason:
             pred, requested = None, NEUTRAL
         else:
@@ -242,15 +257,17 @@ class DriveLoop:
             cause = NeutralReason.MODEL_OUTPUT if reason else None
             ran = True
         applied, reason, cause = self._safety(requested, inputs, reason, cause, timings)
-        applied, reason, cause = self._at_send(applied, reason, cause, frame if ran else None, inputs, now, dt_s,
-                                               timings)
-        sent = self._send(applied, frame if new_frame and pred is not None else None, timings)
+        applied, reason, cause, t_send = self._at_send(applied, reason, cause, frame if ran else None, inputs, now,
+                                                       dt_s, timings)
+        sent, t_sent = self._send(applied, frame if new_frame and pred is not None else None, timings)
+        if applied.engaged and not sent.engaged and not reason:
+            reason = self._refusal()
         timings["step"] = time.perf_counter() - t_start
         result = StepResult(t_mono_ns=now, frame_id=frame.frame_id if frame is not None else -1, new_frame=new_frame,
                             frame_age_s=timings["frame_age"], telemetry_age_s=inputs.telemetry_age_s, command=cmd,
                             prediction=pred, requested=requested, applied=applied, sent=sent, reason=reason,
                             cause=cause, fired=self.post.fired if pred is not None else (), stop=stop,
-                            timings_s=timings, policy_ran=ran)
+                            timings_s=timings, policy_ran=ran, t_send_ns=t_send, t_sent_ns=t_sent)
         self._log(result, tel, frame)
         if frame is not None:
             self._last_frame_id = frame.frame_id
@@ -288,7 +305,7 @@ class DriveLoop:
         """Why this step's frame must not reach the policy ("" when it may): a stalled camera, the safety
         layer's stale-frame rule, or the truck moving backwards under the forward throttle the previous step
         sent (latched). Any of them forgets the sequence history and the steering filter."""
-        backwards = self._backwards.update(self._previous.throttle if self._previous.engaged else 0.0,
+        backwards = self._backwards.update(self._sent_last.throttle if self._sent_last.engaged else 0.0,
                                            tel.ground_speed_mps, tel.course_deg, tel.heading_deg, dt_s)
         if stalled:
             self._check_camera_alive(frame, now)
@@ -363,7 +380,7 @@ class DriveLoop:
 
     def _at_send(self, applied: Controls, reason: str, cause: Optional[NeutralReason], source: Optional[Frame],
                  inputs: SafetyInputs, now: int, dt_s: float,
-                 timings: Dict[str, float]) -> Tuple[Controls, str, Optional[NeutralReason]]:
+                 timings: Dict[str, float]) -> Tuple[Controls, str, Optional[NeutralReason], int]:
         """The age of what is about to be sent, judged now (after inference), and the loop's rate over the
         last steps. ``source``: the frame the policy ran on (None when it did not run). Times on the loop's
         clock, so a lockstep simulation judges simulated time."""
@@ -374,9 +391,9 @@ class DriveLoop:
         late_dt = dt_s if self.config.loop.rate_hz > 0 else 0.0
         overrun = self._overrun.update(work_s, late_dt)
         if not applied.engaged:
-            return applied, reason, cause
+            return applied, reason, cause, t_send
         if overrun:
-            return NEUTRAL, overrun, NeutralReason.OVERRUN
+            return NEUTRAL, overrun, NeutralReason.OVERRUN, t_send
         if source is not None:
             frame_age = (t_send - source.t_mono_ns) / 1e9
             tel_age = inputs.telemetry_age_s + work_s
@@ -386,21 +403,35 @@ class DriveLoop:
                        f"left (limits {limit:.3f} s, {inputs.limits.telemetry_timeout_s:.3f} s; inference took "
                        f"{timings.get('inference', 0.0):.3f} s): the model is too slow for "
                        f"{1.0 / inputs.loop_period_s:g} Hz")
-                return NEUTRAL, why, NeutralReason.STALE_AT_SEND
-        return applied, reason, cause
+                return NEUTRAL, why, NeutralReason.STALE_AT_SEND, t_send
+        return applied, reason, cause, t_send
 
-    def _send(self, applied: Controls, timed_frame: Optional[Frame], timings: Dict[str, float]) -> Controls:
-        """What the link really sent; ``timed_frame``: the new frame the policy drove on (its latency)."""
+    def _send(self, applied: Controls, timed_frame: Optional[Frame],
+              timings: Dict[str, float]) -> Tuple[Controls, int]:
+        """What the link really sent and the clock just after; ``timed_frame``: the new frame the policy drove on
+        (its latency). In shadow mode nothing reaches the link: not even a release (the human drives)."""
         t = time.perf_counter()
-        sent = self.link.send_controls(applied)
+        sent = NEUTRAL if self.shadow else self.link.send_controls(applied)
         t_sent = self.clock()
         timings["send"] = time.perf_counter() - t
         # The steer rate limit starts from what the servo was really given: after a release (switch off,
-        # link refusal) that is not the policy's last value, so the next engagement ramps from centre.
-        self._previous = applied if sent.engaged else NEUTRAL
+        # link refusal) that is not the policy's last value, so the next engagement ramps from centre. In
+        # shadow mode the policy's own previous output, as if it had been sent.
+        self._previous = applied if (sent.engaged or (self.shadow and applied.engaged)) else NEUTRAL
+        self._sent_last = sent
         if timed_frame is not None:
             timings["latency"] = (t_sent - timed_frame.t_mono_ns) / 1e9  # capture -> MAVLink bytes written
-        return sent
+        return sent, t_sent
+
+    def _refusal(self) -> str:
+        """Why the link released what the loop would have sent (armed, mode, switch, link), in words."""
+        if self.shadow:
+            return "shadow mode: the human drives, nothing is sent"
+        try:
+            return self.link.engagement()[1]
+        except Exception:  # noqa: BLE001 - a reason for the status line must never fail the step
+            log.debug("engagement() failed", exc_info=True)
+            return "released by the link"
 
     def _check_camera_alive(self, frame: Optional[Frame], now: int) -> None:
         """A stalled camera is neutral; one that can never deliver (``camera.error``) or is dead for

@@ -89,6 +89,14 @@ class ControlLink(Protocol):
         """One ground-station value (NAMED_VALUE_FLOAT, ``name`` at most 10 characters); best effort."""
         ...
 
+    def statustext(self, text: str, severity: int = 6) -> None:
+        """A line for the ground station's messages (STATUSTEXT); best effort."""
+        ...
+
+    def engagement(self) -> Tuple[bool, str]:
+        """(controls may go out now, why not in words): armed, mode, autonomy switch, link."""
+        ...
+
 
 class MissionSource(Protocol):
     """The autopilot's mission as the route reads it (``firmware_bridge.link.VehicleLink``): downloaded once,

@@ -33,6 +33,9 @@ log = logging.getLogger("inference.drive")
 
 # Ground-station values (NAMED_VALUE_FLOAT) at 5 Hz: enough to watch, a few hundred bytes/s on a 57600-baud radio.
 GCS_PERIOD_S = 0.2
+# Why the companion is not driving goes to the ground station's messages (STATUSTEXT) when it changes, at most
+# this often: a flapping reason (a switch on the edge) must not flood a 57600-baud radio.
+GCS_REASON_MIN_S = 1.0
 # Each snapshot of those values goes out over the next steps, at most this many messages per step: each
 # message is one MAVLink encode + send, and a whole snapshot (9+ messages) in one step would make that step
 # the slowest of every 0.2 s (it would set the overhead's p99).
@@ -174,14 +177,34 @@ class GroundStation:
         self.link = link
         self._next_ns = 0
         self._pending: List[Tuple[str, float]] = []
+        self._said = ""  # the kind of not-driving reason last told, "" while driving
+        self._said_ns = -(1 << 62)
 
     def on_step(self, s: StepRecord) -> None:
+        self._why(s)
         now = s.result.t_mono_ns
         if now >= self._next_ns and not self._pending:  # a slow loop: every snapshot goes out whole
             self._next_ns = now + int(GCS_PERIOD_S * 1e9)
             self._pending = self._snapshot(s)
         if self._pending:
             self._send()
+
+    def _why(self, s: StepRecord) -> None:
+        """STATUSTEXT "companion not driving: REASON" when the kind of reason changes (its words before the
+        numbers: "stale frame (0.52 s)" and "stale frame (0.61 s)" are one kind)."""
+        r = s.result
+        driving = r.sent.engaged and r.policy_ran  # a route stop holds the truck engaged: not driving either
+        kind = "" if driving else reason_kind(r.reason)
+        now = r.t_mono_ns
+        if kind == self._said or (kind and now - self._said_ns < GCS_REASON_MIN_S * 1e9):
+            return
+        self._said = kind
+        if kind:
+            self._said_ns = now
+            try:
+                self.link.statustext("companion not driving: " + r.reason, 5)  # MAV_SEVERITY_NOTICE
+            except Exception:  # noqa: BLE001 - best effort, as every ground-station value
+                log.debug("statustext failed", exc_info=True)
 
     @staticmethod
     def _snapshot(s: StepRecord) -> List[Tuple[str, float]]:
@@ -207,6 +230,11 @@ class GroundStation:
 
     def close(self) -> None:
         self._pending = []
+
+
+def reason_kind(reason: str) -> str:
+    """The words of a not-driving reason without its numbers: what it is, not how much."""
+    return reason.split(" (")[0].split(":")[0].strip() if reason else "not driving"
 
 
 def status_text(s: StepRecord, speed_mps: float) -> str:

@@ -50,6 +50,9 @@ class Frame:
     # When the source stamps frames itself (the simulator's render time, a camera's hardware
     # timestamp), that stamp on this machine's monotonic clock; 0 = unknown.
     t_source_ns: int = 0
+    # The encoded bytes the image was decoded from (a JPEG from an MJPEG stream), None for a raw source: the
+    # recording keeps them as they are, so a replay decodes exactly the pixels the model saw.
+    encoded: Optional[bytes] = field(default=None, repr=False)
 
 
 @dataclass(frozen=True, eq=False)

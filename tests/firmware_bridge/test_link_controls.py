@@ -92,8 +92,8 @@ def test_release_of_channels_above_8_uses_uint16_max_minus_1():
 @pytest.mark.parametrize(
     "setup, reason",
     [
-        (lambda ap: setattr(ap, "armed", False), "disarmed"),
-        (lambda ap: setattr(ap, "custom_mode", 4), "mode HOLD not in MANUAL"),
+        (lambda ap: setattr(ap, "armed", False), "not armed"),
+        (lambda ap: setattr(ap, "custom_mode", 4), "mode HOLD, not MANUAL"),
         (lambda ap: ap.rc.__setitem__(6, 1100), "autonomy switch off (ch7 1100 us)"),
         (lambda ap: ap.rc.__setitem__(6, 1700), "autonomy switch off (ch7 1700 us)"),  # threshold is exclusive
         (lambda ap: ap.rc.__setitem__(6, 0), "no RC input on autonomy switch ch7"),

@@ -71,7 +71,7 @@ def test_unsigned_sender_cannot_engage_or_steer(tmp_path):
     r = signed_rig(tmp_path).connect()
     r.ap.armed = False
     r.pump(1.1)
-    assert r.link.engagement() == (False, "disarmed")
+    assert r.link.engagement() == (False, "not armed")
     # an intruder speaks as the autopilot (system 1), unsigned: "armed, MANUAL, switch on"
     intruder = mh.new_codec(r.b, 1, 1)
     before = r.link.stats().signature_rejects

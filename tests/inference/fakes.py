@@ -105,6 +105,8 @@ class FakeLink:
         self.sent: List[Controls] = []
         self.pwm: List[Optional[tuple]] = []  # (steer_pwm, throttle_pwm) or None = released
         self.named: List[tuple] = []
+        self.texts: List[str] = []
+        self.refusal = "autonomy switch off (ch7 1000 us)"
         self.fix = False
 
     def telemetry(self) -> Telemetry:
@@ -128,3 +130,9 @@ class FakeLink:
     def send_named_float(self, name: str, value: float) -> None:
         assert len(name) <= 10
         self.named.append((name, value))
+
+    def statustext(self, text: str, severity: int = 6) -> None:
+        self.texts.append(text)
+
+    def engagement(self):
+        return (True, "engaged") if self.allowed else (False, self.refusal)
