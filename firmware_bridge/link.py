@@ -90,12 +90,16 @@ class VehicleLink(MissionSide, GroundStationSide):
         transport: Optional[Transport] = None,
         clock: Callable[[], int] = time.monotonic_ns,
         on_wait: Optional[Callable[[], None]] = None,
+        read_only: bool = False,
     ) -> None:
         problem = channel_problem(channels) or link_problem(link_cfg)
         if problem is not None:  # the loader refuses these already; a link built by hand must too
             raise UserError(f"{problem[0]}: {problem[1]}")
         self.cfg = link_cfg
         self.channels = channels
+        # Shadow mode (drive --shadow): the link listens and talks to the ground station, but no RC override
+        # ever leaves it, not even a release: the human's radio has the truck throughout.
+        self.read_only = read_only
         self._clock = clock
         self._on_wait = on_wait
         self._transport = transport
@@ -423,7 +427,7 @@ class VehicleLink(MissionSide, GroundStationSide):
 
     def close(self) -> None:
         """Release the channels, stop the thread, close the transport and the tlog."""
-        if self._mav is not None and self._target is not None:
+        if self._mav is not None and self._target is not None and not self.read_only:
             try:
                 self.release()
             except Exception:
@@ -529,6 +533,8 @@ class VehicleLink(MissionSide, GroundStationSide):
         once): here a value outside [-1, 1], or not finite, is refused (a release), never clamped."""
         allowed, reason = self.engagement()
         stamp = controls.t_mono_ns or self._clock()
+        if self.read_only:
+            return Controls(engaged=False, t_mono_ns=stamp)
         steer, throttle = controls.steer, controls.throttle
         finite = math.isfinite(steer) and math.isfinite(throttle)
         in_range = finite and -1.0 <= steer <= 1.0 and -1.0 <= throttle <= 1.0
@@ -546,7 +552,9 @@ class VehicleLink(MissionSide, GroundStationSide):
         return sent
 
     def release(self) -> None:
-        """Hand the steering and throttle channels back to the radio now."""
+        """Hand the steering and throttle channels back to the radio now (a read-only link never took them)."""
+        if self.read_only:
+            return
         self._send_release()
         self._announce(False, "released by the companion")
         self._last_sent = Controls(t_mono_ns=self._clock())

@@ -15,6 +15,7 @@ import json
 import logging
 import signal
 import sys
+from pathlib import Path
 from typing import Any, List, Optional
 
 from inference.cliutil import add_config_args, run_cli, setup_logging
@@ -32,7 +33,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-fps", type=float, help="pace a video file or image folder at this rate")
     p.add_argument("--route", help="autopilot (the mission on the Pixhawk) or a route file (.waypoints, .plan, .geojson, .csv)")
     p.add_argument("--command", help="fixed high-level command instead of a route (FOLLOW, LEFT, RIGHT, STRAIGHT)")
-    p.add_argument("--record", metavar="DIR", help="record frames + labels for fine-tuning into DIR")
+    p.add_argument("--record", metavar="DIR", help="record frames + labels for fine-tuning into DIR (and what a "
+                   "replay needs: replay.jsonl, replay_frames/)")
+    p.add_argument("--shadow", action="store_true",
+                   help="the policy runs on the live camera and route while the human drives by radio; nothing is "
+                        "sent; the agreement report goes to the --record run's shadow/ folder")
+    p.add_argument("--replay", metavar="RUN", help="re-run a recorded run (drive --record) through the same loop with no "
+                   "link: the same model must reproduce its controls; --model M shows where M differs on it")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--tlog", metavar="FILE", help="write the MAVLink stream to a .tlog")
     p.add_argument("--dry-run", action="store_true", help="no MAVLink: print the controls it would send")
@@ -98,12 +105,48 @@ def _route_source(args: argparse.Namespace, cfg: VehicleConfig, link: Any, polic
     return None  # record-only: no command labels unless a route is given
 
 
+def replay(args: argparse.Namespace) -> int:
+    """``drive --replay RUN [--model M] [--out DIR]``: 0 when the run's own model reproduces it exactly, or when
+    another model was compared; 1 when the run's own model does not reproduce it."""
+    from inference.replay import read_run, replay_run
+
+    run = read_run(args.replay)
+    other = bool(args.model) and not _same_file(args.model, run.model)
+    report = replay_run(args.replay, args.model or None)
+    print(report.text(), flush=True)
+    if args.out:
+        out = Path(args.out).expanduser()
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "replay.json").write_text(json.dumps(report.to_json(), indent=1) + "\n", encoding="utf-8")
+    if report.exact or other:
+        return 0
+    print("drive: replay with the run's own model differs from the recording on %d of %d steps (another machine's "
+          "execution provider or library versions?)" % (report.steps - report.identical, report.steps),
+          file=sys.stderr)
+    return 1
+
+
+def _same_file(a: str, b: str) -> bool:
+    import hashlib
+
+    try:
+        digest = [hashlib.sha256(Path(p).expanduser().read_bytes()).hexdigest() for p in (a, b)]
+    except OSError:
+        return False
+    return digest[0] == digest[1]
+
+
 def drive(args: argparse.Namespace, cfg: VehicleConfig) -> int:
     """The drive on the truck (or against any autopilot link): model, camera, route, link, loop."""
     from inference.realtime import enter_realtime
 
+    if args.replay:
+        return replay(args)
     if not args.model and not args.record:
         raise UserError("nothing to do: give --model M.onnx to drive, --record DIR to record, or both")
+    if args.shadow and not (args.model and args.record):
+        raise UserError("drive --shadow needs --model M.onnx (what shadows) and --record DIR (where the report, "
+                        "the frames and the human's labels go)")
 
     # Before the model session, the camera and the link start their threads: they inherit it.
     sched = enter_realtime(cfg.loop.realtime_priority)
@@ -132,8 +175,9 @@ def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int
     else:
         from firmware_bridge.link import VehicleLink
 
-        link = VehicleLink(cfg.link, cfg.channels)
+        link = VehicleLink(cfg.link, cfg.channels, read_only=args.shadow)
     recorder = None
+    observers: List[Any] = []
     loop = None
     view = None
     old_handlers = {}
@@ -150,12 +194,20 @@ def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int
                 # The step log (raw prediction, applied and sent controls) belongs with the frames it explains.
                 step_log = str(recorder.path / "drive.jsonl")
                 cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, run_log=step_log))
+            from inference.replay import ReplayLog
+
+            model_path = str(Path(args.model).expanduser().resolve()) if args.model else ""
+            observers.append(ReplayLog(recorder.path, cfg, model=model_path, route=extra["route"]))
+            if args.shadow:
+                from inference.shadow import ShadowReport
+
+                observers.append(ShadowReport(recorder.path / "shadow", cfg, model=model_path))
         from inference.web import start_live_view
 
         view = start_live_view(args.web, cfg, route)
         loop = DriveLoop(camera, policy, route, link, config=cfg, recorder=recorder,
                          status=lambda line: print("drive: " + line, file=sys.stderr, flush=True),
-                         observers=[view] if view is not None else [])
+                         observers=observers + ([view] if view is not None else []), shadow=args.shadow)
 
         def on_signal(signum, _frame):
             loop.stop(f"signal {signal.Signals(signum).name}")
@@ -185,8 +237,11 @@ def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int
             view.close()
         if loop is not None:
             loop.finish()
-        elif recorder is not None:
-            recorder.close()
+        else:
+            for obs in observers:
+                obs.close()
+            if recorder is not None:
+                recorder.close()
         camera.close()
         if not args.dry_run:
             if cfg.loop.disarm_on_exit:

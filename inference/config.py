@@ -315,6 +315,15 @@ def apply_overrides(data: Dict[str, Any], overrides: Iterable[str]) -> Dict[str,
     return data
 
 
+def config_from_dict(data: Mapping[str, Any], where: str) -> VehicleConfig:
+    """A ``VehicleConfig`` from what ``to_dict`` wrote (a recorded run's), checked as a TOML file is."""
+    cfg = build(VehicleConfig, data, where)
+    problem = channel_problem(cfg.channels) or link_problem(cfg.link)
+    if problem is not None:
+        raise UserError("%s: %s: %s" % (where, problem[0], problem[1]))
+    return cfg
+
+
 def load_vehicle_config(path: Optional[str] = None, overrides: Iterable[str] = ()) -> VehicleConfig:
     """Load ``path`` (a file or a shipped vehicle name; None = defaults) and apply ``--set`` overrides."""
     data: Dict[str, Any] = {}

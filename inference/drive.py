@@ -80,6 +80,10 @@ class StepResult:
     # reproduces the step's timing from them).
     t_send_ns: int = 0
     t_sent_ns: int = 0
+    camera_stalled: bool = False  # what the camera said this step (camera.stalled())
+    # The link's gate this step: whether controls could go out, and why not (recorded for a replay).
+    gate_open: bool = False
+    gate_reason: str = ""
 
 
 @dataclass(frozen=True)
@@ -194,6 +198,7 @@ class DriveLoop:
         self.stop_reason = ""
         self._previous = NEUTRAL  # what the steer rate limit starts from (the applied controls, last step)
         self._sent_last = NEUTRAL  # what really went out last step (the truck answers that)
+        self._camera_stalled = False
         self._prev_step_ns = 0
         self._last_frame_id = -1
         self._t0_ns = 0
@@ -213,7 +218,10 @@ class DriveLoop:
         self._stop.set()
 
     def fail_safe(self) -> None:
-        """Neutral, then release: each guarded so one failing does not skip the other."""
+        """Neutral, then release: each guarded so one failing does not skip the other (in shadow mode nothing
+        was ever sent, so nothing is)."""
+        if self.shadow:
+            return
         for what, fn in (("send neutral", lambda: self.link.send_controls(NEUTRAL)), ("release", self.link.release)):
             try:
                 fn()
@@ -239,6 +247,7 @@ class DriveLoop:
         timings: Dict[str, float] = {}
         frame, tel, now, dt_s = self._sense()
         new_frame, stalled, inputs = self._freshness(frame, tel, now, dt_s, timings)
+        camera_stalled = self._camera_stalled
         reason, cause = self._hold_reason(frame, stalled, inputs, now, tel, dt_s)
         cmd = self.route.command(tel, now) if self.route is not None else None
         stop = bool(cmd is not None and (cmd.stop or cmd.goal_reached))
@@ -260,14 +269,16 @@ class DriveLoop:
         applied, reason, cause, t_send = self._at_send(applied, reason, cause, frame if ran else None, inputs, now,
                                                        dt_s, timings)
         sent, t_sent = self._send(applied, frame if new_frame and pred is not None else None, timings)
+        gate = (True, "") if sent.engaged else self._refusal()
         if applied.engaged and not sent.engaged and not reason:
-            reason = self._refusal()
+            reason = gate[1]
         timings["step"] = time.perf_counter() - t_start
         result = StepResult(t_mono_ns=now, frame_id=frame.frame_id if frame is not None else -1, new_frame=new_frame,
                             frame_age_s=timings["frame_age"], telemetry_age_s=inputs.telemetry_age_s, command=cmd,
                             prediction=pred, requested=requested, applied=applied, sent=sent, reason=reason,
                             cause=cause, fired=self.post.fired if pred is not None else (), stop=stop,
-                            timings_s=timings, policy_ran=ran, t_send_ns=t_send, t_sent_ns=t_sent)
+                            timings_s=timings, policy_ran=ran, t_send_ns=t_send, t_sent_ns=t_sent,
+                            camera_stalled=camera_stalled, gate_open=gate[0], gate_reason=gate[1])
         self._log(result, tel, frame)
         if frame is not None:
             self._last_frame_id = frame.frame_id
@@ -291,7 +302,8 @@ class DriveLoop:
         """(new frame, camera stalled, what the safety layer judges this step by)."""
         frame_age = (now - frame.t_mono_ns) / 1e9 if frame is not None else math.inf
         new_frame = frame is not None and frame.frame_id != self._last_frame_id
-        stalled = bool(self.camera.stalled()) or frame is None
+        self._camera_stalled = bool(self.camera.stalled())
+        stalled = self._camera_stalled or frame is None
         speed = tel.ground_speed_mps
         self._speed_mps = float(speed) if math.isfinite(speed) else float("nan")
         self._step_times.append(now)
@@ -423,15 +435,16 @@ class DriveLoop:
             timings["latency"] = (t_sent - timed_frame.t_mono_ns) / 1e9  # capture -> MAVLink bytes written
         return sent, t_sent
 
-    def _refusal(self) -> str:
-        """Why the link released what the loop would have sent (armed, mode, switch, link), in words."""
+    def _refusal(self) -> Tuple[bool, str]:
+        """The link's gate on a step where nothing went out: (open, why not in words: armed, mode, switch,
+        link). Open with nothing sent means the loop itself chose neutral."""
         if self.shadow:
-            return "shadow mode: the human drives, nothing is sent"
+            return False, "shadow mode: the human drives, nothing is sent"
         try:
-            return self.link.engagement()[1]
+            return self.link.engagement()
         except Exception:  # noqa: BLE001 - a reason for the status line must never fail the step
             log.debug("engagement() failed", exc_info=True)
-            return "released by the link"
+            return False, "released by the link"
 
     def _check_camera_alive(self, frame: Optional[Frame], now: int) -> None:
         """A stalled camera is neutral; one that can never deliver (``camera.error``) or is dead for
@@ -539,7 +552,8 @@ class DriveLoop:
             return
         self._finished = True
         try:
-            self.link.release()
+            if not self.shadow:
+                self.link.release()
         except Exception:  # noqa: BLE001 - still close the files
             log.exception("release at finish failed")
         for obs in self.observers:

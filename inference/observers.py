@@ -159,7 +159,10 @@ class Recorder:
                        command=int(r.command.code) if r.command is not None and r.command.valid else None,
                        lat_deg=tel.lat_deg if fix else float("nan"), lon_deg=tel.lon_deg if fix else float("nan"),
                        course_deg=tel.course_deg, source=source, intervention=self._intervening and not driving)
-        self.writer.write(frame.image, row)
+        if frame.encoded is not None:  # an MJPEG stream's JPEG: kept as it came, no second lossy encode
+            self.writer.write_jpeg(frame.encoded, row)
+        else:
+            self.writer.write(frame.image, row)
         self._last_id = frame.frame_id
 
     def close(self) -> None:

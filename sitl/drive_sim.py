@@ -28,7 +28,7 @@ from typing import Any, Dict, List, Optional, Tuple
 import numpy as np
 
 from firmware_bridge.errors import UserError
-from inference.config import VehicleConfig
+from inference.config import VehicleConfig, to_dict
 from inference.types import CommandCode
 
 log = logging.getLogger(__name__)
@@ -305,7 +305,7 @@ def main(args: Any, cfg: VehicleConfig) -> int:
         cfg, link=dataclasses.replace(cfg.link, connection="udp:127.0.0.1:%d" % mav_port),
         camera=dataclasses.replace(cfg.camera, source="http://127.0.0.1:%d/stream.mjpg" % cam_port),
         loop=dataclasses.replace(cfg.loop, run_log=str(out / "drive.jsonl")))
-    link = camera = loop = view = None
+    link = camera = loop = view = recorder = None
     summary_in: Dict[str, Any] = {"town": town, "weather": weather, "route": route_name, "model": str(model),
                                   "goal_reached": False}
     t_start = time.monotonic()
@@ -331,9 +331,20 @@ def main(args: Any, cfg: VehicleConfig) -> int:
         from inference.web import start_live_view
 
         view = start_live_view(getattr(args, "web", None) or "127.0.0.1:0", cfg, route, map_dir=out)
-        loop = DriveLoop(camera, policy, route, link, config=cfg,
+        observers: List[Any] = []
+        if args.record:
+            # --record DIR: the frames, the labels (the policy's, as it drives) and what a replay needs
+            # (drive --replay DIR/run_NNN reproduces this run's controls and reasons).
+            from inference.recording import RunWriter
+            from inference.replay import ReplayLog
+
+            recorder = RunWriter(args.record, camera=to_dict(cfg.camera), vehicle=cfg.name,
+                                 extra_meta={"model": str(model.resolve()), "route": "autopilot", "sim": True})
+            observers.append(ReplayLog(recorder.path, cfg, model=str(model.resolve()), route="autopilot"))
+            print("drive --sim: recording to %s" % recorder.path, file=sys.stderr)
+        loop = DriveLoop(camera, policy, route, link, config=cfg, recorder=recorder,
                          status=lambda line: print("drive: " + line, file=sys.stderr, flush=True),
-                         observers=[view] if view is not None else [])
+                         observers=observers + ([view] if view is not None else []))
         summary = loop.run(duration_s=duration_s)
         summary_in.update({"reason": summary.reason, "overruns": summary.overruns,
                            "duration_s": round(summary.duration_s, 2),
@@ -344,6 +355,8 @@ def main(args: Any, cfg: VehicleConfig) -> int:
             view.close()
         if loop is not None:
             loop.finish()
+        elif recorder is not None:
+            recorder.close()
         if link is not None:
             try:
                 link.arm(False)
