@@ -28,6 +28,24 @@ def test_drive_sim_runs_and_reports(root, tmp_path):
     assert "uploaded" in r.stderr and "ENGAGED" in r.stderr
 
 
+def test_a_recorded_drive_sim_run_replays_exactly(root, tmp_path):
+    """Issue 32: drive --sim --record, then drive --replay: the bundled model, real time, the real MJPEG camera
+    and MAVLink link; the replay reproduces every step's controls and reasons with no link."""
+    rec = tmp_path / "rec"
+    r = subprocess.run([sys.executable, "-m", "branchpilot.drive", "--sim", "--duration", "8", "--web", "off",
+                        "--record", str(rec), "--out", str(tmp_path / "report")],
+                       capture_output=True, text=True, timeout=240, cwd=root)
+    assert r.returncode == 1, r.stderr[-2000:]  # the goal is further than 8 s away
+    steps = sum(1 for _ in (rec / "replay.jsonl").open()) - 1
+    assert steps > 100
+    frames = list((rec / "replay_frames").iterdir())
+    assert frames and all(f.suffix == ".jpg" for f in frames)  # the stream's own JPEGs, not re-encoded
+    r = subprocess.run([sys.executable, "-m", "branchpilot.drive", "--replay", str(rec)], capture_output=True,
+                       text=True, timeout=120, cwd=root)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "%d steps, %d identical to the recording" % (steps, steps) in r.stdout
+
+
 def test_drive_sim_refuses_to_overwrite_and_names_missing_model(root, tmp_path):
     r = subprocess.run([sys.executable, "-m", "branchpilot.drive", "--sim", "--model", str(tmp_path / "nope.onnx")],
                        capture_output=True, text=True, timeout=60, cwd=root)
