@@ -4,9 +4,18 @@
   finetune --data real_runs/ --init model.onnx --out ft/      # fine-tune (lower LR, fewer epochs)
   torchrun --nproc_per_node 2 -m finetune --data ... --out ...   # DistributedDataParallel, gloo on CPU
 
-Reads top to bottom: defaults with their reasons, data, model, loop, outputs. One process per rank under
-torchrun; every rank holds the whole (preloaded) data set and trains on its shard of each epoch; validation
-sums are all-reduced so every rank takes the same early-stopping decision; rank 0 writes the outputs.
+  finetune --resume ft/                                       # go on from ft/resume.pt after a kill
+
+The file reads top to bottom: the settings (``TrainConfig``, each default with its reason; the scratch and
+fine-tuning defaults in finetune/options.py), the building blocks (distributed helpers, model loading and
+freezing, the dataset, evaluation, outputs, the resume checkpoint), then ``train()``, which runs the job's
+stages in order -- ``start_job`` (settings, --out, seeds), ``prepare_model``, ``prepare_data`` (split, load,
+rehearsal, term mask), ``measure_before``, ``TrainingLoop`` (epochs, validation, best epoch, checkpoints)
+and ``finish`` (export, --check-sim, report) -- each defined right after it in that order.
+
+One process per rank under torchrun; each rank holds its share of the runs (all frames under a block
+split) and trains on its shard of each epoch; validation sums are all-reduced so every rank takes the same
+early-stopping decision; rank 0 writes the outputs.
 
 Perturbed rows (noise injection, Codevilla et al. 2017 section 5.1): the recorder stores the expert's
 *correction* as the steer label while the frame shows the car pushed off course by the injected noise. That
@@ -21,7 +30,7 @@ import math
 import os
 import random
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -30,9 +39,10 @@ import torch
 from torch import nn
 
 from finetune import rehearse as rehearsal
+from finetune import simcheck
 from finetune.augment import augment, build_augmenter
 from finetune.data import DataSummary, FrameSet, combine_hashes, load_groups, scan_groups
-from finetune.loss import LOSS_KINDS, branch_masked_loss, select_branch, weights_named
+from finetune.loss import LOSS_KINDS, LossWeights, branch_masked_loss, select_branch, weights_named
 from finetune.options import FINETUNE, FREEZE_MODES, PERTURBED_MODES, PRECISIONS, RECIPES, SCRATCH
 from finetune.progress import Progress
 from finetune.sampling import (
@@ -48,6 +58,8 @@ from finetune.stream import is_streamed, stream_order
 from inference.errors import UserError
 from inference.metadata import ModelMetadata
 from inference.types import CommandCode
+from models.checkpoint import load_checkpoint, save_checkpoint
+from models.registry import arch_of, build_model, config_of
 
 log = logging.getLogger(__name__)
 
@@ -251,8 +263,6 @@ def load_init(cfg: TrainConfig) -> Tuple[nn.Module, str, Optional[ModelMetadata]
     if bool(cfg.init) == bool(cfg.arch):
         raise UserError("give exactly one of --init MODEL (.onnx or .pt) and --arch NAME")
     if cfg.arch:
-        from models.registry import build_model
-
         overrides = dict(cfg.arch_overrides)
         overrides.setdefault("width", cfg.width)
         module = build_model(cfg.arch, **overrides)
@@ -272,8 +282,6 @@ def load_init(cfg: TrainConfig) -> Tuple[nn.Module, str, Optional[ModelMetadata]
         module, meta = load_from_onnx(path)
         return with_regularisation(module, cfg.arch_overrides), str(path), meta
     if path.suffix.lower() in (".pt", ".pth"):
-        from models.checkpoint import load_checkpoint
-
         module, _ = load_checkpoint(path)
         return with_regularisation(module, cfg.arch_overrides), str(path), None
     raise UserError("--init %s: expected a .onnx or .pt file" % path)
@@ -291,8 +299,6 @@ def copy_matching_weights(module: nn.Module, source: str) -> str:
 
         donor = load_from_onnx(path)[0]
     elif path.suffix.lower() in (".pt", ".pth"):
-        from models.checkpoint import load_checkpoint
-
         donor = load_checkpoint(path)[0]
     else:
         raise UserError("--init-weights %s: expected a .onnx or .pt file" % path)
@@ -345,8 +351,6 @@ def with_regularisation(module: nn.Module, overrides: Tuple[Tuple[str, Any], ...
     is rebuilt with the new dropout and the same weights."""
     if not overrides:
         return module
-    from models.registry import build_model, config_of
-
     bad = [k for k, _ in overrides if not k.endswith("dropout")]
     if bad:
         raise UserError("--arch-set %s with --init: only dropout settings can change when fine-tuning "
@@ -765,8 +769,6 @@ def write_report(out: Path, report: Dict[str, Any]) -> None:
                                                                    r["after"]["speed_mae_mps"])]
     lines += _rehearsal_lines(r)
     if r.get("sim_check"):
-        from finetune import simcheck
-
         lines += simcheck.report_lines(r["sim_check"])
     lines += ["", "## Data", ""] + ["- train: " + x for x in r["train_lines"]] + \
         ["- validation: " + x for x in r["val_lines"]]
@@ -812,8 +814,6 @@ def check_sim(cfg: TrainConfig, module: nn.Module, init_state, best_state, new_r
               out: Path) -> Dict[str, Any]:
     """``--check-sim``: ``sitl bench`` (a child process) of the initial and the fine-tuned model. The initial
     model is the --init file when it is ONNX, else its weights are exported to ``out/sim_init.onnx``."""
-    from finetune import simcheck
-
     old_vehicle = reh.manifest.get("vehicle", "") if reh is not None else ""
     plan = simcheck.plan([r for r in new_runs if Path(r).is_dir()], old_vehicle, cfg.check_sim_vehicle,
                          cfg.check_sim_weathers, cfg.check_sim_episodes)
@@ -993,7 +993,7 @@ def resume_conflicts(cfg: TrainConfig, doc: Dict[str, Any]) -> List[Tuple[str, A
     return out
 
 
-# -- training --------------------------------------------------------------------------------------------------
+# -- threads and optimizer -----------------------------------------------------------------------------------
 
 def thread_choices(threads: int, world: int) -> List[int]:
     """``--threads``: N > 0 fixed; 0 = the cores per rank; -1 (auto) = ThreadTuner over cores, cores/2, 1."""
@@ -1014,6 +1014,10 @@ def make_adam(params: List[nn.Parameter], lr: float) -> torch.optim.Optimizer:
         return torch.optim.Adam(params, lr=lr)
 
 
+# -- training --------------------------------------------------------------------------------------------------
+# train() is the job in five named stages, each a function below it in the order it runs: start (settings,
+# output folder, seeds), model, data, the model before training, the loop, the outputs.
+
 def train(cfg: TrainConfig, resume: Optional[Dict[str, Any]] = None,
           command_line: Sequence[str] = ()) -> Dict[str, Any]:
     """Run the whole job; returns the report dict (also written to ``cfg.out`` on rank 0).
@@ -1021,10 +1025,60 @@ def train(cfg: TrainConfig, resume: Optional[Dict[str, Any]] = None,
     ``resume``: the run's checkpoint (``load_resume(cfg.out)``); training goes on from it exactly where it
     stopped, and ``cfg`` must be the run's own (``resumed_config``; RESUME_MAY_CHANGE aside). ``command_line``
     is recorded in the checkpoint beside the config."""
+    job = start_job(cfg, resume, command_line)
+    model = prepare_model(job)
+    data = prepare_data(job, model, resume)
+    base = measure_before(job, model, data, resume)
+    loop = TrainingLoop(job, model, data, base)
+    if resume is not None:
+        loop.restore(resume)
+    loop.run()
+    report = finish(job, model, data, base, loop)
+    job.dist.barrier()
+    return report
+
+
+# ---- start: settings, output folder, seeds
+
+@dataclass
+class Job:
+    """The run's settings and what every stage shares: the process group, the output folder, the seeded
+    epoch-order stream, the thread tuner and the timing totals."""
+
+    cfg: TrainConfig  # resolved: the recipe's defaults filled in (and the architecture's loss, see prepare_model)
+    cfg_in: TrainConfig  # as given: what a resumed run is compared with and restarted from
+    dist: Dist
+    out: Path
+    weights: LossWeights
+    tuner: "ThreadTuner"
+    rng: np.random.Generator  # each epoch's order (and the streamed reordering)
+    precision_why: str
+    command_line: Tuple[str, ...]
+    t_start: float
+    timing: Dict[str, float] = field(default_factory=lambda: {
+        "load_s": 0.0, "batch_wait_s": 0.0, "step_s": 0.0, "eval_s": 0.0, "export_s": 0.0})
+
+
+def start_job(cfg: TrainConfig, resume: Optional[Dict[str, Any]], command_line: Sequence[str]) -> Job:
+    """Check the settings (and that a resumed run is resumed as it started), claim --out, seed torch."""
     t_start = time.perf_counter()
     precision_why = resolve_precision(cfg.precision)[1]
     cfg_in, cfg = cfg, cfg.resolved()
     dist_ = init_distributed()
+    check_settings(cfg)
+    if resume is not None:
+        check_resumable(cfg_in, cfg, resume, dist_)
+    out = check_out_dir(cfg, resuming=resume is not None)
+    dist_.barrier()  # every rank has checked --out before rank 0 creates it
+    weights = weights_named(cfg.loss_weights)
+    tuner = ThreadTuner(thread_choices(cfg.threads, dist_.world))
+    torch.set_num_threads(tuner.next())
+    torch.manual_seed(cfg.seed)  # before the model is built: a scratch model's initial weights come from it
+    return Job(cfg, cfg_in, dist_, out, weights, tuner, np.random.default_rng(cfg.seed), precision_why,
+               tuple(command_line), t_start)
+
+
+def check_settings(cfg: TrainConfig) -> None:
     for name, value, allowed in (("--perturbed", cfg.perturbed, PERTURBED_MODES),
                                  ("--freeze", cfg.freeze, FREEZE_MODES), ("--precision", cfg.precision, PRECISIONS),
                                  ("--loss", cfg.loss, LOSS_KINDS), ("--batching", cfg.batching, BATCHINGS)):
@@ -1032,117 +1086,106 @@ def train(cfg: TrainConfig, resume: Optional[Dict[str, Any]] = None,
             raise UserError("unknown %s %r: use one of %s" % (name, value, ", ".join(allowed)))
     if not cfg.epochs >= 1 or not cfg.batch_size >= 1 or not cfg.lr > 0:
         raise UserError("--epochs, --batch-size and --lr must be positive")
-    if resume is not None:
-        conflicts = resume_conflicts(cfg_in, resume)
-        if conflicts:
-            name, mine, theirs = conflicts[0]
-            raise UserError("--resume %s: %s %r differs from the run's %r: resume with the run's own settings, or "
-                            "start a new run with another --out" % (cfg.out, name, mine, theirs))
-        if resume["world"] != dist_.world:
-            raise UserError("--resume %s: the run trained on %d process(es), this is %d: resume it with the same "
-                            "torchrun --nproc_per_node" % (cfg.out, resume["world"], dist_.world))
-        if resume["resolved_config"]["precision"] != cfg.precision:
-            raise UserError("--resume %s: the run trained in %s, --precision %s gives %s on this CPU: resume on a "
-                            "machine like the first, or pass --precision %s when starting a run"
-                            % (cfg.out, resume["resolved_config"]["precision"], cfg_in.precision, cfg.precision,
-                               resume["resolved_config"]["precision"]))
-    out = check_out_dir(cfg, resuming=resume is not None)
-    dist_.barrier()  # every rank has checked --out before rank 0 creates it
-    weights = weights_named(cfg.loss_weights)
-    tuner = ThreadTuner(thread_choices(cfg.threads, dist_.world))
-    torch.set_num_threads(tuner.next())
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
 
-    # ---- model
-    module, init_desc, init_meta = load_init(cfg)
-    if not cfg_in.loss:  # the recipe's loss depends on the architecture (thesis: MSE for SuperCam)
-        cfg = replace(cfg, loss=cfg_in.resolved(getattr(module, "arch", "")).loss)
+
+def check_resumable(cfg_in: TrainConfig, cfg: TrainConfig, resume: Dict[str, Any], dist_: Dist) -> None:
+    """The resumed run has the interrupted run's settings, process count and (resolved) precision."""
+    conflicts = resume_conflicts(cfg_in, resume)
+    if conflicts:
+        name, mine, theirs = conflicts[0]
+        raise UserError("--resume %s: %s %r differs from the run's %r: resume with the run's own settings, or "
+                        "start a new run with another --out" % (cfg.out, name, mine, theirs))
+    if resume["world"] != dist_.world:
+        raise UserError("--resume %s: the run trained on %d process(es), this is %d: resume it with the same "
+                        "torchrun --nproc_per_node" % (cfg.out, resume["world"], dist_.world))
+    if resume["resolved_config"]["precision"] != cfg.precision:
+        raise UserError("--resume %s: the run trained in %s, --precision %s gives %s on this CPU: resume on a "
+                        "machine like the first, or pass --precision %s when starting a run"
+                        % (cfg.out, resume["resolved_config"]["precision"], cfg_in.precision, cfg.precision,
+                           resume["resolved_config"]["precision"]))
+
+
+# ---- model
+
+@dataclass(frozen=True)
+class ModelPart:
+    module: nn.Module
+    init_desc: str  # where its weights came from (provenance)
+    meta: ModelMetadata  # what the exported model declares: the frames are prepared for it
+    frozen_names: List[str]
+    frozen: List[nn.Module]  # kept in eval mode while training (batch-norm statistics stay put)
+    trainable: List[nn.Parameter]
+
+
+def prepare_model(job: Job) -> ModelPart:
+    """The model to train (``--init`` file or ``--arch``), frozen as asked, in channels_last. Sets the
+    recipe's loss on ``job.cfg``, which depends on the architecture (thesis: MSE for SuperCam)."""
+    module, init_desc, init_meta = load_init(job.cfg)
+    if not job.cfg_in.loss:
+        job.cfg = replace(job.cfg, loss=job.cfg_in.resolved(getattr(module, "arch", "")).loss)
     # Frames are prepared the way the model on the truck declares (its own metadata when it is a file).
     meta = init_meta or model_metadata(module)
-    frozen_names = apply_freeze(module, cfg.freeze)
+    frozen_names = apply_freeze(module, job.cfg.freeze)
     frozen = frozen_modules(module)
     trainable = [p for p in module.parameters() if p.requires_grad]
     # NHWC activations and weights: oneDNN's direct (brgemm) convs, forward and backward, need no reorders
     # (fp32 conv time per step -37% measured, and the layout the AMX bf16 kernels take). The scaler's
     # movedim of the uint8 (B,H,W,3) batch already is a channels_last view. Back to NCHW before export.
     conv2d_channels_last(module)
+    return ModelPart(module, init_desc, meta, frozen_names, frozen, trainable)
 
-    # ---- data
-    # Whole runs/episodes are split first (from the row counts on disk, nothing decoded yet). Under torchrun
-    # each rank then decodes only its share of the training and validation runs, so memory scales with the
-    # ranks; a block split (one long run) needs the frames first, so there every rank holds all of them.
+
+# ---- data
+
+@dataclass(frozen=True)
+class DataPart:
+    """The training and validation frames, prepared for the model, and how they were chosen."""
+
+    train_set: FrameSet  # the new data (positions < n_new), then the rehearsal frames, if any
+    val_set: FrameSet
+    train_summary: DataSummary  # of the new data, over every rank's shard
+    val_summary: DataSummary
+    split_desc: str
+    data_hash: str
+    sharded: bool  # each rank holds only its share of the runs
+    n_new: int
+    new_runs: List[str]
+    reh: Optional[rehearsal.Rehearsal]
+    mixer: Optional[rehearsal.Mixer]  # draws each batch's rehearsal frames (None without rehearsal)
+    spacing: float  # sequence models' history spacing (s); 0 for single-frame models
+    bias_init: Dict[str, float]
+    steer_only: frozenset
+    augmenter: Any
+    samples: "Samples"
+    scaler: "Scaler"
+
+
+def prepare_data(job: Job, model: ModelPart, resume: Optional[Dict[str, Any]]) -> DataPart:
+    """Scan, split and load the runs; then rehearsal, sequence spacing, output biases, the term mask."""
+    cfg, dist_, meta = job.cfg, job.dist, model.meta
     t_data = time.perf_counter()
-    common = dict(on_bad=cfg.on_bad, crop=cfg.crop, include_policy=cfg.include_policy,
-                  max_memory_mb=cfg.max_memory_mb, stream=cfg.loader)
     refs = scan_groups(cfg.data, on_bad=cfg.on_bad)
     if not refs:
         raise UserError("no runs or CARLA files in %s: check --data" % ", ".join(cfg.data))
     steer_only = steer_only_runs(refs, cfg.steer_only) if cfg.steer_only else frozenset()
     sharded = dist_.world > 1 and not cfg.split_block
-    max_frames = cfg.max_frames // dist_.world if (cfg.max_frames and sharded) else cfg.max_frames
-    if cfg.val_data or not cfg.split_block:
-        if cfg.val_data:
-            train_refs, val_refs = refs, scan_groups(cfg.val_data, on_bad=cfg.on_bad)
-            split_desc = "--val-data %s" % ", ".join(cfg.val_data)
-        else:
-            held = set(split_units([r.rows for r in refs], cfg.val_fraction, cfg.seed))
-            train_refs = [r for i, r in enumerate(refs) if i not in held]
-            val_refs = [r for i, r in enumerate(refs) if i in held]
-            split_desc = "held out %s" % ", ".join(r.name for r in val_refs)
-        if sharded:
-            tshards = assign_shards([r.rows for r in train_refs], dist_.world)
-            if any(not sh for sh in tshards):
-                raise UserError("%d training runs/episodes for %d processes: use fewer processes (each trains on "
-                                "whole runs)" % (len(train_refs), dist_.world))
-            vshards = assign_shards([r.rows for r in val_refs], dist_.world)
-            train_refs = [train_refs[i] for i in tshards[dist_.rank]]
-            val_refs = [val_refs[i] for i in vshards[dist_.rank]]
-        train_set = load_groups(train_refs, meta, max_frames=max_frames, max_frames_by=cfg.max_frames_by, **common)
-        val_set = load_groups(val_refs, meta, allow_empty=sharded, **common)
-    else:
-        frames = load_groups(refs, meta, max_frames=max_frames, max_frames_by=cfg.max_frames_by, **common)
-        split = split_by_group(frames.group, frames.groups, cfg.val_fraction, cfg.seed,
-                               block_frames=cfg.split_block)
-        train_set, val_set = frames.subset(split.train), frames.subset(split.val)
-        split_desc = "held out %s%s" % (", ".join(split.val_units),
-                                        "; %d guard frames unused" % split.dropped if split.dropped else "")
+    train_set, val_set, split_desc = load_split(cfg, refs, meta, dist_, sharded)
     data_hash = combine_hashes(dist_.gather_hashes(train_set.group_hashes + val_set.group_hashes, sharded))
     if resume is not None and (resume["data_hash"] != data_hash or resume["split"] != split_desc):
         raise UserError("--resume %s: the data differ from the run's (hash %s, split %s; now %s, %s): resume with "
                         "the same data, or start a new run with another --out"
                         % (cfg.out, resume["data_hash"][:12], resume["split"], data_hash[:12], split_desc))
-    timing = {"load_s": time.perf_counter() - t_data, "batch_wait_s": 0.0, "step_s": 0.0, "eval_s": 0.0,
-              "export_s": 0.0}
+    job.timing["load_s"] = time.perf_counter() - t_data
     train_summary = global_summary(train_set.summary, dist_, sharded)
     val_summary = global_summary(val_set.summary, dist_, sharded)
     if cfg.perturbed == "drop":
         train_set = train_set.subset(np.flatnonzero(~train_set.perturbed))
-    # Rehearsal: the original data's frames follow the new ones in one FrameSet (positions >= n_new).
-    reh = None
-    reh_path = rehearsal.resolve(cfg.rehearse, cfg.init)
     n_new = len(train_set)
-    new_runs = [g for g in train_set.groups]
-    if reh_path is not None and cfg.rehearse_ratio > 0 and is_streamed(train_set):
-        # Rehearsal concatenates preloaded frame arrays; a streamed set has none in memory.
-        if cfg.rehearse != "auto":
-            raise UserError("--rehearse: the new data is streamed (larger than --max-memory-mb %d): rehearsal needs "
-                            "it preloaded; raise --max-memory-mb or pass --loader preload, or --rehearse none"
-                            % cfg.max_memory_mb)
-        log.warning("rehearsal skipped: the new data is streamed (pass --loader preload to rehearse)")
-        reh_path = None
-    if reh_path is not None and cfg.rehearse_ratio > 0:
-        per_batch = rehearsal.rehearsal_count(cfg.batch_size, cfg.rehearse_ratio)
-        reh = rehearsal.load(reh_path, meta, seed=cfg.seed, val_fraction=cfg.val_fraction, on_bad=cfg.on_bad,
-                            max_memory_mb=cfg.max_memory_mb)
-        if cfg.perturbed == "drop":
-            reh = replace(reh, train=reh.train.subset(np.flatnonzero(~reh.train.perturbed)))
+    new_runs = list(train_set.groups)
+    reh, mixer = load_rehearsal(cfg, meta, train_set)
+    if reh is not None:  # the original data's frames follow the new ones in one FrameSet (positions >= n_new)
         train_set = rehearsal.concat([train_set, reh.train])
-        mixer = rehearsal.Mixer(reh.train.command, n_new, per_batch, np.random.default_rng(cfg.seed + 7))
-        log.info("rehearsing %s: %d of every %d frames per batch, %d frames (%s)%s", reh.source, per_batch,
-                 cfg.batch_size, len(reh.train), ", ".join("%s %d" % kv for kv in reh.train.summary.per_command.items()),
-                 "; held out %d" % len(reh.val) if reh.val is not None else "; no held-out original data")
-    spacing = resolve_spacing(module, train_set, cfg.frame_spacing_s, cfg.finetuning)
+    spacing = resolve_spacing(model.module, train_set, cfg.frame_spacing_s, cfg.finetuning)
     if spacing:
         log.info("sequence history: %d frames %.3f s apart (exported as frame_spacing_s)", meta.sequence_length,
                  spacing)
@@ -1150,7 +1193,7 @@ def train(cfg: TrainConfig, resume: Optional[Dict[str, Any]] = None,
     if cfg.arch and not cfg.init_weights:
         # Under torchrun each rank computes them from its shard; DistributedDataParallel then broadcasts rank
         # 0's weights, so every rank starts from the same model.
-        bias_init = init_output_biases(module, train_set, meta.speed_norm_mps)
+        bias_init = init_output_biases(model.module, train_set, meta.speed_norm_mps)
         log.info("output biases initialised to the training means %s", bias_init)
     term_mask = training_term_mask(train_set, cfg, steer_only)
     if steer_only:
@@ -1158,255 +1201,411 @@ def train(cfg: TrainConfig, resume: Optional[Dict[str, Any]] = None,
                  len(steer_only), int((term_mask[:, 1] == 0).sum()), len(term_mask), " ".join(cfg.steer_only))
     augmenter = build_augmenter(cfg.augment, seed=cfg.seed * 1000 + dist_.rank)
     samples = Samples(train_set, meta.sequence_length, augmenter, meta.channel_order == "RGB", term_mask, spacing)
-    scaler = Scaler(meta)
     if dist_.main:
         for line in train_summary.lines():
             log.info("train: %s", line)
         log.info("validation: %d frames (%s)", val_summary.frames, split_desc)
+    return DataPart(train_set, val_set, train_summary, val_summary, split_desc, data_hash, sharded, n_new,
+                    new_runs, reh, mixer, spacing, bias_init, steer_only, augmenter, samples, Scaler(meta))
 
-    # ---- before (a resumed run has it from its checkpoint: the initial model is gone from memory)
+
+def load_split(cfg: TrainConfig, refs: Sequence[Any], meta: ModelMetadata, dist_: Dist,
+               sharded: bool) -> Tuple[FrameSet, FrameSet, str]:
+    """(training frames, validation frames, how they were split).
+
+    Whole runs/episodes are split first (from the row counts on disk, nothing decoded yet). Under torchrun
+    each rank then decodes only its share of the training and validation runs, so memory scales with the
+    ranks; a block split (one long run) needs the frames first, so there every rank holds all of them."""
+    common = dict(on_bad=cfg.on_bad, crop=cfg.crop, include_policy=cfg.include_policy,
+                  max_memory_mb=cfg.max_memory_mb, stream=cfg.loader)
+    max_frames = cfg.max_frames // dist_.world if (cfg.max_frames and sharded) else cfg.max_frames
+    if cfg.split_block and not cfg.val_data:
+        frames = load_groups(refs, meta, max_frames=max_frames, max_frames_by=cfg.max_frames_by, **common)
+        split = split_by_group(frames.group, frames.groups, cfg.val_fraction, cfg.seed,
+                               block_frames=cfg.split_block)
+        split_desc = "held out %s%s" % (", ".join(split.val_units),
+                                        "; %d guard frames unused" % split.dropped if split.dropped else "")
+        return frames.subset(split.train), frames.subset(split.val), split_desc
+    train_refs, val_refs, split_desc = split_runs(cfg, refs)
+    if sharded:
+        train_refs, val_refs = shard_runs(train_refs, val_refs, dist_)
+    train_set = load_groups(train_refs, meta, max_frames=max_frames, max_frames_by=cfg.max_frames_by, **common)
+    val_set = load_groups(val_refs, meta, allow_empty=sharded, **common)
+    return train_set, val_set, split_desc
+
+
+def split_runs(cfg: TrainConfig, refs: Sequence[Any]) -> Tuple[List[Any], List[Any], str]:
+    """(training runs, validation runs, description): --val-data, or whole runs of --data held out."""
+    if cfg.val_data:
+        return list(refs), scan_groups(cfg.val_data, on_bad=cfg.on_bad), "--val-data %s" % ", ".join(cfg.val_data)
+    held = set(split_units([r.rows for r in refs], cfg.val_fraction, cfg.seed))
+    train_refs = [r for i, r in enumerate(refs) if i not in held]
+    val_refs = [r for i, r in enumerate(refs) if i in held]
+    return train_refs, val_refs, "held out %s" % ", ".join(r.name for r in val_refs)
+
+
+def shard_runs(train_refs: List[Any], val_refs: List[Any], dist_: Dist) -> Tuple[List[Any], List[Any]]:
+    """This rank's whole runs of each side, balanced by row count."""
+    tshards = assign_shards([r.rows for r in train_refs], dist_.world)
+    if any(not sh for sh in tshards):
+        raise UserError("%d training runs/episodes for %d processes: use fewer processes (each trains on "
+                        "whole runs)" % (len(train_refs), dist_.world))
+    vshards = assign_shards([r.rows for r in val_refs], dist_.world)
+    return [train_refs[i] for i in tshards[dist_.rank]], [val_refs[i] for i in vshards[dist_.rank]]
+
+
+def load_rehearsal(cfg: TrainConfig, meta: ModelMetadata, new: FrameSet) -> Tuple[Optional[rehearsal.Rehearsal],
+                                                                                  Optional[rehearsal.Mixer]]:
+    """The original data to mix into every batch (``--rehearse``) and the mixer that draws it, or (None, None)."""
+    reh_path = rehearsal.resolve(cfg.rehearse, cfg.init)
+    if reh_path is None or not cfg.rehearse_ratio > 0:
+        return None, None
+    if is_streamed(new):
+        # Rehearsal concatenates preloaded frame arrays; a streamed set has none in memory.
+        if cfg.rehearse != "auto":
+            raise UserError("--rehearse: the new data is streamed (larger than --max-memory-mb %d): rehearsal needs "
+                            "it preloaded; raise --max-memory-mb or pass --loader preload, or --rehearse none"
+                            % cfg.max_memory_mb)
+        log.warning("rehearsal skipped: the new data is streamed (pass --loader preload to rehearse)")
+        return None, None
+    per_batch = rehearsal.rehearsal_count(cfg.batch_size, cfg.rehearse_ratio)
+    reh = rehearsal.load(reh_path, meta, seed=cfg.seed, val_fraction=cfg.val_fraction, on_bad=cfg.on_bad,
+                         max_memory_mb=cfg.max_memory_mb)
+    if cfg.perturbed == "drop":
+        reh = replace(reh, train=reh.train.subset(np.flatnonzero(~reh.train.perturbed)))
+    mixer = rehearsal.Mixer(reh.train.command, len(new), per_batch, np.random.default_rng(cfg.seed + 7))
+    log.info("rehearsing %s: %d of every %d frames per batch, %d frames (%s)%s", reh.source, per_batch,
+             cfg.batch_size, len(reh.train), ", ".join("%s %d" % kv for kv in reh.train.summary.per_command.items()),
+             "; held out %d" % len(reh.val) if reh.val is not None else "; no held-out original data")
+    return reh, mixer
+
+
+# ---- before: the initial model on the held-out frames
+
+@dataclass(frozen=True)
+class Baseline:
+    before: Dict[str, Any]  # evaluate() of the initial model on the new validation frames
+    old_before: Optional[Dict[str, Any]]  # ... on held-out original data (rehearsal with a val/ set)
+    init_state: Optional[Dict[str, Any]]  # the initial weights, for --check-sim's "before" bench
+
+
+def evaluate_on(job: Job, model: ModelPart, data: DataPart,
+                original: bool) -> Tuple[Dict[str, Any], Optional[Dict[str, Any]]]:
+    """(the model now on the new validation frames, on held-out original data when ``original``, else None)."""
+    cfg, batch = job.cfg, max(job.cfg.batch_size, 64)
     t_eval = time.perf_counter()
+    new = evaluate(model.module, data.val_set, model.meta, job.weights, batch, job.dist, data.sharded, cfg.loss,
+                   data.spacing)
+    old = None
+    if original:
+        old = evaluate(model.module, data.reh.val, model.meta, job.weights, batch, job.dist, False, cfg.loss,
+                       data.spacing)
+    job.timing["eval_s"] += time.perf_counter() - t_eval
+    return new, old
+
+
+def measure_before(job: Job, model: ModelPart, data: DataPart, resume: Optional[Dict[str, Any]]) -> Baseline:
+    """The initial model's validation (a resumed run has it from its checkpoint: the initial model is gone)."""
     if resume is None:
-        before = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded, cfg.loss, spacing)
-        old_before = evaluate(module, reh.val, meta, weights, max(cfg.batch_size, 64), dist_, False, cfg.loss,
-                              spacing) if reh is not None and reh.val is not None else None
-        init_state = copy.deepcopy(module.state_dict()) if cfg.check_sim else None
+        before, old_before = evaluate_on(job, model, data, data.reh is not None and data.reh.val is not None)
+        base = Baseline(before, old_before, copy.deepcopy(model.module.state_dict()) if job.cfg.check_sim else None)
     else:
-        before, old_before, init_state = resume["before"], resume["old_before"], resume["init_state"]
-    timing["eval_s"] += time.perf_counter() - t_eval
-    log.info("validation loss before: %.4f%s", before["loss"],
-             "; on held-out original data %.4f" % old_before["loss"] if old_before else "")
+        base = Baseline(resume["before"], resume["old_before"], resume["init_state"])
+    log.info("validation loss before: %.4f%s", base.before["loss"],
+             "; on held-out original data %.4f" % base.old_before["loss"] if base.old_before else "")
+    return base
 
-    # ---- loop
-    net: nn.Module = module
-    if dist_.world > 1:
-        net = nn.parallel.DistributedDataParallel(module)
-    opt = make_adam(trainable, cfg.lr)
-    best = {"loss": math.inf, "epoch": 0, "state": copy.deepcopy(module.state_dict())}
-    history: List[Dict[str, Any]] = []
-    bad_epochs, stop_reason, trained_frames, train_time = 0, "epochs done", 0, 0.0
-    loader_gen = torch.Generator()
-    loader_gen.manual_seed(cfg.seed * 1000 + dist_.rank)
-    ckpt_path = out / "ckpt.pt"
-    if dist_.main:
-        out.mkdir(parents=True, exist_ok=True)
-    from models.checkpoint import save_checkpoint
-    from models.registry import arch_of, config_of
 
-    mixer_ = mixer if reh is not None else None
-    start_epoch, skip_steps, global_step, resumes = 1, 0, 0, []
-    if resume is not None:
-        module.load_state_dict(resume["model"])
-        opt.load_state_dict(resume["optimizer"])
-        best = dict(resume["best"])
-        history, bad_epochs, stop_reason = list(resume["history"]), resume["bad_epochs"], resume["stop_reason"]
-        trained_frames, train_time, global_step = resume["trained_frames"], resume["train_time"], resume["global_step"]
-        for k, v in resume["timing"].items():
-            if k != "load_s":
-                timing[k] = v
-        bias_init = resume["bias_init"]
-        mine = resume["per_rank"][dist_.rank]
+# ---- loop
+
+class TrainingLoop:
+    """Epochs of Adam steps over the training frames, validation after each, the best epoch kept
+    (``ckpt.pt``), the resume checkpoint written at each epoch's end (and every --checkpoint-every steps)."""
+
+    def __init__(self, job: Job, model: ModelPart, data: DataPart, base: Baseline) -> None:
+        self.job, self.model, self.data, self.base = job, model, data, base
+        cfg, dist_ = job.cfg, job.dist
+        self.net: nn.Module = model.module
+        if dist_.world > 1:
+            self.net = nn.parallel.DistributedDataParallel(model.module)
+        self.opt = make_adam(model.trainable, cfg.lr)
+        self.best: Dict[str, Any] = {"loss": math.inf, "epoch": 0, "state": copy.deepcopy(model.module.state_dict())}
+        self.history: List[Dict[str, Any]] = []
+        self.bad_epochs, self.stop_reason, self.trained_frames, self.train_time = 0, "epochs done", 0, 0.0
+        self.loader_gen = torch.Generator()
+        self.loader_gen.manual_seed(cfg.seed * 1000 + dist_.rank)
+        if dist_.main:
+            job.out.mkdir(parents=True, exist_ok=True)
+        self.start_epoch, self.skip_steps, self.global_step = 1, 0, 0
+        self.resumes: List[Dict[str, Any]] = []
+        self.bias_init = data.bias_init
+        self.mine: Dict[str, Any] = {}  # this rank's random streams from the resume checkpoint
+
+    # -- resume
+
+    def restore(self, resume: Dict[str, Any]) -> None:
+        """Go on from the checkpoint: weights, optimizer, bookkeeping, and the random streams where the epoch
+        (or the step within it) that comes next begins."""
+        cfg, timing = self.job.cfg, self.job.timing
+        self.model.module.load_state_dict(resume["model"])
+        self.opt.load_state_dict(resume["optimizer"])
+        self.best = dict(resume["best"])
+        self.history, self.bad_epochs, self.stop_reason = (list(resume["history"]), resume["bad_epochs"],
+                                                           resume["stop_reason"])
+        self.trained_frames, self.train_time = resume["trained_frames"], resume["train_time"]
+        self.global_step = resume["global_step"]
+        timing.update({k: v for k, v in resume["timing"].items() if k != "load_s"})
+        self.bias_init = resume["bias_init"]
+        self.mine = resume["per_rank"][self.job.dist.rank]
         if resume["loop_done"]:
-            start_epoch = cfg.epochs + 1
+            self.start_epoch = cfg.epochs + 1
         elif resume["step_in_epoch"]:  # mid-epoch: redraw the epoch's batches, skip those already trained
-            start_epoch, skip_steps = resume["epoch"], resume["step_in_epoch"]
+            self.start_epoch, self.skip_steps = resume["epoch"], resume["step_in_epoch"]
         else:
-            start_epoch = resume["epoch"] + 1
-            set_loop_rng_state(mine["loop"], rng, mixer_, loader_gen)
-            set_step_rng_state(mine["step"], augmenter)
-        resumes = list(resume["resumes"]) + [{"epoch": resume["epoch"], "step_in_epoch": resume["step_in_epoch"],
-                                              "global_step": global_step}]
-        log.info("resuming %s from epoch %d%s (global step %d)", out, resume["epoch"],
-                 ", step %d" % skip_steps if skip_steps else " (completed)", global_step)
-        if skip_steps and cfg.workers:
+            self.start_epoch = resume["epoch"] + 1
+            set_loop_rng_state(self.mine["loop"], self.job.rng, self.data.mixer, self.loader_gen)
+            set_step_rng_state(self.mine["step"], self.data.augmenter)
+        self.resumes = list(resume["resumes"]) + [{"epoch": resume["epoch"], "step_in_epoch": resume["step_in_epoch"],
+                                                   "global_step": self.global_step}]
+        log.info("resuming %s from epoch %d%s (global step %d)", self.job.out, resume["epoch"],
+                 ", step %d" % self.skip_steps if self.skip_steps else " (completed)", self.global_step)
+        if self.skip_steps and cfg.workers:
             log.warning("resuming mid-epoch with --workers %d: the rest of epoch %d is augmented differently from "
-                        "an uninterrupted run (the workers' random streams restart)", cfg.workers, start_epoch)
+                        "an uninterrupted run (the workers' random streams restart)", cfg.workers, self.start_epoch)
 
-    def checkpoint(epoch: int, step_in_epoch: int, loop_done: bool, epoch_start: Optional[Dict[str, Any]],
+    def checkpoint(self, epoch: int, step_in_epoch: int, loop_done: bool, epoch_start: Optional[Dict[str, Any]],
                    partial: Optional[Dict[str, float]]) -> None:
         """OUT/resume.pt, after a completed epoch (step_in_epoch 0) or after step_in_epoch steps of ``epoch``."""
-        state = {"loop": loop_rng_state(rng, mixer_, loader_gen), "step": step_rng_state(augmenter),
+        job, data = self.job, self.data
+        state = {"loop": loop_rng_state(job.rng, data.mixer, self.loader_gen), "step": step_rng_state(data.augmenter),
                  "epoch_start": epoch_start, "partial": partial}  # partial: this rank's sums of the epoch so far
-        states = dist_.gather_objects(state)
-        if not dist_.main:
+        states = job.dist.gather_objects(state)
+        if not job.dist.main:
             return
-        write_resume(out / RESUME_FILE, {
+        module = self.model.module
+        write_resume(job.out / RESUME_FILE, {
             "format": RESUME_FORMAT, "version": RESUME_VERSION, "arch": arch_of(module), "arch_config": config_of(module),
-            "config": asdict(cfg_in), "resolved_config": asdict(cfg), "command_line": list(command_line),
-            "cwd": os.getcwd(), "world": dist_.world, "data_hash": data_hash, "split": split_desc,
-            "train_groups": list(train_set.groups), "val_groups": list(val_set.groups),
-            "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step, "loop_done": loop_done,
-            "model": module.state_dict(), "optimizer": opt.state_dict(), "lr_scheduler": None,
-            "best": best, "history": history, "bad_epochs": bad_epochs, "stop_reason": stop_reason,
-            "trained_frames": trained_frames, "train_time": train_time, "timing": dict(timing), "per_rank": states,
-            "before": before, "old_before": old_before, "init_state": init_state, "bias_init": bias_init,
-            "resumes": resumes, "written_unix_s": time.time()})
+            "config": asdict(job.cfg_in), "resolved_config": asdict(job.cfg), "command_line": list(job.command_line),
+            "cwd": os.getcwd(), "world": job.dist.world, "data_hash": data.data_hash, "split": data.split_desc,
+            "train_groups": list(data.train_set.groups), "val_groups": list(data.val_set.groups),
+            "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": self.global_step, "loop_done": loop_done,
+            "model": module.state_dict(), "optimizer": self.opt.state_dict(), "lr_scheduler": None,
+            "best": self.best, "history": self.history, "bad_epochs": self.bad_epochs,
+            "stop_reason": self.stop_reason, "trained_frames": self.trained_frames, "train_time": self.train_time,
+            "timing": dict(job.timing), "per_rank": states, "before": self.base.before,
+            "old_before": self.base.old_before, "init_state": self.base.init_state, "bias_init": self.bias_init,
+            "resumes": self.resumes, "written_unix_s": time.time()})
 
-    for epoch in range(start_epoch, cfg.epochs + 1):
-        t0 = time.perf_counter()
-        if skip_steps and epoch == start_epoch:
-            set_loop_rng_state(mine["epoch_start"], rng, mixer_, loader_gen)
-        epoch_start = loop_rng_state(rng, mixer_, loader_gen) if cfg.checkpoint_every else None
+    # -- epochs
+
+    def run(self) -> None:
+        for epoch in range(self.start_epoch, self.job.cfg.epochs + 1):
+            if self.run_epoch(epoch):
+                break
+
+    def epoch_batches(self) -> List[List[int]]:
+        """The epoch's batches of positions into the training frames (this rank's, rehearsal frames added)."""
+        cfg, data, rng = self.job.cfg, self.data, self.job.rng
+        train_set, n_new = data.train_set, data.n_new
         order = epoch_order(train_set.command[:n_new], train_set.group[:n_new], cfg.balance, rng)
         if is_streamed(train_set):  # the same multiset, reordered so reads stay within a few files
             order = stream_order(order, train_set.images, rng)
-        if not sharded:
-            order = shard(order, dist_.rank, dist_.world)
+        if not data.sharded:
+            order = shard(order, self.job.dist.rank, self.job.dist.world)
         # batch norm cannot train on a single sample: make_batches drops a last batch of one
-        new_per_batch = cfg.batch_size - (mixer.per_batch if reh is not None else 0)
+        new_per_batch = cfg.batch_size - (data.mixer.per_batch if data.mixer is not None else 0)
         batches = make_batches(order, train_set.command, new_per_batch, cfg.batching)
-        if reh is not None:
-            batches = mixer.extend(batches, train_set.command if cfg.batching == "command" else None)
+        if data.mixer is not None:
+            batches = data.mixer.extend(batches, train_set.command if cfg.batching == "command" else None)
         # DDP needs the same number of steps on every rank (each step all-reduces the gradients).
-        batches = batches[:dist_.all_min(len(batches))]
-        total, count, done_steps = 0.0, 0, 0
-        if skip_steps and epoch == start_epoch:  # the batches trained before the checkpoint
-            batches, done_steps = batches[skip_steps:], skip_steps
-            set_step_rng_state(mine["step"], augmenter)
-            part = mine["partial"]
-            total, count, t0 = part["total"], int(part["count"]), t0 - part["epoch_s"]
+        return batches[:self.job.dist.all_min(len(batches))]
+
+    def run_epoch(self, epoch: int) -> bool:
+        """Train one epoch, validate, keep it if it is the best; True when training stops here."""
+        cfg, data, job = self.job.cfg, self.data, self.job
+        t0 = time.perf_counter()
+        resuming_here = bool(self.skip_steps) and epoch == self.start_epoch
+        if resuming_here:
+            set_loop_rng_state(self.mine["epoch_start"], job.rng, data.mixer, self.loader_gen)
+        epoch_start = loop_rng_state(job.rng, data.mixer, self.loader_gen) if cfg.checkpoint_every else None
+        batches = self.epoch_batches()
+        sums = [0.0, 0]  # this rank's loss x frames, frames
+        done_steps = 0
+        if resuming_here:  # the batches trained before the checkpoint
+            batches, done_steps = batches[self.skip_steps:], self.skip_steps
+            set_step_rng_state(self.mine["step"], data.augmenter)
+            part = self.mine["partial"]
+            sums, t0 = [part["total"], int(part["count"])], t0 - part["epoch_s"]
         n_steps = done_steps + len(batches)
-        loader = torch.utils.data.DataLoader(samples, batch_sampler=batches, num_workers=cfg.workers,
+        loader = torch.utils.data.DataLoader(data.samples, batch_sampler=batches, num_workers=cfg.workers,
                                              worker_init_fn=_worker_init if cfg.workers else None,
-                                             generator=loader_gen)
-        set_train(module, frozen)
-        bar = Progress(loader, len(batches), "epoch %d/%d" % (epoch, cfg.epochs), cfg.progress and dist_.main,
+                                             generator=self.loader_gen)
+        set_train(self.model.module, self.model.frozen)
+        bar = Progress(loader, len(batches), "epoch %d/%d" % (epoch, cfg.epochs), cfg.progress and job.dist.main,
                        unit="batch")  # a live bar on a terminal, plain lines in a log
         t_fetch = time.perf_counter()
         for img, ctl, spd, cmd, tmask in bar:
             t_step = time.perf_counter()
-            timing["batch_wait_s"] += t_step - t_fetch
-            threads = tuner.next()
+            job.timing["batch_wait_s"] += t_step - t_fetch
+            threads = job.tuner.next()
             if threads != torch.get_num_threads():
                 torch.set_num_threads(threads)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
-                _, branches, speed_pred = net(scaler(img), spd.view(-1, 1), cmd)  # (B,3) (B,4,3) (B,1)
-            out_l = branch_masked_loss(branches.float(), speed_pred.float(), ctl, spd, cmd, weights,
-                                       meta.speed_norm_mps, tmask, cfg.loss)
-            opt.zero_grad(set_to_none=True)
-            out_l["loss"].backward()
-            opt.step()
-            total += float(out_l["loss"].detach()) * len(cmd)
-            count += len(cmd)
+            loss = self.step(img, ctl, spd, cmd, tmask)
+            sums = [sums[0] + loss * len(cmd), sums[1] + len(cmd)]
             t_fetch = time.perf_counter()
-            timing["step_s"] += t_fetch - t_step
-            tuner.record(threads, (t_fetch - t_step) / len(cmd))
-            bar.set_postfix(loss="%.4f" % (total / max(count, 1)))
+            job.timing["step_s"] += t_fetch - t_step
+            job.tuner.record(threads, (t_fetch - t_step) / len(cmd))
+            bar.set_postfix(loss="%.4f" % (sums[0] / max(sums[1], 1)))
             done_steps += 1
-            global_step += 1
-            if cfg.checkpoint_every and global_step % cfg.checkpoint_every == 0 and done_steps < n_steps:
-                checkpoint(epoch, done_steps, False, epoch_start,
-                           {"total": total, "count": count, "epoch_s": time.perf_counter() - t0})
+            self.global_step += 1
+            if cfg.checkpoint_every and self.global_step % cfg.checkpoint_every == 0 and done_steps < n_steps:
+                self.checkpoint(epoch, done_steps, False, epoch_start,
+                                {"total": sums[0], "count": sums[1], "epoch_s": time.perf_counter() - t0})
         bar.close()
-        train_time += time.perf_counter() - t0
-        torch.set_num_threads(tuner.best())
-        sums = dist_.all_sum(torch.tensor([total, float(count)], dtype=torch.float64))
-        trained_frames += int(sums[1])
-        train_loss = float(sums[0] / max(float(sums[1]), 1.0))
-        t_eval = time.perf_counter()
-        val = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded, cfg.loss, spacing)
-        old_val = evaluate(module, reh.val, meta, weights, max(cfg.batch_size, 64), dist_, False, cfg.loss, spacing) \
-            if old_before is not None else None
-        timing["eval_s"] += time.perf_counter() - t_eval
+        self.train_time += time.perf_counter() - t0
+        torch.set_num_threads(job.tuner.best())
+        return self.end_epoch(epoch, t0, sums)
+
+    def step(self, img: torch.Tensor, ctl: torch.Tensor, spd: torch.Tensor, cmd: torch.Tensor,
+             tmask: torch.Tensor) -> float:
+        """One Adam step on a batch: img (B,[T,]H,W,3) uint8, ctl (B,3), spd (B,), cmd (B,), tmask (B,4);
+        returns the batch's mean loss."""
+        job = self.job
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=job.cfg.precision == "bf16"):
+            _, branches, speed_pred = self.net(self.data.scaler(img), spd.view(-1, 1), cmd)  # (B,3) (B,4,3) (B,1)
+        out_l = branch_masked_loss(branches.float(), speed_pred.float(), ctl, spd, cmd, job.weights,
+                                   self.model.meta.speed_norm_mps, tmask, job.cfg.loss)
+        self.opt.zero_grad(set_to_none=True)
+        out_l["loss"].backward()
+        self.opt.step()
+        return float(out_l["loss"].detach())
+
+    def end_epoch(self, epoch: int, t0: float, sums: List[float]) -> bool:
+        """Validation, the best epoch (ckpt.pt), early stopping and the epoch-end checkpoint."""
+        cfg, job = self.job.cfg, self.job
+        total = job.dist.all_sum(torch.tensor([sums[0], float(sums[1])], dtype=torch.float64))
+        self.trained_frames += int(total[1])
+        train_loss = float(total[0] / max(float(total[1]), 1.0))
+        val, old_val = evaluate_on(job, self.model, self.data, self.base.old_before is not None)
         # Rehearsing with held-out original data, the kept epoch is the best on both (their mean loss).
         score = val["loss"] if old_val is None else 0.5 * (val["loss"] + old_val["loss"])
-        improved = score < best["loss"]
-        history.append({"epoch": epoch, "train_loss": train_loss, "val": val, "improved": improved,
-                        "epoch_s": time.perf_counter() - t0, **({"val_original": old_val} if old_val else {})})
+        improved = score < self.best["loss"]
+        self.history.append({"epoch": epoch, "train_loss": train_loss, "val": val, "improved": improved,
+                             "epoch_s": time.perf_counter() - t0, **({"val_original": old_val} if old_val else {})})
         log.info("epoch %d: train %.4f, validation %.4f%s%s", epoch, train_loss, val["loss"],
                  ", original %.4f" % old_val["loss"] if old_val else "", " (best)" if improved else "")
         if improved:
-            best = {"loss": score, "epoch": epoch, "state": copy.deepcopy(module.state_dict())}
-            bad_epochs = 0
-            if dist_.main:
-                save_checkpoint(ckpt_path, module, {"epoch": epoch, "val_loss": val["loss"],
-                                                    "data_hash": data_hash, "init": init_desc,
-                                                    "config": asdict(cfg)})
+            self.best = {"loss": score, "epoch": epoch, "state": copy.deepcopy(self.model.module.state_dict())}
+            self.bad_epochs = 0
+            if job.dist.main:
+                save_checkpoint(job.out / "ckpt.pt", self.model.module, {
+                    "epoch": epoch, "val_loss": val["loss"], "data_hash": self.data.data_hash,
+                    "init": self.model.init_desc, "config": asdict(cfg)})
         else:
-            bad_epochs += 1
-            if bad_epochs >= cfg.patience:
-                stop_reason = "early stop: no validation improvement for %d epochs" % cfg.patience
-        stop = bad_epochs >= cfg.patience
-        checkpoint(epoch, 0, stop or epoch == cfg.epochs, None, None)
-        if stop:
-            break
+            self.bad_epochs += 1
+            if self.bad_epochs >= cfg.patience:
+                self.stop_reason = "early stop: no validation improvement for %d epochs" % cfg.patience
+        stop = self.bad_epochs >= cfg.patience
+        self.checkpoint(epoch, 0, stop or epoch == cfg.epochs, None, None)
+        return stop
 
-    # ---- after (the best epoch's weights)
-    module.load_state_dict(best["state"])
-    t_eval = time.perf_counter()
-    after = evaluate(module, val_set, meta, weights, max(cfg.batch_size, 64), dist_, sharded, cfg.loss, spacing)
-    old_after = evaluate(module, reh.val, meta, weights, max(cfg.batch_size, 64), dist_, False, cfg.loss, spacing) \
-        if old_before is not None else None
-    timing["eval_s"] += time.perf_counter() - t_eval
+
+# ---- after: the best epoch's weights, exported and reported
+
+def finish(job: Job, model: ModelPart, data: DataPart, base: Baseline, loop: TrainingLoop) -> Dict[str, Any]:
+    """Evaluate the best epoch's weights; on rank 0 export them, bench them (--check-sim) and write the report."""
+    module = model.module
+    module.load_state_dict(loop.best["state"])
+    after, old_after = evaluate_on(job, model, data, base.old_before is not None)
     module.to(memory_format=torch.contiguous_format)
+    warnings = result_warnings(job.cfg, base, after, old_after)
+    if not job.dist.main:
+        return {}
+    outputs = ["ckpt.pt"]
+    if job.cfg.export:
+        export_model(job, model, data, loop, after)
+        outputs.append("model.onnx")
+    sim = None
+    if job.cfg.check_sim and job.cfg.export:
+        sim = check_sim(job.cfg, module, base.init_state, loop.best["state"], data.new_runs, data.reh, job.out)
+        warnings += simcheck.warnings(sim)
+        outputs += sorted(p.name for p in job.out.glob("sim_*"))
+    plot_curves(loop.history, base.before, job.out / "curves.png")
+    outputs += ["curves.png", "report.md", "report.json"]
+    report = build_report(job, model, data, base, loop, after, old_after, outputs, warnings, sim)
+    write_report(job.out, report)
+    log.info("wrote %s", ", ".join(str(job.out / o) for o in outputs))
+    (job.out / RESUME_FILE).unlink(missing_ok=True)  # finished: nothing left to resume
+    if sim is not None and simcheck.errors(sim):  # the model and the report are written; the check itself failed
+        raise UserError(simcheck.errors(sim)[0])
+    return report
+
+
+def result_warnings(cfg: TrainConfig, base: Baseline, after: Dict[str, Any],
+                    old_after: Optional[Dict[str, Any]]) -> List[str]:
+    """Branches that got worse (fine-tuning) and a validation loss that did not improve, each logged."""
     warnings = []
     if cfg.finetuning:
-        warnings += rehearsal.worse_branches(before, after, "the new data")
-        if old_before is not None:
-            warnings += rehearsal.worse_branches(old_before, old_after, "held-out original data")
+        warnings += rehearsal.worse_branches(base.before, after, "the new data")
+        if base.old_before is not None:
+            warnings += rehearsal.worse_branches(base.old_before, old_after, "held-out original data")
         for w in warnings:
             log.warning(w)
-    if after["loss"] >= before["loss"]:
+    if after["loss"] >= base.before["loss"]:
         warnings.append("validation loss did not improve on the initial model (%.4f -> %.4f): check the labels, "
                         "the learning rate and whether the validation runs are like the training runs"
-                        % (before["loss"], after["loss"]))
+                        % (base.before["loss"], after["loss"]))
         log.warning(warnings[-1])
-    report: Dict[str, Any] = {}
-    if dist_.main:
-        outputs = ["ckpt.pt"]
-        if cfg.export:
-            from models.export import export_onnx
+    return warnings
 
-            provenance = {"data_hash": data_hash, "init_model": init_desc, "epochs": best["epoch"],
-                          "epochs_run": len(history), "frames": train_summary.frames, "val_frames": val_summary.frames,
-                          "val_loss": after["loss"], "data": list(cfg.data), "tool": "finetune",
-                          "freeze": cfg.freeze, "seed": cfg.seed, "training_precision": cfg.precision,
-                          "rehearsal": reh.source if reh is not None else "none", "recipe": cfg.recipe,
-                          "frame_spacing_s": spacing}
-            t_export = time.perf_counter()
-            export_onnx(module.eval(), out / "model.onnx", provenance=provenance, check_parity=True)
-            timing["export_s"] = time.perf_counter() - t_export
-            outputs.append("model.onnx")
-        sim = None
-        if cfg.check_sim and cfg.export:
-            sim = check_sim(cfg, module, init_state, best["state"], new_runs, reh, out)
-            from finetune import simcheck
 
-            warnings += simcheck.warnings(sim)
-            outputs += sorted(p.name for p in out.glob("sim_*"))
-        plot_curves(history, before, out / "curves.png")
-        outputs += ["curves.png", "report.md", "report.json"]
-        report = {
-            "init": init_desc, "data": list(cfg.data), "val_data": list(cfg.val_data), "data_hash": data_hash,
-            "config": {k: v for k, v in asdict(cfg).items()}, "architecture": meta.architecture,
-            "frozen_parameters": len(frozen_names), "split": split_desc, "frame_spacing_s": spacing,
-            "train_summary": asdict(train_summary), "val_summary": asdict(val_summary),
-            "train_lines": train_summary.lines(), "val_lines": val_summary.lines(),
-            "bad_data_examples": list(train_set.summary.examples + val_set.summary.examples),
-            "before": before, "after": after, "best_epoch": best["epoch"], "epochs_run": len(history),
-            "stop_reason": stop_reason, "history": history, "world_size": dist_.world,
-            "wall_s": time.perf_counter() - t_start, "train_s": train_time,
-            "train_frames": trained_frames, "train_frames_per_s": trained_frames / max(train_time, 1e-9),
-            "outputs": outputs, "warnings": warnings, "output_bias_init": bias_init,
-            "precision": {"used": cfg.precision, "why": precision_why}, "threads": tuner.summary(),
-            "timing_s": {k: round(v, 2) for k, v in timing.items()},
-            "recipe": {"name": cfg.recipe, "loss": cfg.loss, "batching": cfg.batching, "augment": cfg.augment,
-                       "loss_weights": cfg.loss_weights},
-            "rehearsal": None if reh is None else {
-                "source": reh.source, "ratio": cfg.rehearse_ratio, "per_batch": mixer.per_batch,
-                "train_summary": asdict(reh.train.summary),
-                "val_summary": asdict(reh.val.summary) if reh.val is not None else None,
-                "before": old_before, "after": old_after, "vehicle": reh.manifest.get("vehicle", "")},
-            "sim_check": sim, "resumes": resumes,
-        }
-        write_report(out, report)
-        log.info("wrote %s", ", ".join(str(out / o) for o in outputs))
-        (out / RESUME_FILE).unlink(missing_ok=True)  # finished: nothing left to resume
+def export_model(job: Job, model: ModelPart, data: DataPart, loop: TrainingLoop, after: Dict[str, Any]) -> None:
+    """OUT/model.onnx with its provenance, parity-checked against the PyTorch model."""
+    from models.export import export_onnx  # onnx and onnxscript: only when exporting
 
-        if sim is not None:
-            from finetune import simcheck
+    cfg = job.cfg
+    provenance = {"data_hash": data.data_hash, "init_model": model.init_desc, "epochs": loop.best["epoch"],
+                  "epochs_run": len(loop.history), "frames": data.train_summary.frames,
+                  "val_frames": data.val_summary.frames, "val_loss": after["loss"], "data": list(cfg.data),
+                  "tool": "finetune", "freeze": cfg.freeze, "seed": cfg.seed, "training_precision": cfg.precision,
+                  "rehearsal": data.reh.source if data.reh is not None else "none", "recipe": cfg.recipe,
+                  "frame_spacing_s": data.spacing}
+    t_export = time.perf_counter()
+    export_onnx(model.module.eval(), job.out / "model.onnx", provenance=provenance, check_parity=True)
+    job.timing["export_s"] = time.perf_counter() - t_export
 
-            if simcheck.errors(sim):  # the model and the report are written; the check itself failed
-                raise UserError(simcheck.errors(sim)[0])
-    dist_.barrier()
-    return report
+
+def build_report(job: Job, model: ModelPart, data: DataPart, base: Baseline, loop: TrainingLoop,
+                 after: Dict[str, Any], old_after: Optional[Dict[str, Any]], outputs: List[str], warnings: List[str],
+                 sim: Optional[Dict[str, Any]]) -> Dict[str, Any]:
+    cfg = job.cfg
+    return {
+        "init": model.init_desc, "data": list(cfg.data), "val_data": list(cfg.val_data), "data_hash": data.data_hash,
+        "config": {k: v for k, v in asdict(cfg).items()}, "architecture": model.meta.architecture,
+        "frozen_parameters": len(model.frozen_names), "split": data.split_desc, "frame_spacing_s": data.spacing,
+        "train_summary": asdict(data.train_summary), "val_summary": asdict(data.val_summary),
+        "train_lines": data.train_summary.lines(), "val_lines": data.val_summary.lines(),
+        "bad_data_examples": list(data.train_set.summary.examples + data.val_set.summary.examples),
+        "before": base.before, "after": after, "best_epoch": loop.best["epoch"], "epochs_run": len(loop.history),
+        "stop_reason": loop.stop_reason, "history": loop.history, "world_size": job.dist.world,
+        "wall_s": time.perf_counter() - job.t_start, "train_s": loop.train_time,
+        "train_frames": loop.trained_frames, "train_frames_per_s": loop.trained_frames / max(loop.train_time, 1e-9),
+        "outputs": outputs, "warnings": warnings, "output_bias_init": loop.bias_init,
+        "precision": {"used": cfg.precision, "why": job.precision_why}, "threads": job.tuner.summary(),
+        "timing_s": {k: round(v, 2) for k, v in job.timing.items()},
+        "recipe": {"name": cfg.recipe, "loss": cfg.loss, "batching": cfg.batching, "augment": cfg.augment,
+                   "loss_weights": cfg.loss_weights},
+        "rehearsal": rehearsal_report(cfg, data, base, old_after),
+        "sim_check": sim, "resumes": loop.resumes,
+    }
+
+
+def rehearsal_report(cfg: TrainConfig, data: DataPart, base: Baseline,
+                     old_after: Optional[Dict[str, Any]]) -> Optional[Dict[str, Any]]:
+    reh = data.reh
+    if reh is None or data.mixer is None:
+        return None
+    return {"source": reh.source, "ratio": cfg.rehearse_ratio, "per_batch": data.mixer.per_batch,
+            "train_summary": asdict(reh.train.summary),
+            "val_summary": asdict(reh.val.summary) if reh.val is not None else None,
+            "before": base.old_before, "after": old_after, "vehicle": reh.manifest.get("vehicle", "")}
