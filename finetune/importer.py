@@ -238,7 +238,20 @@ def _tub_manifest(tub: Path, tub_real: str) -> Dict:
     bad_input = next((k for k in inputs if not isinstance(k, str)), None)
     if bad_input is not None:
         raise UserError("%s:1: input %s is not a name (a string): restore the manifest" % (path, _short(bad_input)))
-    deleted_raw = catalogs.get("deleted_indexes")
+    deleted = _deleted_indexes(path, catalogs.get("deleted_indexes"))
+    catalog_files = _catalog_files(path, tub, tub_real, catalogs["paths"])
+    image_keys = [k for k, t in zip(inputs, types) if t == "image_array"]
+    for key in (TUB_ANGLE, TUB_THROTTLE):
+        if key not in inputs:
+            raise UserError("%s:1: the tub does not record %s (inputs: %s)" % (path, key, ", ".join(map(str, inputs))))
+    if not image_keys:
+        raise UserError("%s:2: the tub records no image_array input: nothing to import" % path)
+    return {"image_key": image_keys[0], "paths": catalog_files, "deleted": deleted, "inputs": inputs,
+            "metadata": parsed[2] if isinstance(parsed[2], dict) else {}}
+
+
+def _deleted_indexes(path: Path, deleted_raw) -> set:
+    """The manifest's deleted_indexes (absent = none) as a set of record indexes; UserError for anything else."""
     deleted_list = [] if deleted_raw is None else deleted_raw
     if not isinstance(deleted_list, list):
         raise UserError("%s:5: deleted_indexes %s is not a list of record indexes: restore the manifest"
@@ -250,21 +263,19 @@ def _tub_manifest(tub: Path, tub_real: str) -> Dict:
             raise UserError("%s:5: deleted_indexes holds %s, not a record index (an integer): restore the manifest"
                             % (path, _short(value)))
         deleted.add(index)
+    return deleted
+
+
+def _catalog_files(path: Path, tub: Path, tub_real: str, names) -> List[Tuple[str, Path]]:
+    """(name, real path) of each catalog the manifest lists; every one must lie inside the tub."""
     catalog_files = []
-    for name in catalogs["paths"]:
+    for name in names:
         real, why = _inside(tub_real, tub, name)
         if real is None:
             raise UserError("%s:5: catalog path %s %s: a tub lists only its own catalog files; restore the "
                             "manifest" % (path, _short(name), why))
         catalog_files.append((name, real))
-    image_keys = [k for k, t in zip(inputs, types) if t == "image_array"]
-    for key in (TUB_ANGLE, TUB_THROTTLE):
-        if key not in inputs:
-            raise UserError("%s:1: the tub does not record %s (inputs: %s)" % (path, key, ", ".join(map(str, inputs))))
-    if not image_keys:
-        raise UserError("%s:2: the tub records no image_array input: nothing to import" % path)
-    return {"image_key": image_keys[0], "paths": catalog_files, "deleted": deleted, "inputs": inputs,
-            "metadata": parsed[2] if isinstance(parsed[2], dict) else {}}
+    return catalog_files
 
 
 def _tub_sample(rec: Dict, where: str, ts_ms: float, t0_ms: float, image_key: str, speed_key: Optional[str],

@@ -84,6 +84,29 @@ def parse_save(data: bytes, frames: Sequence[int]) -> Dict[int, Optional[int]]:
     The body is ``{"frames": [...], "commands": [...]}`` of equal length, each frame one of ``frames`` (the
     run's) at most once, each command one of the CARLA codes 2..5 or null. Nothing else is taken: no
     floats (2.9 is not 2), no booleans, no strings, no NaN/Infinity, no other keys."""
+    body = _save_body(data)
+    got_frames, got_codes = body["frames"], body["commands"]
+    if len(got_frames) != len(got_codes):
+        raise BadSave("frames and commands differ in length (%d and %d): send one command per frame"
+                      % (len(got_frames), len(got_codes)))
+    known = set(frames)
+    out: Dict[int, Optional[int]] = {}
+    for i, (frame, code) in enumerate(zip(got_frames, got_codes)):
+        if not _is_int(frame):
+            raise BadSave("frames[%d]: %s is not a frame number" % (i, _short(frame)))
+        if frame not in known:
+            raise BadSave("frames[%d]: %d is not a frame of this run: reload the page" % (i, frame))
+        if frame in out:
+            raise BadSave("frames[%d]: frame %d appears twice" % (i, frame))
+        if code is not None and not (_is_int(code) and code in CODES):
+            raise BadSave("commands[%d]: %s is not a command code: %s, or null (unlabelled)"
+                          % (i, _short(code), _CODES_TEXT))
+        out[frame] = code
+    return out
+
+
+def _save_body(data: bytes) -> Dict[str, List[Any]]:
+    """The body as a JSON object holding exactly the lists frames and commands, or BadSave."""
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -107,24 +130,7 @@ def parse_save(data: bytes, frames: Sequence[int]) -> Dict[int, Optional[int]]:
             raise BadSave("%s is missing: a save has frames and commands" % key)
         if not isinstance(body[key], list):
             raise BadSave("%s is a JSON %s: send a list" % (key, type(body[key]).__name__))
-    got_frames, got_codes = body["frames"], body["commands"]
-    if len(got_frames) != len(got_codes):
-        raise BadSave("frames and commands differ in length (%d and %d): send one command per frame"
-                      % (len(got_frames), len(got_codes)))
-    known = set(frames)
-    out: Dict[int, Optional[int]] = {}
-    for i, (frame, code) in enumerate(zip(got_frames, got_codes)):
-        if not _is_int(frame):
-            raise BadSave("frames[%d]: %s is not a frame number" % (i, _short(frame)))
-        if frame not in known:
-            raise BadSave("frames[%d]: %d is not a frame of this run: reload the page" % (i, frame))
-        if frame in out:
-            raise BadSave("frames[%d]: frame %d appears twice" % (i, frame))
-        if code is not None and not (_is_int(code) and code in CODES):
-            raise BadSave("commands[%d]: %s is not a command code: %s, or null (unlabelled)"
-                          % (i, _short(code), _CODES_TEXT))
-        out[frame] = code
-    return out
+    return body
 
 
 def build_parser():
@@ -217,75 +223,83 @@ class LabelSession:
             return {"changed": changed, "path": str(lf.path), "unlabelled": unl, "frames": len(lf.rows())}
 
     def handler(self) -> type:
-        session = self
+        """The request handler class of this session's server."""
+        return type("Handler", (LabelHandler,), {"session": self})
 
-        class Handler(StaticHandler):
-            def cacheable(self, path: str) -> bool:
-                return path.startswith("/frame/")
 
-            def route(self, path: str, query: Dict[str, str]) -> Optional[Tuple[bytes, str]]:
-                if path in ("/", "/index.html"):
-                    return PAGE.read_bytes(), "text/html; charset=utf-8"
-                if path == "/run.json":
-                    return json.dumps(session.doc).encode(), "application/json"
-                if path.startswith("/frame/") and path.endswith(".jpg"):
-                    try:
-                        n = int(path[len("/frame/"):-len(".jpg")])
-                    except ValueError:
-                        return None
-                    jpg = session.frame_jpeg(n)
-                    return (jpg, "image/jpeg") if jpg is not None else None
-                if path == "/static/bp.css":
-                    return static_file("bp.css"), "text/css"
+class LabelHandler(StaticHandler):
+    """The labelling page's requests: the page, run.json, frames and POST /save. ``session``: the
+    LabelSession (or anything with its ``doc``, ``frames``, ``frame_jpeg`` and ``save``) it serves."""
+
+    session: Any = None
+
+    def cacheable(self, path: str) -> bool:
+        return path.startswith("/frame/")
+
+    def route(self, path: str, query: Dict[str, str]) -> Optional[Tuple[bytes, str]]:
+        if path in ("/", "/index.html"):
+            return PAGE.read_bytes(), "text/html; charset=utf-8"
+        if path == "/run.json":
+            return json.dumps(self.session.doc).encode(), "application/json"
+        if path.startswith("/frame/") and path.endswith(".jpg"):
+            try:
+                n = int(path[len("/frame/"):-len(".jpg")])
+            except ValueError:
                 return None
+            jpg = self.session.frame_jpeg(n)
+            return (jpg, "image/jpeg") if jpg is not None else None
+        if path == "/static/bp.css":
+            return static_file("bp.css"), "text/css"
+        return None
 
-            def do_POST(self) -> None:  # noqa: N802
-                if not self.check_origin(writing=True):
-                    return
-                path, _ = self._query()
-                if path != "/save":
-                    self._refuse_request(404, "not found: the page saves to POST /save")
-                    return
-                if self.headers.get(HEADER) != "label":
-                    self._refuse_request(403, "refused: missing the %s header: save from the page" % HEADER)
-                    return
-                try:
-                    n = self._body_length()
-                    data = self.rfile.read(n)  # socket.timeout past BODY_TIMEOUT_S: http.server drops it
-                    if len(data) != n:
-                        raise BadSave("the body was cut short: %d of %d bytes" % (len(data), n))
-                    commands = parse_save(data, session.frames)
-                except BadSave as exc:
-                    self._refuse_request(exc.status, "bad save request: %s" % exc)
-                    return
-                try:
-                    result = session.save(commands)
-                except UserError as exc:
-                    self._send(400, (str(exc) + "\n").encode(), "text/plain; charset=utf-8")
-                    return
-                except OSError as exc:
-                    self._send(500, ("could not write labels.csv: %s\n" % exc).encode(), "text/plain; charset=utf-8")
-                    return
-                self._send(200, json.dumps(result).encode(), "application/json")
+    def do_POST(self) -> None:  # noqa: N802
+        if not self.check_origin(writing=True):
+            return
+        path, _ = self._query()
+        if path != "/save":
+            self._refuse_request(404, "not found: the page saves to POST /save")
+            return
+        if self.headers.get(HEADER) != "label":
+            self._refuse_request(403, "refused: missing the %s header: save from the page" % HEADER)
+            return
+        try:
+            n = self._body_length()
+            data = self.rfile.read(n)  # socket.timeout past BODY_TIMEOUT_S: http.server drops it
+            if len(data) != n:
+                raise BadSave("the body was cut short: %d of %d bytes" % (len(data), n))
+            commands = parse_save(data, self.session.frames)
+        except BadSave as exc:
+            self._refuse_request(exc.status, "bad save request: %s" % exc)
+            return
+        self._save(commands)
 
-            def _body_length(self) -> int:
-                if "Transfer-Encoding" in self.headers:
-                    raise BadSave("Transfer-Encoding is not read here: send the body with a Content-Length", 411)
-                lengths = self.headers.get_all("Content-Length") or []
-                if not lengths:
-                    raise BadSave("no Content-Length: send the body with one", 411)
-                text = lengths[0].strip()
-                if len(lengths) > 1 or not re.fullmatch(r"[0-9]{1,12}", text):
-                    raise BadSave("Content-Length %s is not one byte count"
-                                  % _short(", ".join(lengths)))
-                n = int(text)
-                if n == 0:
-                    raise BadSave("the body is empty: send {\"frames\": [...], \"commands\": [...]}")
-                if n > MAX_BODY:
-                    raise BadSave("a body of %d bytes is over the %d-byte limit of a save" % (n, MAX_BODY), 413)
-                return n
+    def _save(self, commands: Dict[int, Optional[int]]) -> None:
+        try:
+            result = self.session.save(commands)
+        except UserError as exc:
+            self._send(400, (str(exc) + "\n").encode(), "text/plain; charset=utf-8")
+            return
+        except OSError as exc:
+            self._send(500, ("could not write labels.csv: %s\n" % exc).encode(), "text/plain; charset=utf-8")
+            return
+        self._send(200, json.dumps(result).encode(), "application/json")
 
-        return Handler
+    def _body_length(self) -> int:
+        if "Transfer-Encoding" in self.headers:
+            raise BadSave("Transfer-Encoding is not read here: send the body with a Content-Length", 411)
+        lengths = self.headers.get_all("Content-Length") or []
+        if not lengths:
+            raise BadSave("no Content-Length: send the body with one", 411)
+        text = lengths[0].strip()
+        if len(lengths) > 1 or not re.fullmatch(r"[0-9]{1,12}", text):
+            raise BadSave("Content-Length %s is not one byte count"
+                          % _short(", ".join(lengths)))
+        n = int(text)
+        if n == 0:
+            raise BadSave("the body is empty: send {\"frames\": [...], \"commands\": [...]}")
+        if n > MAX_BODY:
+            raise BadSave("a body of %d bytes is over the %d-byte limit of a save" % (n, MAX_BODY), 413)
+        return n
 
 
 def serve(session: LabelSession, host: str, port: int):
