@@ -14,8 +14,14 @@ where TensorRT was asked for). Checks, in order:
   param NAME  the autopilot parameters the bridge relies on read back as required
               (deploy/ardupilot/rover-companion.parm sets them)
   mode switch a switch position selects a mode the companion may drive in, and one selects HOLD
+  actuation echo       the autopilot's parameters pass a test pattern of steering and throttle values to the
+              servo outputs as the companion sends them (firmware_bridge/echo.py): names RCn_DZ, an
+              undeclared SERVOn_REVERSED, MOT_THR_MIN/MAX, MOT_SLEWRATE, the calibration
   gps         3D fix
   rc switch   the RC autonomy switch channel is present and OFF
+  actuation echo live  disarmed in MANUAL, the steering is moved to +0.3, -0.3 and back (throttle held at
+              trim) and SERVO_OUTPUT_RAW must show what the parameters predict (another sender, a servo on
+              another output); SKIP where the autopilot holds its outputs (armed, HOLD)
   disk        free space for recording
 """
 import logging
@@ -29,6 +35,7 @@ from typing import IO, Any, Callable, List, Optional, Tuple
 
 import numpy as np
 
+from firmware_bridge.echo import ECHO_TOLERANCE
 from firmware_bridge.errors import UserError
 from firmware_bridge.param_rules import (  # noqa: F401 - part of this module's API (the table's rows)
     FAIL,
@@ -44,9 +51,10 @@ from firmware_bridge.param_rules import (  # noqa: F401 - part of this module's 
     WARN,
     CheckResult,
     ParamRule,
+    check_actuation_echo,
     check_mode_switch,
-    check_switch_calibration,
     check_params,
+    check_switch_calibration,
     is_telem2_uart,
     param_rules,
     serial_baud_param,
@@ -86,6 +94,15 @@ class PreflightSettings:
     record_minutes: float = 30.0
     # JPEG quality of the recorder's frames (cv2.imwrite default) for the per-frame size estimate.
     record_jpeg_quality: int = 95
+    # The live actuation echo: steering values held in turn (small: a visible wheel movement, within any
+    # servo's travel; 0 last, so the wheels end straight), each for echo_hold_s, judged on the outputs reported
+    # after echo_settle_s (the override is applied within one 20 Hz SERVO_OUTPUT_RAW sample, <= 60 ms measured
+    # on ArduRover 4.7 SITL; the link asks for the stream at 10 Hz, so 0.3 s leaves 3 samples).
+    echo_steer_values: Tuple[float, ...] = (0.3, -0.3, 0.0)
+    echo_hold_s: float = 0.6
+    echo_settle_s: float = 0.3
+    # Overrides during the test go out at 20 Hz, the drive loop's rate (RC_OVERRIDE_TIME 0.5 s must never expire).
+    echo_send_period_s: float = 0.05
 
 
 # --------------------------------------------------------------------------- camera
@@ -301,6 +318,76 @@ def check_rc_switch(t: Any, cfg: VehicleConfig) -> CheckResult:
     return CheckResult("rc switch", PASS, f"channel {ch} present and off ({pwm} us < {thr})")
 
 
+# --------------------------------------------------------------------------- the actuation echo, live
+
+def check_echo_live(link: Any, cfg: VehicleConfig, read_param: Callable[[str], Optional[float]], *,
+                    clock: Clock = time.monotonic_ns, sleep: Callable[[float], None] = time.sleep,
+                    settings: PreflightSettings = PreflightSettings()) -> CheckResult:
+    """Move the steering through ``settings.echo_steer_values`` while the autopilot is disarmed in an allowed
+    mode (ArduRover passes the steering through disarmed in MANUAL and holds the throttle at trim:
+    docs/ardupilot.md) and compare SERVO_OUTPUT_RAW with what the parameters predict and with what was sent.
+    The channels are released afterwards whatever happens."""
+    from firmware_bridge.echo import STEERING, echo_value, expected_output_pwm, read_chain
+
+    name = "actuation echo live"
+    sc = cfg.channels.steering
+    t = link.telemetry()
+    if t.armed:
+        return CheckResult(name, SKIP, "armed: the check moves nothing on an armed truck; run drive --check disarmed")
+    allowed = tuple(m.upper() for m in cfg.link.allowed_modes)
+    if t.mode.upper() not in allowed:
+        return CheckResult(name, SKIP, f"mode {t.mode or 'unknown'}: outside {'/'.join(allowed)} a disarmed Rover "
+                           "holds its outputs; with the mode switch at MANUAL (disarmed) the check moves the "
+                           "steering +-0.3 to see them")
+    chain, missing = read_chain(read_param, STEERING, sc.channel)
+    if chain is None:
+        return CheckResult(name, SKIP, f"no answer for {', '.join(missing)} (the actuation echo row says so)")
+    if _wait(lambda: link.telemetry().servo_t_ns or None, clock, sleep, 1.0, settings.poll_s) is None:
+        return CheckResult(name, WARN, "no SERVO_OUTPUT_RAW from the autopilot within 1 s: drive cannot judge "
+                           "the actuation echo (the link asks for it with SET_MESSAGE_INTERVAL; check SRn_RC_CHAN)")
+    observed = {}  # value -> median output PWM on the steering channel
+    try:
+        for v in settings.echo_steer_values:
+            start = clock()
+            settled = start + int(settings.echo_settle_s * 1e9)
+            samples, last = [], 0
+            while clock() - start < settings.echo_hold_s * 1e9:
+                if not link.send_echo_test(v):
+                    return CheckResult(name, SKIP, "the autopilot armed or the link went quiet during the test: "
+                                       "run drive --check again disarmed")
+                tel = link.telemetry()
+                if tel.servo_t_ns != last and tel.servo_t_ns >= settled and len(tel.servo_outputs_pwm) >= sc.channel:
+                    last = tel.servo_t_ns
+                    samples.append(tel.servo_outputs_pwm[sc.channel - 1])
+                sleep(settings.echo_send_period_s)
+            if not samples:
+                return CheckResult(name, WARN, f"no SERVO_OUTPUT_RAW during the {settings.echo_hold_s:.1f} s at "
+                                   f"{v:+.2f}: drive cannot judge the actuation echo")
+            observed[v] = sorted(samples)[len(samples) // 2]
+    finally:
+        link.release()
+    out = f"SERVO{sc.channel}"
+    shown = out + " " + ", ".join(f"{v:+.1f} -> {pwm} us" for v, pwm in observed.items())
+    if all(abs(pwm - chain.servo_trim) <= 2 for pwm in observed.values()) and any(observed):
+        return CheckResult(name, SKIP, f"{out} stayed at trim ({shown}) while disarmed: this autopilot holds the "
+                           "steering when disarmed; drive's echo monitor judges it once engaged")
+    # One echo unit at this output: the tolerance in microseconds on the narrower side of trim.
+    tol_us = ECHO_TOLERANCE * min(chain.servo_max - chain.servo_trim, chain.servo_trim - chain.servo_min)
+    for v, pwm in observed.items():
+        want = expected_output_pwm(v, sc, chain)
+        if want is None or abs(pwm - want) > tol_us:
+            return CheckResult(name, FAIL, f"{out} shows {pwm} us for {v:+.2f} commanded where the parameters "
+                               f"predict {want} us ({shown}): another sender overrides RC{sc.channel} (a ground "
+                               "station or a second companion with the GCS system id), or the steering servo is not "
+                               f"on output {sc.channel}")
+    for v, pwm in observed.items():
+        got = echo_value(pwm, chain.servo_min, chain.servo_trim, chain.servo_max, sc.output_reversed)
+        if abs(got - v) > ECHO_TOLERANCE:
+            return CheckResult(name, FAIL, f"steering {v:+.2f} arrives at {out} as {got:+.2f} ({shown}), as the "
+                               "parameters predict: see the actuation echo row for the parameter")
+    return CheckResult(name, PASS, f"{shown}: as sent (disarmed, throttle held at trim)")
+
+
 # --------------------------------------------------------------------------- disk
 
 def estimate_frame_bytes(cfg: VehicleConfig, sample: Optional[np.ndarray], quality: int = 95) -> int:
@@ -481,6 +568,7 @@ def _autopilot_checks(link: Any, cfg: VehicleConfig, add: Callable[[Any], None],
     if start is not None:
         start()
     read = getattr(link, "read_param", None)
+    params_answered = False
     if read is None:
         add(CheckResult("params", FAIL, "this VehicleLink has no read_param(): update firmware_bridge"))
     else:
@@ -491,10 +579,15 @@ def _autopilot_checks(link: Any, cfg: VehicleConfig, add: Callable[[Any], None],
         err, rows = _guard("params", lambda: check_params(read_param, param_rules(cfg),
                                                           max_misses=settings.param_max_misses))
         add(err or rows)
-        if not (err or any("unanswered" in r.detail for r in rows)):
+        params_answered = not (err or any("unanswered" in r.detail for r in rows))
+        if params_answered:
             err, row = _guard("mode switch", lambda: check_mode_switch(read_param, cfg))
             add(err or row)
             err, row = _guard("switch threshold", lambda: check_switch_calibration(read_param, cfg))
+            add(err or row)
+            # The longest a throttle step may take at the output: the loop's stale-frame limit.
+            max_lag_s = cfg.limits.stale_frame_periods / cfg.loop_rate_hz
+            err, row = _guard("actuation echo", lambda: check_actuation_echo(read_param, cfg, max_lag_s))
             add(err or row)
     t0 = clock()
     err, t = _guard("gps", lambda: wait_telemetry(link, lambda t: t.has_fix and t.rc_t_ns > 0, clock=clock,
@@ -505,4 +598,8 @@ def _autopilot_checks(link: Any, cfg: VehicleConfig, add: Callable[[Any], None],
     waited_s = (clock() - t0) / 1e9
     add(check_gps(t, waited_s))
     add(check_rc_switch(t, cfg))
+    if params_answered:
+        err, row = _guard("actuation echo live", lambda: check_echo_live(link, cfg, read_param, clock=clock,
+                                                                         sleep=sleep, settings=settings))
+        add(err or row)
 

@@ -25,7 +25,7 @@ MAV_RESULT_IN_PROGRESS = mavlink2.MAV_RESULT_IN_PROGRESS
 
 # (message id, MAV_DATA_STREAM used by REQUEST_DATA_STREAM when SET_MESSAGE_INTERVAL is refused).
 # Streams per ArduPilot GCS_Common: POSITION carries GLOBAL_POSITION_INT, EXTENDED_STATUS carries
-# SYS_STATUS and GPS_RAW_INT, RC_CHANNELS carries RC_CHANNELS, EXTRA2 carries VFR_HUD.
+# SYS_STATUS and GPS_RAW_INT, RC_CHANNELS carries RC_CHANNELS and SERVO_OUTPUT_RAW, EXTRA2 carries VFR_HUD.
 TELEMETRY_MESSAGES = (
     (mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink2.MAV_DATA_STREAM_POSITION),
     (mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT, mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS),
@@ -34,6 +34,9 @@ TELEMETRY_MESSAGES = (
     (mavlink2.MAVLINK_MSG_ID_SYS_STATUS, mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS),
     # Its item count tells a mission changed by a ground station while we drive (1 Hz, as SYS_STATUS).
     (mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT, mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS),
+    # The servo outputs: the actuation echo of what the companion sends (firmware_bridge/echo.py). ArduPilot's
+    # RC_CHANNELS stream carries SERVO_OUTPUT_RAW beside RC_CHANNELS.
+    (mavlink2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, mavlink2.MAV_DATA_STREAM_RC_CHANNELS),
 )
 # Longest the rate requests can take: every message's every attempt timed out, plus a margin.
 RATE_REQUESTS_BUDGET_S = len(TELEMETRY_MESSAGES) * COMMAND_ACK_TIMEOUT_S * COMMAND_ATTEMPTS + 1.0

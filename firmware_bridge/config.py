@@ -46,7 +46,12 @@ class ServoChannel:
     pwm_min: int = spec(1100, min=800, max=2200)
     pwm_trim: int = spec(1500, min=800, max=2200)
     pwm_max: int = spec(1900, min=800, max=2200)
+    # The RC input's direction: must equal the autopilot's RCn_REVERSED (it applies it to the override too).
     reversed: bool = spec(False)
+    # The output's direction: must equal the autopilot's SERVOn_REVERSED. True only where the servo or ESC is
+    # mounted or wired mirrored and SERVOn_REVERSED=1 makes right on the radio right on the truck (checked on
+    # the stand, docs/hardware.md "Calibration"); the actuation echo (firmware_bridge/echo.py) expects it.
+    output_reversed: bool = spec(False, help="SERVOn_REVERSED of this output (true where the servo is mounted mirrored)")
 
 
 @dataclass(frozen=True)

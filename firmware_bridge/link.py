@@ -138,6 +138,11 @@ class VehicleLink(MissionSide, GroundStationSide):
         self._warned_foreign_ns: Optional[int] = None
         self._peer_signs = False  # the autopilot's heartbeats carry a MAVLink 2 signature
         self._switch = SwitchFilter(channels.autonomy_switch_channel, channels.autonomy_switch_threshold_pwm)
+        # The outputs' calibration for the actuation echo, read without blocking (link_gcs.py)
+        self._echo_cal_pending = False
+        self._echo_cal_since_ns = 0
+        self._echo_cal_tries = 0
+        self._echo_cal_next_ns = 0
 
     # ------------------------------------------------------------------ plumbing
 
@@ -336,6 +341,8 @@ class VehicleLink(MissionSide, GroundStationSide):
         log.warning("autopilot heard again after %.1f s of silence: re-requesting rates%s", gap_s,
                     " and re-checking the mission" if self._mission is not None else "")
         self._commands.start_rate_requests(self.cfg.telemetry_rate_hz, now)
+        if self._autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            self._request_echo_calibration(now)
         self._start_mission_recheck(now)
 
     def _implausible(self, what: str, now: int) -> None:
@@ -368,6 +375,7 @@ class VehicleLink(MissionSide, GroundStationSide):
                 mavlink2.MAV_STATE_ACTIVE, 3))
         with self._lock:
             self._commands.tick(now)
+            self._echo_calibration_tick(now)
             for op in list(self._mission_ops):
                 op.tick(now)
             self._finish_resync(now)
@@ -474,6 +482,8 @@ class VehicleLink(MissionSide, GroundStationSide):
         with self._lock:
             self._connected = True
             self._was_alive = True
+        if self._autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            self._request_echo_calibration(self._clock())
         self.statustext("branchpilot companion connected")
 
     def _heard_summary(self) -> str:
@@ -550,6 +560,23 @@ class VehicleLink(MissionSide, GroundStationSide):
         self._announce(sent.engaged, why)
         self._last_sent = sent
         return sent
+
+    def send_echo_test(self, steer: float) -> bool:
+        """``drive --check``'s actuation echo: one RC override of ``steer`` (in [-1, 1]) with the throttle at its
+        trim, sent only while the autopilot is an ArduPilot that reports itself disarmed on a live link (a
+        disarmed Rover holds its throttle output at trim or off whatever comes in, and in MANUAL passes the
+        steering through: docs/ardupilot.md). Returns whether it was sent; ``release()`` ends the test. Outside
+        the engagement gate on purpose: the gate is for driving, this moves the steering of a truck that
+        cannot drive."""
+        now = self._clock()
+        with self._lock:
+            ok = (self._target is not None and not self.read_only and self._alive(now) and not self._tel.armed
+                  and self._autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA and math.isfinite(steer)
+                  and -1.0 <= steer <= 1.0)
+        if not ok:
+            return False
+        self._send_frame(drive_frame("rc_override", self._autopilot, self.channels, self._target, steer, 0.0))
+        return True
 
     def release(self) -> None:
         """Hand the steering and throttle channels back to the radio now (a read-only link never took them)."""

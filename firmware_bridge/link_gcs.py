@@ -12,6 +12,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from firmware_bridge import mavlink_helpers as mh
 from firmware_bridge.config import switch_threshold_problem
+from firmware_bridge.echo import STEERING, THROTTLE, calibration_param_names, output_calibration
 from firmware_bridge.errors import UserError
 
 log = logging.getLogger("firmware_bridge.link")
@@ -20,6 +21,10 @@ log = logging.getLogger("firmware_bridge.link")
 PARAM_TIMEOUT_S = 0.5
 PARAM_ATTEMPTS = 3
 MAVLINK_STATUSTEXT_LEN = 50
+# The outputs' calibration for the actuation echo is asked for without waiting (connect does not block on
+# it): again every second until answered, at most this many times (3 lost requests in a row at 30 % loss:
+# 3 %; then the echo stays unknown and drive's echo monitor judges nothing).
+ECHO_CALIBRATION_ATTEMPTS = 3
 # Sent every drive step (FramePacker: same bytes as pymavlink, a fifth of the time).
 _NAMED_FLOAT = mh.FramePacker(mavlink2.MAVLink_named_value_float_message)
 
@@ -132,6 +137,61 @@ class GroundStationSide:
             self._implausible("parameter value", now)
             return
         self._params[pid.rstrip("\x00")] = (float(msg.param_value), now)
+        if self._echo_cal_pending:
+            self._finish_echo_calibration(now)
+
+    # ------------------------------------------------------------------ the actuation echo's calibration
+
+    def _echo_names(self) -> Tuple[str, ...]:
+        ch = self.channels
+        return calibration_param_names(ch.steering.channel) + calibration_param_names(ch.throttle.channel)
+
+    def _request_echo_calibration(self, now: int) -> None:
+        """Ask for SERVOn_FUNCTION/MIN/TRIM/MAX of the steering and throttle outputs (firmware_bridge/echo.py)
+        without waiting; ``tick`` asks again for what is missing, ``_on_param_value`` completes it. Called at
+        connect and after a reconnect (the autopilot may have rebooted with other values)."""
+        with self._lock:
+            self._tel.echo_calibration = None
+            self._echo_cal_pending = True
+            self._echo_cal_since_ns = now
+            self._echo_cal_tries = 0
+            self._echo_cal_next_ns = now
+        self._echo_calibration_tick(now)
+
+    def _echo_calibration_tick(self, now: int) -> None:
+        if not self._echo_cal_pending or now < self._echo_cal_next_ns or self._target is None:
+            return
+        if self._echo_cal_tries >= ECHO_CALIBRATION_ATTEMPTS:
+            self._echo_cal_pending = False
+            log.warning("autopilot did not answer %s: the actuation echo is not judged (drive --check names it)",
+                        ", ".join(self._echo_missing()))
+            return
+        self._echo_cal_tries += 1
+        self._echo_cal_next_ns = now + int(1e9)
+        for pid in self._echo_missing():
+            self._send(mavlink2.MAVLink_param_request_read_message(
+                self._target[0], self._target[1], pid.encode("ascii"), -1))
+
+    def _echo_missing(self) -> Tuple[str, ...]:
+        since = self._echo_cal_since_ns
+        return tuple(n for n in self._echo_names() if not (n in self._params and self._params[n][1] >= since))
+
+    def _finish_echo_calibration(self, now: int) -> None:
+        if self._echo_missing():
+            return
+        self._echo_cal_pending = False
+        params = {n: self._params[n][0] for n in self._echo_names()}
+        ch = self.channels
+        cal = (output_calibration(params, STEERING, ch.steering), output_calibration(params, THROTTLE, ch.throttle))
+        if cal[0] is None or cal[1] is None:
+            log.warning("the autopilot's SERVO%d/SERVO%d_FUNCTION are not GroundSteering/Throttle (26/70): the "
+                        "actuation echo is not judged (drive --check names it)", ch.steering.channel,
+                        ch.throttle.channel)
+            return
+        self._tel.echo_calibration = (cal[0], cal[1])
+        log.info("actuation echo: SERVO%d %g/%g/%g us, SERVO%d %g/%g/%g us", cal[0].channel, cal[0].servo_min,
+                 cal[0].servo_trim, cal[0].servo_max, cal[1].channel, cal[1].servo_min, cal[1].servo_trim,
+                 cal[1].servo_max)
 
     def _boot_ms(self) -> int:
         return int((self._clock() - self._boot_ns) / 1e6) & 0xFFFFFFFF

@@ -5,10 +5,21 @@ Beside the .parm parser (parm.py) because both are the bridge's knowledge of Ard
 parameter reader is injected), so ``drive --check`` (deploy/preflight.py) and the conformance tests
 against the real firmware share them.
 """
+import math
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, List, Optional, Protocol, Tuple
 
 from firmware_bridge.config import ChannelConfig, LimitsConfig, LinkConfig, switch_threshold_problem
+from firmware_bridge.echo import (
+    ECHO_TOLERANCE,
+    STEERING,
+    THROTTLE,
+    Mismatch,
+    chain_mismatches,
+    pattern_values,
+    read_chain,
+    slew_lag_s,
+)
 from firmware_bridge.mavlink_helpers import ROVER_MODES
 
 PASS, WARN, FAIL, SKIP = "PASS", "WARN", "FAIL", "SKIP"
@@ -113,12 +124,15 @@ def param_rules(cfg: BridgeConfig) -> List[ParamRule]:
         rules.append(ParamRule(
             f"RC{sc.channel}_REVERSED", _eq(flag), f"= {flag} (channels.{what}.reversed = {str(sc.reversed).lower()})",
             f"set channels.{what}.reversed to match RC{sc.channel}_REVERSED (the radio calibration)"))
-        # The output's reversal is between the autopilot and the servo/ESC: right for some wiring, but then
-        # forward on the radio must be checked to be forward on the truck (drive latches neutral otherwise).
+        # The output's reversal is between the autopilot and the servo/ESC: right for some wiring, which the
+        # config then declares (output_reversed), and forward on the radio must be checked to be forward on the
+        # truck (drive latches neutral otherwise). The actuation echo row fails on an undeclared one.
+        out = int(sc.output_reversed)
         rules.append(ParamRule(
-            f"SERVO{sc.channel}_REVERSED", _eq(0), "= 0 (output not reversed)",
-            f"SERVO{sc.channel}_REVERSED=1 reverses the {what} output: check on the stand that forward/right "
-            "on the radio is forward/right on the truck", severity=WARN))
+            f"SERVO{sc.channel}_REVERSED", _eq(out),
+            f"= {out} (channels.{what}.output_reversed = {str(sc.output_reversed).lower()})",
+            f"SERVO{sc.channel}_REVERSED reverses the {what} output: check on the stand that forward/right on the "
+            f"radio is forward/right on the truck and set channels.{what}.output_reversed to match", severity=WARN))
         for end, pwm in (("MIN", sc.pwm_min), ("TRIM", sc.pwm_trim), ("MAX", sc.pwm_max)):
             rules.append(ParamRule(
                 f"RC{sc.channel}_{end}", (lambda want: lambda v: abs(v - want) <= PWM_TOLERANCE_US)(pwm),
@@ -203,3 +217,75 @@ def check_switch_calibration(read_param: Callable[[str], Optional[float]], cfg: 
     if problem is not None:
         return CheckResult(name, FAIL, problem)
     return CheckResult(name, PASS, f"{ch.autonomy_switch_threshold_pwm} us inside RC{sw} {lo:g}..{hi:g} us")
+
+
+# What to do about each parameter the actuation echo names (by its name without the channel number).
+_ECHO_FIX = {
+    "DZ": "set {name}=0 (rover-companion.parm): the companion's commands are proportional",
+    "REVERSED": "",  # RCn_ and SERVOn_ differ: see _echo_fix
+    "MIN": "copy the radio calibration into channels.{what} (docs/hardware.md Calibration)",
+    "TRIM": "copy the radio calibration into channels.{what} (docs/hardware.md Calibration)",
+    "MAX": "copy the radio calibration into channels.{what} (docs/hardware.md Calibration)",
+    "FUNCTION": "set {name}={function}",
+    "MOT_THR_MIN": "set MOT_THR_MIN=0: it lifts every small throttle the companion sends",
+    "MOT_THR_MAX": "raise MOT_THR_MAX to at least limits.throttle_cap x 100",
+}
+
+
+def _echo_fix(param: str, what: str, function: int, declared_reversed: bool) -> str:
+    name = param.split("=", 1)[0]
+    if name.startswith("SERVO") and name.endswith("_REVERSED"):
+        flag = str(not declared_reversed).lower()
+        mount = "straight" if declared_reversed else "mirrored"
+        return (f"set {name}={int(declared_reversed)}, or, if this output is mounted {mount} and right/forward on "
+                f"the radio is right/forward on the stand, channels.{what}.output_reversed = {flag}")
+    if name.startswith("RC") and name.endswith("_REVERSED"):
+        return f"set channels.{what}.reversed to match {name} (the radio calibration)"
+    key = name if name.startswith("MOT_") else name.rsplit("_", 1)[-1]
+    return _ECHO_FIX[key].format(name=name, what=what, function=function)
+
+
+def check_actuation_echo(read_param: Callable[[str], Optional[float]], cfg: BridgeConfig,
+                         max_lag_s: float) -> CheckResult:
+    """The actuation echo predicted from the autopilot's parameters (firmware_bridge/echo.py): for a pattern of
+    steering and throttle values the companion may send, does the output read back as what was sent? FAIL
+    naming each parameter that makes a difference, by how much, and the fix. ``max_lag_s``: the longest the
+    throttle output may take to reach a step of the pattern (MOT_SLEWRATE); the drive loop's stale-frame limit
+    (a command the autopilot still ramps towards after that is one the loop would no longer send)."""
+    name = "actuation echo"
+    ch = cfg.channels
+    problems: List[str] = []
+    shown: List[str] = []
+    for axis, sc in ((STEERING, ch.steering), (THROTTLE, ch.throttle)):
+        chain, missing = read_chain(read_param, axis, sc.channel)
+        if chain is None:
+            return CheckResult(name, FAIL, "no answer for %s (every ArduPilot Rover has them): check that the "
+                               "link carries parameters" % ", ".join(missing))
+        values = pattern_values(axis, cfg.limits.throttle_cap, cfg.limits.reverse_allowed)
+        bad: List[Mismatch] = chain_mismatches(chain, sc, values)
+        if bad:
+            def off(m: Mismatch) -> Tuple[float, float]:  # the worst first; of two alike, the positive one
+                return (round(abs(m.echo - m.sent), 3) if math.isfinite(m.echo) else 2.0, m.sent)
+
+            worst = max(bad, key=off)
+            widest = max(bad, key=lambda m: (abs(m.sent), m.sent))
+            also = "" if widest is worst or not math.isfinite(widest.echo) else \
+                f"{widest.sent:+.2f} as {widest.echo:+.2f}; "
+            fixes = "; ".join(_echo_fix(p, axis, 26 if axis == STEERING else 70, sc.output_reversed)
+                              for p in worst.params) or \
+                "check the output with a servo tester"
+            head, _, why = worst.describe(sc.channel).partition(": ")
+            problems.append(f"{head}: {why} ({also}{len(bad)} of {len(values)} test values off by more than "
+                            f"{ECHO_TOLERANCE:g}): {fixes}")
+        lag = slew_lag_s(chain, max(abs(v) for v in values)) if axis == THROTTLE else 0.0
+        if lag > max_lag_s:
+            need = max(abs(v) for v in values) * 100.0 / max_lag_s
+            problems.append(f"throttle step 0 to {max(abs(v) for v in values):.2f} takes {lag:.2f} s at "
+                            f"MOT_SLEWRATE={chain.slew_pct_per_s:g} %/s, longer than the loop's "
+                            f"{max_lag_s:.2f} s stale limit (letting go of the gas would reach the ESC that late): "
+                            "set MOT_SLEWRATE=0 "
+                            f"(rover-companion.parm) or at least {need:.0f}")
+        shown.append(f"{axis} RC{sc.channel}->SERVO{sc.channel} at {', '.join('%+.1f' % v for v in values)}")
+    if problems:
+        return CheckResult(name, FAIL, "; ".join(problems))
+    return CheckResult(name, PASS, "; ".join(shown) + f" arrive as sent (within {ECHO_TOLERANCE:g})")

@@ -32,6 +32,8 @@ class NeutralReason(enum.Enum):
     OVERRUN = "loop overrun"
     MODEL_OUTPUT = "model output out of range"
     MOVING_BACKWARDS = "moving backwards under forward throttle"
+    # The servo outputs do not follow what was sent (firmware_bridge/echo.py, inference/monitors.py).
+    ACTUATION_ECHO = "actuation echo mismatch"
 
 
 class SafetyInputs(NamedTuple):

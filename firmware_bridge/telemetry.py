@@ -7,9 +7,10 @@ now_ns)`` (the link counts them in ``LinkStats.implausible_values``). Not thread
 calls it under its own lock.
 """
 import math
-from typing import Callable, Tuple
+from typing import Callable, Optional, Tuple
 
 from firmware_bridge import mavlink_helpers as mh
+from firmware_bridge.echo import OutputCalibration
 from firmware_bridge.plausible import position_ok, speed_ok
 from firmware_bridge.types import Telemetry
 
@@ -18,6 +19,8 @@ from firmware_bridge.types import Telemetry
 COURSE_MIN_SPEED_MPS = 0.3
 # RC_CHANNELS carries at most 18 channels.
 RC_MAX_CHANNELS = 18
+# SERVO_OUTPUT_RAW carries servo1..servo16 (9-16 in MAVLink 2 extensions; 0 where absent).
+SERVO_MAX_OUTPUTS = 16
 
 
 class TelemetryDecoder:
@@ -30,6 +33,7 @@ class TelemetryDecoder:
         "ground_speed_mps", "course_deg", "heading_deg", "velocity_t_ns",
         "rc_channels_pwm", "rc_t_ns",
         "battery_voltage_v", "battery_remaining_pct", "battery_t_ns", "_implausible",
+        "servo_outputs_pwm", "servo_t_ns", "steer_echo", "throttle_echo", "echo_calibration",
     )
 
     def __init__(self, on_implausible: Callable[[str, int], None] = lambda what, now: None) -> None:
@@ -56,6 +60,12 @@ class TelemetryDecoder:
         self.battery_voltage_v = math.nan
         self.battery_remaining_pct = math.nan
         self.battery_t_ns = 0
+        self.servo_outputs_pwm: Tuple[int, ...] = ()
+        self.servo_t_ns = 0
+        self.steer_echo = math.nan
+        self.throttle_echo = math.nan
+        # (steering, throttle) output calibration, set by the link once it has read it; None = echo unknown
+        self.echo_calibration: Optional[Tuple[OutputCalibration, OutputCalibration]] = None
 
     def on_heartbeat(self, armed: bool, mode: str, now: int) -> None:
         self.heartbeat_t_ns = now
@@ -120,6 +130,18 @@ class TelemetryDecoder:
         self.rc_t_ns = now
         return chans
 
+    def on_servo_output_raw(self, msg, now: int) -> None:
+        if int(getattr(msg, "port", 0)) != 0:
+            return  # ArduPilot sends outputs 1-16 on port 0; another port numbers its outputs from 1 again
+        outs = tuple(int(getattr(msg, "servo%d_raw" % i, 0) or 0) for i in range(1, SERVO_MAX_OUTPUTS + 1))
+        self.servo_outputs_pwm = outs
+        self.servo_t_ns = now
+        cal = self.echo_calibration
+        if cal is None:
+            self.steer_echo = self.throttle_echo = math.nan
+        else:
+            self.steer_echo, self.throttle_echo = cal[0].value(outs), cal[1].value(outs)
+
     def on_sys_status(self, msg, now: int) -> None:
         self.battery_voltage_v = math.nan if msg.voltage_battery == mh.UINT16_MAX else msg.voltage_battery / 1000.0
         self.battery_remaining_pct = math.nan if msg.battery_remaining < 0 else float(msg.battery_remaining)
@@ -151,4 +173,8 @@ class TelemetryDecoder:
             battery_voltage_v=self.battery_voltage_v,
             battery_remaining_pct=self.battery_remaining_pct,
             battery_t_ns=self.battery_t_ns,
+            servo_outputs_pwm=self.servo_outputs_pwm,
+            servo_t_ns=self.servo_t_ns,
+            steer_echo=self.steer_echo,
+            throttle_echo=self.throttle_echo,
         )

@@ -53,6 +53,13 @@ class Telemetry:
     battery_voltage_v: float = NAN
     battery_remaining_pct: float = NAN
     battery_t_ns: int = 0
+    # SERVO_OUTPUT_RAW (port 0): PWM per servo output, index 0 = output 1 (0 = output off), and the steering
+    # and throttle outputs read back as the companion's values (firmware_bridge/echo.py ``echo_value``, through
+    # SERVOn_MIN/TRIM/MAX read at connect): NaN when unknown (no calibration read, output off or not ours).
+    servo_outputs_pwm: Tuple[int, ...] = ()
+    servo_t_ns: int = 0
+    steer_echo: float = NAN
+    throttle_echo: float = NAN
 
     @property
     def has_fix(self) -> bool:

@@ -14,11 +14,20 @@ slow step (a page fault, a GC) costs nothing.
 ``channels.throttle.reversed`` drove it 12.8 m in reverse). The distance covered that way is integrated;
 beyond ``BACKWARDS_LIMIT_M`` the monitor latches for the rest of the run: the throttle's direction is wrong
 in the configuration or the wiring, and no step of this run may drive again.
+
+``EchoMonitor``: what the Pixhawk puts on the servo outputs (SERVO_OUTPUT_RAW, read back as values by the
+bridge: ``Telemetry.steer_echo``/``throttle_echo``) disagrees with what the companion sent, on every echo for
+``ECHO_SUSTAIN_S`` (firmware_bridge/echo.py ``EchoJudge``: a dead zone, an undeclared SERVOn_REVERSED, a slew
+limit, another sender). It latches for the rest of the run like the backwards monitor, and says what the
+mismatch looks like and which parameters to look at. Without an echo (no SERVO_OUTPUT_RAW, the outputs'
+calibration not read, a DryRunLink) it judges nothing.
 """
 from collections import deque
 from typing import Deque
 
+from firmware_bridge.echo import EchoJudge
 from firmware_bridge.safety import moving_backwards
+from firmware_bridge.types import Controls, Telemetry
 
 # 20 steps: one second at the 20 Hz the truck's loop runs at; enough to tell a slow model from one slow step.
 WINDOW = 20
@@ -99,4 +108,25 @@ class BackwardsMonitor:
                             f"throttle direction is wrong (channels.throttle.reversed = "
                             f"{str(self._reversed).lower()} against RC{ch}_REVERSED, SERVO{ch}_REVERSED or the "
                             "ESC's own direction); held neutral for the rest of this run, run drive --check")
+        return self.latched
+
+
+class EchoMonitor:
+    """See the module docstring. ``update(sent, telemetry, now_ns)`` once per step with what the previous step
+    sent (engaged False: released) and this step's telemetry; "" while the echo agrees or is unknown."""
+
+    def __init__(self, steering_channel: int, throttle_channel: int) -> None:
+        self.judge = EchoJudge(steering_channel, throttle_channel)
+        self.latched = ""
+        self._last_echo_ns = 0
+
+    def update(self, sent: Controls, tel: Telemetry, now_ns: int) -> str:
+        if self.latched:
+            return self.latched
+        self.judge.sent(now_ns, sent.steer, sent.throttle, sent.engaged)
+        if tel.servo_t_ns and tel.servo_t_ns != self._last_echo_ns:
+            self._last_echo_ns = tel.servo_t_ns
+            verdict = self.judge.echoed(tel.servo_t_ns, tel.steer_echo, tel.throttle_echo)
+            if verdict is not None:
+                self.latched = verdict.reason()
         return self.latched

@@ -19,7 +19,9 @@ from inference.types import Frame
 # ArduPilot Rover defaults for what rover-companion.parm leaves alone (RCn_* come from the radio
 # calibration; these are ArduPilot's defaults, which the shipped vehicle configs use).
 ARDUPILOT_DEFAULTS = {"RC_OPTIONS": 32.0, "RC1_MIN": 1100.0, "RC1_TRIM": 1500.0, "RC1_MAX": 1900.0,
-                      "RC3_MIN": 1100.0, "RC3_TRIM": 1500.0, "RC3_MAX": 1900.0, "RC7_MIN": 1100.0, "RC7_MAX": 1900.0}
+                      "RC3_MIN": 1100.0, "RC3_TRIM": 1500.0, "RC3_MAX": 1900.0, "RC7_MIN": 1100.0, "RC7_MAX": 1900.0,
+                      "SERVO1_MIN": 1100.0, "SERVO1_TRIM": 1500.0, "SERVO1_MAX": 1900.0, "SERVO3_MIN": 1100.0,
+                      "SERVO3_TRIM": 1500.0, "SERVO3_MAX": 1900.0, "MOT_THR_MIN": 0.0}
 
 FAST = pf.PreflightSettings(camera_first_frame_s=1.0, camera_sample_s=1.0, telemetry_wait_s=2.0,
                             inference_runs=20, param_timeout_s=0.1)

@@ -118,7 +118,12 @@ def test_autopilot_side_fails_against_the_simulator(frames, case):
     assert rc == 1, text
     assert rows[row][0] == "FAIL" and needle in rows[row][1], text
     assert rows["camera"][0] == "PASS"
-    assert sum(status == "FAIL" for status, _ in rows.values()) == 1, text
+    failed = sorted(name for name, (status, _) in rows.items() if status == "FAIL")
+    if case == "radio_calibration":  # the calibration also changes what reaches the servo: the echo names it
+        assert failed == ["actuation echo", row] and "+1.00 arrives at SERVO1 as +0.80: RC1_MAX=2000" in \
+            rows["actuation echo"][1], text
+    else:
+        assert failed == [row], text
 
 
 def test_camera_and_model_fail_on_the_real_sources(frames):
