@@ -88,32 +88,35 @@ class PostprocessConfig:
     stall_pred_speed_mps: float = spec(0.8, min=0.0, max=30.0)
     stall_gas: float = spec(0.3, min=0.0, max=1.0)
     steer_lowpass_alpha: float = spec(1.0, min=0.0, max=1.0, help="1 = no filter; y += alpha * (x - y)")
-    # Speed tracking (issue 18): the speed head predicts from the image the speed the expert drove there; the
-    # gas branch of a behaviour-cloned model follows its speed *input* instead (Codevilla 2019's inertia).
-    # When on and the model is not braking, gas is at least the expert's own speed law aimed at the speed
-    # head: gas_per_mps * pred + kp * (pred - measured). gas_per_mps is what holds 1 m/s (vehicle specific:
-    # the sim ESC reaches 8 m/s at full throttle, so 1/8); kp is the expert's (sitl.expert speed_kp).
-    speed_track: bool = spec(False, help="gas floor from the speed head's predicted speed (see models/zoo/README.md)")
-    speed_track_gas_per_mps: float = spec(0.125, min=0.0, max=1.0, help="gas that holds 1 m/s (sim: 1/8)")
-    speed_track_kp: float = spec(0.5, min=0.0, max=5.0, help="gas per m/s of speed below the speed head's")
-    # The floor only lifts inertia, never a slow-down the model asks for: it applies while the model's gas is
-    # at least this share of what holds the measured speed (gas_per_mps x speed). A behaviour-cloned model
-    # asks for about the holding gas when it means "go on" and for much less before a car or a stop.
-    speed_track_min_gas_ratio: float = spec(0.5, min=0.0, max=1.0, help="no floor while gas < this x the holding gas")
-    # In a LEFT/RIGHT branch (an intersection turn) the speed law aims at no more than this speed, and above
-    # it the law's gas (or brake) replaces a larger gas: the bundled model under-steers in turns taken at the
-    # expert's cruise speed (models/zoo/README.md, "Pace"). 0 = off.
-    speed_track_turn_mps: float = spec(0.0, min=0.0, max=10.0, help="speed tracking's target in LEFT/RIGHT turns (0 = off)")
-    # Slowing down (issue 18): where the speed head predicts at least this much below the measured speed (a car
-    # ahead, a curve), the speed law's gas or brake aimed at the speed head replaces a larger throttle, in any
-    # branch. The gas and brake branches of a behaviour-cloned model follow the speed input and hardly brake
-    # (brake is 5% of the loss and rare in the data); the image-only speed head can learn to see the car (the
-    # bundled model's hardly does: models/zoo/README.md, "Following a car"). 0 = off.
-    speed_track_slow_margin_mps: float = spec(0.0, min=0.0, max=10.0,
-                                              help="speed law brakes when measured exceeds the speed head by this (0 = off)")
     # Below this measured speed a negative throttle would put the ESC into reverse, not brake; 0.2 m/s is
     # above the GPS speed noise of a standing truck (u-blox M8: ~0.05-0.1 m/s).
     reverse_lockout_speed_mps: float = spec(0.2, min=0.0, max=5.0, help="no negative throttle below this speed")
+
+
+@dataclass(frozen=True)
+class GovernorConfig:
+    """The speed governor (inference/governor.py): opt-in, off unless ``enabled``."""
+
+    # The speed head predicts from the image the speed the expert drove there; the gas branch of a
+    # behaviour-cloned model follows its speed *input* instead (Codevilla 2019's inertia). When on and the
+    # model is not braking, gas is at least the expert's own speed law aimed at the speed head:
+    # gas_per_mps * pred + kp * (pred - measured). gas_per_mps is what holds 1 m/s (vehicle specific: the
+    # sim ESC reaches 8 m/s at full throttle, so 1/8); kp is the expert's (sitl.expert speed_kp).
+    enabled: bool = spec(False, help="gas floor from the speed head's predicted speed (inference/governor.py)")
+    gas_per_mps: float = spec(0.125, min=0.0, max=1.0, help="gas that holds 1 m/s (sim: 1/8)")
+    kp: float = spec(0.5, min=0.0, max=5.0, help="gas per m/s of speed below the speed head's")
+    # The floor only lifts inertia, never a slow-down the model asks for: it applies while the model's gas is
+    # at least this share of what holds the measured speed (gas_per_mps x speed). A behaviour-cloned model
+    # asks for about the holding gas when it means "go on" and for much less before a car or a stop.
+    min_gas_ratio: float = spec(0.5, min=0.0, max=1.0, help="no floor while gas < this x the holding gas")
+    # In a LEFT/RIGHT branch (an intersection turn) the speed law aims at no more than this speed, and above
+    # it the law's gas (or brake) replaces a larger gas: the bundled model under-steers in turns taken at the
+    # expert's cruise speed. 0 = off.
+    turn_mps: float = spec(0.0, min=0.0, max=10.0, help="the governor's target in LEFT/RIGHT turns (0 = off)")
+    # Where the speed head predicts at least this much below the measured speed (a car ahead, a curve), the
+    # speed law's gas or brake aimed at the speed head replaces a larger throttle, in any branch. 0 = off.
+    slow_margin_mps: float = spec(0.0, min=0.0, max=10.0,
+                                  help="the speed law brakes when measured exceeds the speed head by this (0 = off)")
 
 
 @dataclass(frozen=True)
@@ -147,6 +150,7 @@ class VehicleConfig:
     loop: LoopConfig = field(default_factory=LoopConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     postprocess: PostprocessConfig = field(default_factory=PostprocessConfig)
+    governor: GovernorConfig = field(default_factory=GovernorConfig)
     route: RouteConfig = field(default_factory=RouteConfig)
 
     @property

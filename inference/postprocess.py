@@ -6,17 +6,8 @@ CIL reference agent), run once per drive-loop step. Each rule is switchable in `
 1. clamp steer to [-1, 1], gas and brake to [0, 1];
 2. brake below ``brake_threshold`` is zero ("fake braking", thesis 5.8.3);
 3. gas > brake -> brake = 0 (acceleration/brake conflict, thesis 5.8.1);
-4. speed tracking (off by default): not braking, and gas at least ``speed_track_min_gas_ratio`` of what
-   holds the measured speed (the model is not slowing down on purpose) -> gas at least
-   ``speed_track_gas_per_mps`` x the speed head's prediction + ``speed_track_kp`` x (prediction - measured
-   speed) (issue 18: the gas branch copies the speed input, the speed head does not);
-4a. turn speed (with speed tracking, off unless ``speed_track_turn_mps`` > 0): in a LEFT/RIGHT branch, above
-   min(``speed_track_turn_mps``, the speed head) the speed law's gas (or brake, when negative) replaces a
-   larger gas (issue 18: the bundled model under-steers in turns at the expert's cruise);
-4b. slowing down (with speed tracking, off unless ``speed_track_slow_margin_mps`` > 0): measured speed more
-   than the margin above the speed head's (in any branch) -> the speed law's gas or brake aimed at the speed
-   head replaces a larger throttle (issue 18: the gas and brake branches do not brake for a car ahead; a
-   speed head trained on lead-car data can slow for it, models/zoo/README.md "Following a car");
+4. the speed governor, where the vehicle config turns it on (``[governor]``, inference/governor.py: not the
+   thesis's; it aims the expert's speed law at the speed head);
 4c. anti-stall: measured speed below ``stall_speed_mps`` while the speed head predicts more than
    ``stall_pred_speed_mps`` -> add ``stall_gas`` and drop the brake (thesis 5.4 "fake stopping"; the CIL
    agent does this at < 2 m/s measured vs > 3 m/s predicted, scaled here for a 3 m/s truck);
@@ -34,11 +25,11 @@ from typing import Mapping, Optional, Tuple
 from firmware_bridge.config import LimitsConfig
 from firmware_bridge.safety import OUTPUT_RANGE_MARGIN, out_of_range
 from firmware_bridge.types import Controls
-from inference.config import PostprocessConfig
+from inference.config import GovernorConfig, PostprocessConfig
+from inference.governor import govern
 from inference.types import Prediction
 
 NAN = float("nan")
-TURN_BRANCHES = (1, 2)  # LEFT, RIGHT (branch = command code - 2)
 
 
 def output_fault(pred: Prediction, ranges: Mapping[str, Tuple[float, float]]) -> str:
@@ -62,9 +53,11 @@ def _clamp(x: float, lo: float, hi: float) -> float:
 
 
 class PostProcessor:
-    def __init__(self, pp: PostprocessConfig, limits: LimitsConfig) -> None:
+    def __init__(self, pp: PostprocessConfig, limits: LimitsConfig,
+                 governor: GovernorConfig = GovernorConfig()) -> None:
         self.pp = pp
         self.limits = limits
+        self.governor = governor
         self._steer_filtered: Optional[float] = None
         self.fired: Tuple[str, ...] = ()  # names of the rules that changed the last prediction (for the log)
 
@@ -93,25 +86,8 @@ class PostProcessor:
             brake = 0.0
             fired.append("gas_beats_brake")
         pred_speed = float(pred.speed_pred_mps)
-        target = pred_speed  # what speed tracking aims at
-        turn = pp.speed_track and pp.speed_track_turn_mps > 0.0 and pred.branch in TURN_BRANCHES
-        if turn:
-            target = min(pp.speed_track_turn_mps, pred_speed) if math.isfinite(pred_speed) else pp.speed_track_turn_mps
-        holding_gas = pp.speed_track_gas_per_mps * max(speed_mps, 0.0)
-        if (pp.speed_track and math.isfinite(target) and brake == 0.0
-                and gas >= pp.speed_track_min_gas_ratio * holding_gas):
-            floor = _clamp(pp.speed_track_gas_per_mps * target + pp.speed_track_kp * (target - speed_mps),
-                           0.0, 1.0)
-            if floor > gas:
-                gas = floor
-                fired.append("speed_track")
-        slow = (pp.speed_track and pp.speed_track_slow_margin_mps > 0.0 and math.isfinite(target)
-                and speed_mps > target + pp.speed_track_slow_margin_mps)
-        if (turn and speed_mps > target) or slow:
-            u = pp.speed_track_gas_per_mps * target + pp.speed_track_kp * (target - speed_mps)
-            if u < gas - brake:
-                gas, brake = _clamp(u, 0.0, 1.0), _clamp(-u, 0.0, 1.0)
-                fired.append("slow_down" if slow else "turn_speed")
+        if self.governor.enabled:
+            gas, brake = govern(self.governor, gas, brake, pred_speed, pred.branch, speed_mps, fired)
         if (pp.anti_stall and math.isfinite(pred_speed) and speed_mps < pp.stall_speed_mps
                 and pred_speed > pp.stall_pred_speed_mps):
             gas = min(1.0, gas + pp.stall_gas)

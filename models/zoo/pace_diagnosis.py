@@ -221,7 +221,7 @@ def main(argv=None):
     lo.add_argument("model")
     lo.add_argument("--limit", type=float, default=90.0, help="simulated seconds; default %(default)s")
     lo.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                    help="vehicle config override, e.g. postprocess.speed_track=false")
+                    help="vehicle config override, e.g. governor.enabled=false")
     la = sub.add_parser("labels")
     la.add_argument("runs", nargs="+")
     fo = sub.add_parser("follow")
@@ -231,7 +231,7 @@ def main(argv=None):
     fo.add_argument("--start", default="JK_0")
     fo.add_argument("--goal", default="EF_0")
     fo.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                    help="vehicle config override, e.g. postprocess.speed_track=false")
+                    help="vehicle config override, e.g. governor.enabled=false")
     a = p.parse_args(argv)
     {"data": cmd_data, "loop": cmd_loop, "labels": cmd_labels, "follow": cmd_follow}[a.cmd](a)
     return 0

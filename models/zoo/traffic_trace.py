@@ -2,7 +2,7 @@
 
   python models/zoo/traffic_trace.py MODEL.onnx --town town1 --start JK_0 --goal EF_0 [--weather clear_noon] \
       [--suite corl2017 --task navigation_dynamic | --suite follow --task navigation_follow] [--tail 60] \
-      [--set postprocess.speed_track_slow_margin_mps=0]
+      [--set governor.slow_margin_mps=0]
 
 The episode is the lockstep benchmark's (same task list, seed and traffic as ``sitl bench --episodes-per-task
 3``, the sim vehicle config plus ``--set``). For each of the last ``--tail`` drive steps it prints the

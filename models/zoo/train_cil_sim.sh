@@ -7,7 +7,7 @@
 #   models/zoo/train_cil_sim.sh [WORK_DIR]      (default data/zoo; about 95 min on 2 free CPU cores)
 #
 # Issue 18: these weights alone drive at about 0.55 m/s (pace 0.28 against the expert); the expert's pace
-# comes from deploy/vehicles/sim.toml's postprocess.speed_track, not from a retrained model (the data fix,
+# comes from deploy/vehicles/sim.toml's [governor], not from a retrained model (the data fix,
 # sitl collect --cruise 2.0 --speed-noise-fraction 0.15 --end-radius 2, is in models/zoo/README.md, "Pace").
 set -euo pipefail
 cd "$(dirname "$0")/../.."

@@ -46,7 +46,7 @@ class ScriptedPolicy:
 
 
 def make_loop(policy_cost_s=0.0, link_cls=FakeLink, **policy_kw):
-    cfg = load_vehicle_config("sim", ["loop.rate_hz=%g" % RATE_HZ, "postprocess.speed_track=false",
+    cfg = load_vehicle_config("sim", ["loop.rate_hz=%g" % RATE_HZ, "governor.enabled=false",
                                       "postprocess.anti_stall=false"])
     clock = FakeClock()
     cam = FakeCamera(clock, lambda i: 0.5)

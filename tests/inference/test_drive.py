@@ -32,7 +32,7 @@ def probe(name):
 
 def cfg(**loop):
     # The probe models' speed head is not a driving speed: the sim config's speed tracking would lift their gas.
-    base = load_vehicle_config("sim", ["postprocess.speed_track=false"])
+    base = load_vehicle_config("sim", ["governor.enabled=false"])
     return dataclasses.replace(base, loop=dataclasses.replace(base.loop, rate_hz=20.0, **loop))
 
 

@@ -34,7 +34,7 @@ def rig(model_name):
     if not p.exists():
         pytest.skip(f"{p} missing")
     # speed tracking off: the probe models' speed head is not a driving speed (it would lift their gas)
-    cfg = load_vehicle_config("sim", [f"loop.rate_hz={RATE_HZ:g}", "postprocess.speed_track=false"])
+    cfg = load_vehicle_config("sim", [f"loop.rate_hz={RATE_HZ:g}", "governor.enabled=false"])
     clock = Clock()
     a, b = memory_pair()
     ap = FakeAutopilot(b, clock=clock)

@@ -5,7 +5,7 @@ import math
 import pytest
 
 from firmware_bridge.config import LimitsConfig
-from inference.config import PostprocessConfig
+from inference.config import GovernorConfig, PostprocessConfig
 from inference.postprocess import PostProcessor
 from inference.types import Prediction
 
@@ -36,19 +36,19 @@ CASES = [
     ("clamped to range", 1.7, 1.4, -0.2, 2.0, 1.0, {}, {}, 1.0, 1.0, ()),
     ("negative steer kept", -0.9, 0.2, 0.0, 2.0, 1.0, {}, {}, -0.9, 0.2, ()),
     # speed tracking: 0.125 x 2.0 + 0.5 x (2.0 - 1.0) = 0.75
-    ("speed track lifts gas to the expert's law", 0.0, 0.1, 0.0, 2.0, 1.0, {"speed_track": True}, {}, 0.0, 0.75,
+    ("speed track lifts gas to the expert's law", 0.0, 0.1, 0.0, 2.0, 1.0, {"governor": True}, {}, 0.0, 0.75,
      ("speed_track",)),
-    ("speed track holds the predicted speed", 0.0, 0.2, 0.0, 2.0, 2.0, {"speed_track": True}, {}, 0.0, 0.25,
+    ("speed track holds the predicted speed", 0.0, 0.2, 0.0, 2.0, 2.0, {"governor": True}, {}, 0.0, 0.25,
      ("speed_track",)),
-    ("speed track never lowers gas", 0.0, 0.5, 0.0, 1.0, 2.0, {"speed_track": True}, {}, 0.0, 0.5, ()),
-    ("speed track yields to a brake", 0.0, 0.0, 0.5, 2.0, 1.0, {"speed_track": True}, {}, 0.0, -0.5, ()),
-    ("speed track yields to a slow-down", 0.0, 0.1, 0.0, 2.0, 1.9, {"speed_track": True}, {}, 0.0, 0.1, ()),
-    ("speed track lifts near-holding gas", 0.0, 0.2, 0.0, 2.0, 1.9, {"speed_track": True}, {}, 0.0, 0.3,
+    ("speed track never lowers gas", 0.0, 0.5, 0.0, 1.0, 2.0, {"governor": True}, {}, 0.0, 0.5, ()),
+    ("speed track yields to a brake", 0.0, 0.0, 0.5, 2.0, 1.0, {"governor": True}, {}, 0.0, -0.5, ()),
+    ("speed track yields to a slow-down", 0.0, 0.1, 0.0, 2.0, 1.9, {"governor": True}, {}, 0.0, 0.1, ()),
+    ("speed track lifts near-holding gas", 0.0, 0.2, 0.0, 2.0, 1.9, {"governor": True}, {}, 0.0, 0.3,
      ("speed_track",)),
-    ("speed track starts from standstill", 0.0, 0.0, 0.0, 2.0, 0.0, {"speed_track": True, "anti_stall": False}, {},
+    ("speed track starts from standstill", 0.0, 0.0, 0.0, 2.0, 0.0, {"governor": True, "anti_stall": False}, {},
      0.0, 1.0, ("speed_track",)),
     ("speed track off by default", 0.0, 0.1, 0.0, 2.0, 1.0, {}, {}, 0.0, 0.1, ()),
-    ("speed limit still wins", 0.0, 0.35, 0.0, 4.0, 3.2, {"speed_track": True}, {}, 0.0, 0.0,
+    ("speed limit still wins", 0.0, 0.35, 0.0, 4.0, 3.2, {"governor": True}, {}, 0.0, 0.0,
      ("speed_track", "speed_limit")),
 ]
 
@@ -56,7 +56,9 @@ CASES = [
 @pytest.mark.parametrize("why,steer,gas,brake,pred_v,v,ppo,limo,out_steer,out_throttle,fired", CASES,
                          ids=[c[0] for c in CASES])
 def test_rules(why, steer, gas, brake, pred_v, v, ppo, limo, out_steer, out_throttle, fired):
-    p = PostProcessor(dataclasses.replace(PP, **ppo), dataclasses.replace(LIM, **limo))
+    ppo = dict(ppo)
+    gov = GovernorConfig(enabled=ppo.pop("governor", False))
+    p = PostProcessor(dataclasses.replace(PP, **ppo), dataclasses.replace(LIM, **limo), gov)
     c = p.apply(Prediction(steer=steer, gas=gas, brake=brake, speed_pred_mps=pred_v, t_mono_ns=7), v)
     assert c.steer == pytest.approx(out_steer)
     assert c.throttle == pytest.approx(out_throttle)
@@ -89,9 +91,9 @@ def test_steer_lowpass():
     assert [unfiltered.apply(Prediction(steer=s), 1.0).steer for s in (0.0, 1.0)] == [0.0, 1.0]
 
 
-def _speed_rule(v, *, pred, **pp_overrides):
-    """Throttle and fired rules of one step with speed tracking on (no anti-stall) and ``pp_overrides``."""
-    p = PostProcessor(dataclasses.replace(PP, speed_track=True, anti_stall=False, **pp_overrides), LIM)
+def _speed_rule(v, *, pred, **governor):
+    """Throttle and fired rules of one step with the governor on (no anti-stall) and ``governor``'s settings."""
+    p = PostProcessor(dataclasses.replace(PP, anti_stall=False), LIM, GovernorConfig(enabled=True, **governor))
     return p.apply(pred, v).throttle, p.fired
 
 
@@ -106,15 +108,14 @@ def _speed_rule(v, *, pred, **pp_overrides):
     (1, 1.0, 0.14, 0.25, ("speed_track",)),
 ])
 def test_turn_speed_aims_the_speed_law_at_the_turn_speed(branch, v, gas, throttle, fired):
-    out, rules = _speed_rule(v, pred=Prediction(gas=gas, speed_pred_mps=2.0, branch=branch), speed_track_turn_mps=1.2)
+    out, rules = _speed_rule(v, pred=Prediction(gas=gas, speed_pred_mps=2.0, branch=branch), turn_mps=1.2)
     assert out == pytest.approx(throttle)
     assert rules == fired
 
 
-def test_turn_speed_is_off_without_speed_tracking_or_at_zero():
-    for pp in (dataclasses.replace(PP, speed_track_turn_mps=1.2),
-               dataclasses.replace(PP, speed_track=True, speed_track_turn_mps=0.0)):
-        p = PostProcessor(pp, LIM)
+def test_turn_speed_is_off_without_the_governor_or_at_zero():
+    for gov in (GovernorConfig(turn_mps=1.2), GovernorConfig(enabled=True, turn_mps=0.0)):
+        p = PostProcessor(PP, LIM, gov)
         assert p.apply(Prediction(gas=0.25, speed_pred_mps=2.0, branch=1), 2.0).throttle == pytest.approx(0.25)
         assert "turn_speed" not in p.fired
 
@@ -134,14 +135,13 @@ def test_turn_speed_is_off_without_speed_tracking_or_at_zero():
 ])
 def test_slow_down_lets_the_speed_head_brake(branch, v, pred_v, gas, brake, throttle, fired):
     out, rules = _speed_rule(v, pred=Prediction(gas=gas, brake=brake, speed_pred_mps=pred_v, branch=branch),
-                             speed_track_slow_margin_mps=0.3)
+                             slow_margin_mps=0.3)
     assert out == pytest.approx(throttle)
     assert rules == fired
 
 
-def test_slow_down_is_off_without_speed_tracking_or_at_zero_margin():
-    for pp in (dataclasses.replace(PP, speed_track_slow_margin_mps=0.3),
-               dataclasses.replace(PP, speed_track=True, speed_track_slow_margin_mps=0.0)):
-        p = PostProcessor(pp, LIM)
+def test_slow_down_is_off_without_the_governor_or_at_zero_margin():
+    for gov in (GovernorConfig(slow_margin_mps=0.3), GovernorConfig(enabled=True, slow_margin_mps=0.0)):
+        p = PostProcessor(PP, LIM, gov)
         assert p.apply(Prediction(gas=0.2, speed_pred_mps=1.0, branch=0), 1.9).throttle == pytest.approx(0.2)
         assert "slow_down" not in p.fired

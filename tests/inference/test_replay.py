@@ -43,7 +43,7 @@ def record(tmp_path, name="probe_cil", steps=120):
     for a while, the route holds for a while; one step's inference is slow (stale at the send)."""
     from inference.replay import ReplayLog
 
-    cfg = load_vehicle_config("sim", ["loop.rate_hz=20", "postprocess.speed_track=false"])
+    cfg = load_vehicle_config("sim", ["loop.rate_hz=20", "governor.enabled=false"])
     clock = FakeClock()
     cam = FakeCamera(clock, lambda i: 0.5 + 0.3 * math.sin(i / 7.0))
     link = FakeLink(clock, cfg.channels)
@@ -134,5 +134,5 @@ def test_the_replay_never_writes_into_the_run(tmp_path):
 def test_the_recorded_config_round_trips(tmp_path):
     run, _ = record(tmp_path, steps=5)
     rr = read_run(run)
-    want = load_vehicle_config("sim", ["loop.rate_hz=20", "postprocess.speed_track=false"])
+    want = load_vehicle_config("sim", ["loop.rate_hz=20", "governor.enabled=false"])
     assert dataclasses.asdict(rr.config) == dataclasses.asdict(want)

@@ -43,7 +43,7 @@ def rig():
     if not p.exists():
         pytest.skip(f"{p} missing")
     cfg = load_vehicle_config("sim", ["loop.rate_hz=20", "loop.status_period_s=0.1",
-                                      "postprocess.speed_track=false"])
+                                      "governor.enabled=false"])
     clock = Clock()
     a, b = memory_pair()
     ap = FakeAutopilot(b, clock=clock)

@@ -47,7 +47,7 @@ def shadow_run(tmp_path, name="probe_cil", human_offset=0.0, steps=200):
     p = DATA / (name + ".onnx")
     if not p.exists():
         pytest.skip(f"{p} missing")
-    cfg = load_vehicle_config("sim", ["loop.rate_hz=20", "postprocess.speed_track=false",
+    cfg = load_vehicle_config("sim", ["loop.rate_hz=20", "governor.enabled=false",
                                       "postprocess.anti_stall=false"])
     clock = FakeClock()
     a, b = memory_pair()

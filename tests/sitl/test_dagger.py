@@ -29,7 +29,7 @@ def test_the_policy_drives_and_every_frame_it_saw_is_written_with_the_expert_lab
     # The tiny fixture model drives badly: the expert takes over whenever it is 0.15 m off the lane centre.
     rc = main_collect(args("--policy", str(TINY), "--town", "town1", "--weathers", "clear_noon", "--episodes", "1",
                            "--seed", "3", "--out", str(out), "--takeover-lateral", "0.15", "--frames-per-episode", "300",
-                           "--set", "postprocess.speed_track=false"))
+                           "--set", "governor.enabled=false"))
     assert rc == 0
     line = capsys.readouterr().out
     assert "sitl collect --policy: 1 episodes" in line
@@ -47,7 +47,7 @@ def test_the_policy_drives_and_every_frame_it_saw_is_written_with_the_expert_lab
     meta = run.meta
     assert meta["driver"]["policy"] == str(TINY) and len(meta["driver"]["sha256_12"]) == 12
     assert meta["expert"]["noise_fraction"] == 0.0
-    assert meta["driver"]["overrides"] == ["postprocess.speed_track=false"]
+    assert meta["driver"]["overrides"] == ["governor.enabled=false"]
     assert all(not r.perturbed for r in rows)
 
 
