@@ -9,6 +9,9 @@ where TensorRT was asked for). Checks, in order:
   camera      opens, delivers frames of the configured size at (nearly) the configured rate
   model       loads with valid metadata, on which execution provider
   model/config the camera crop leaves a sensible model input (rows, aspect), speed range
+  camera contract  the truck's camera (vehicle config) against the one the model was trained for (its
+              metadata): where the road lands in the model input (deploy/camera_contract.py); WARN for an
+              unknown camera (an older export)
   inference   p95 latency on the chosen provider fits the loop budget
   heartbeat   an ArduPilot ground vehicle answers
   param NAME  the autopilot parameters the bridge relies on read back as required
@@ -224,6 +227,20 @@ def check_model_config(meta: Any, cfg: VehicleConfig) -> CheckResult:
     base = (f"input {meta.layout} {meta.input_width}x{meta.input_height} from {cam.width}x{cam.height} "
             f"rows {cam.crop_top}..{cam.height - cam.crop_bottom}")
     return CheckResult("model/config", status, "; ".join([base] + notes))
+
+
+def check_camera_contract(meta: Any, cfg: VehicleConfig) -> CheckResult:
+    """The vehicle's camera against the camera in the model's metadata (deploy/camera_contract.py judges by
+    how far the road moves in the model input); WARN when the model does not say (an export before the
+    camera contract)."""
+    from deploy.camera_contract import judge
+    from inference.metadata import camera_state
+
+    name = "camera contract"
+    if meta.camera is None:
+        return CheckResult(name, WARN, camera_state(meta))
+    status, detail = judge(meta.camera, cfg.camera, meta.input_width, meta.input_height)
+    return CheckResult(name, status, detail)
 
 
 def _model_input(meta: Any, cfg: VehicleConfig, sample: Optional[np.ndarray]) -> np.ndarray:
@@ -524,6 +541,8 @@ def run_preflight(cfg: VehicleConfig, model_path: Optional[str], out: Optional[I
         policy = got[1]
         if policy is not None:
             err, row = _guard("model/config", lambda: check_model_config(policy.meta, cfg))
+            add(err or row)
+            err, row = _guard("camera contract", lambda: check_camera_contract(policy.meta, cfg))
             add(err or row)
             err, row = _guard("inference", lambda: check_inference(
                 policy, _model_input(policy.meta, cfg, sample), cfg, clock=clock, settings=settings))

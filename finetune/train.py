@@ -56,7 +56,7 @@ from finetune.sampling import (
 )
 from finetune.stream import is_streamed, stream_order
 from inference.errors import UserError
-from inference.metadata import ModelMetadata
+from inference.metadata import ModelMetadata, trained_camera_of_runs
 from inference.types import CommandCode
 from models.checkpoint import load_checkpoint, save_checkpoint
 from models.registry import arch_of, build_model, config_of
@@ -1571,7 +1571,9 @@ def export_model(job: Job, model: ModelPart, data: DataPart, loop: TrainingLoop,
                   "rehearsal": data.reh.source if data.reh is not None else "none", "recipe": cfg.recipe,
                   "frame_spacing_s": data.spacing}
     t_export = time.perf_counter()
-    export_onnx(model.module.eval(), job.out / "model.onnx", provenance=provenance, check_parity=True)
+    # The camera the new runs were recorded with (their meta.json; unknown for CARLA data or mixed cameras)
+    camera = trained_camera_of_runs(data.new_runs, cfg.crop)
+    export_onnx(model.module.eval(), job.out / "model.onnx", provenance=provenance, check_parity=True, camera=camera)
     job.timing["export_s"] = time.perf_counter() - t_export
 
 

@@ -16,11 +16,17 @@ type, range and finiteness checked at load, the keys the runtime configures itse
 (``REQUIRED_KEYS``: a model never drives on a default it was perhaps not trained with), and anything wrong
 ends in one ``UserError`` line naming the field and the fix. ``output_ranges`` says the range of each output
 (``OUTPUT_RANGE_KEYS``); exports before that field get the contract's (``default_output_ranges``).
+
+``camera`` is the camera the model was trained for (``TrainedCamera``: resolution, horizontal field of view,
+mounting height and pitch, the crop rows), written at export from the training runs' ``meta.json`` camera
+or a vehicle config; ``drive --check`` compares it with the truck's (deploy/camera_contract.py). Optional and
+checked as strictly as the rest when present: an export before the field, or one whose data came from no
+known camera, loads with ``camera = None``, the "unknown camera" state (``camera_state``).
 """
 import json
 import math
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Callable, Dict, List, Mapping, Tuple
+from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Tuple
 
 from firmware_bridge.errors import UserError
 from inference.types import CommandCode
@@ -43,7 +49,8 @@ NEEDED_OUTPUTS = ("controls", "speed_pred")  # what the drive loop reads; "branc
 # Keys the runtime configures preprocessing and the command -> branch mapping from: a model lacking one is
 # refused (issue 27: a model without branch_map, command_codes or value_scale drove on the defaults).
 # Optional, with a documented default for older exports: frame_spacing_s (0 = consecutive frames),
-# output_ranges (the contract's), outputs (descriptions), provenance, schema_version (1).
+# output_ranges (the contract's), outputs (descriptions), provenance, schema_version (1), camera (None =
+# unknown camera).
 REQUIRED_KEYS = ("architecture", "arch_config", "input_height", "input_width", "channels", "channel_order",
                  "layout", "sequence_length", "value_scale", "mean", "std", "speed_norm_mps", "command_codes",
                  "branch_map", "input_names", "output_names", "precision")
@@ -64,6 +71,104 @@ SCALE_BOUNDS = (1e-30, 1e30)
 # sigmoid); the speed head is linear in units of speed_norm_mps, so its range is [0, speed_norm_mps].
 OUTPUT_RANGE_KEYS = ("steer", "gas", "brake", "speed_pred_mps")
 CONTROL_RANGES = {"steer": (-1.0, 1.0), "gas": (0.0, 1.0), "brake": (0.0, 1.0)}
+
+
+# The trained camera's keys, each as the vehicle config's CameraConfig has it (inference/config.py) and with its
+# bounds: (kind, low, high).
+CAMERA_KEYS: Dict[str, Tuple[str, float, float]] = {
+    "width": ("int", 16, 4096), "height": ("int", 16, 4096),
+    "hfov_deg": ("float", 10.0, 179.0), "mount_height_m": ("float", 0.01, 5.0), "pitch_deg": ("float", -89.0, 89.0),
+    "crop_top": ("int", 0, 4096), "crop_bottom": ("int", 0, 4096),
+}
+# A recorded run's meta.json camera spells the mounting height as the renderer does (sitl collect: height_m)
+# or as the vehicle config does (drive --record: mount_height_m).
+_RECORDED_ALIASES = {"mount_height_m": ("mount_height_m", "height_m")}
+
+
+@dataclass(frozen=True)
+class TrainedCamera:
+    """The camera a model was trained for: the frames' resolution, the lens's horizontal field of view, its height
+    above the ground and pitch (negative = down), and the rows cropped off before the resize to the input."""
+
+    width: int
+    height: int
+    hfov_deg: float
+    mount_height_m: float
+    pitch_deg: float
+    crop_top: int
+    crop_bottom: int
+
+    @classmethod
+    def from_config(cls, cam: Any) -> "TrainedCamera":
+        """From a vehicle config's ``CameraConfig`` (the camera the training frames were recorded with)."""
+        return cls(width=int(cam.width), height=int(cam.height), hfov_deg=float(cam.hfov_deg),
+                   mount_height_m=float(cam.mount_height_m), pitch_deg=float(cam.pitch_deg),
+                   crop_top=int(cam.crop_top), crop_bottom=int(cam.crop_bottom))
+
+    @classmethod
+    def from_recorded(cls, camera: Any, crop: Optional[Tuple[int, int]] = None) -> Optional["TrainedCamera"]:
+        """From a recorded run's ``meta.json`` camera section (``crop`` = the rows training used instead, as
+        ``finetune --crop-top/--crop-bottom``); None when it lacks one of the fields or one is out of range."""
+        if not isinstance(camera, Mapping):
+            return None
+        data: Dict[str, Any] = {}
+        for key in CAMERA_KEYS:
+            names = _RECORDED_ALIASES.get(key, (key,))
+            value = next((camera[n] for n in names if n in camera), None)
+            if value is None:
+                return None
+            data[key] = value
+        if crop is not None:
+            data["crop_top"], data["crop_bottom"] = int(crop[0]), int(crop[1])
+        if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in data.values()):
+            for key, (kind, _, _) in CAMERA_KEYS.items():
+                if kind == "int" and float(data[key]).is_integer():
+                    data[key] = int(data[key])
+        if _camera_problem(data):
+            return None
+        return cls(**{k: (int(v) if CAMERA_KEYS[k][0] == "int" else float(v)) for k, v in data.items()})
+
+    def describe(self) -> str:
+        return ("%dx%d, hfov %.1f deg, %.2f m high, pitch %+.1f deg, rows %d..%d"
+                % (self.width, self.height, self.hfov_deg, self.mount_height_m, self.pitch_deg, self.crop_top,
+                   self.height - self.crop_bottom))
+
+
+def trained_camera(cameras: Iterable[Any], crop: Optional[Tuple[int, int]] = None) -> Optional[TrainedCamera]:
+    """The one camera every training group was recorded with: ``cameras`` holds each recorded run's ``meta.json``
+    camera section (None for a group without one, a CARLA episode); None unless all of them describe the same
+    camera (a model trained on several cameras is not trained for one)."""
+    found = [TrainedCamera.from_recorded(c, crop) for c in cameras]
+    if not found or any(c is None for c in found) or len(set(found)) != 1:
+        return None
+    return found[0]
+
+
+def trained_camera_of_runs(groups: Iterable[str], crop: Optional[Tuple[int, int]] = None) -> Optional[TrainedCamera]:
+    """``trained_camera`` of the training groups ``groups``: each recorded run folder's ``meta.json`` camera
+    (inference/recording.py); anything else (a CARLA episode) has none."""
+    from pathlib import Path
+
+    from inference.recording import RunReader, is_run
+
+    return trained_camera([RunReader(g).meta.get("camera") if is_run(Path(g)) else None for g in groups], crop)
+
+
+def vehicle_camera(vehicle: str) -> TrainedCamera:
+    """The camera of a vehicle config (a name in deploy/vehicles or a .toml path; UserError naming it when it
+    does not load)."""
+    from inference.config import load_vehicle_config
+
+    return TrainedCamera.from_config(load_vehicle_config(vehicle).camera)
+
+
+def camera_state(meta: "ModelMetadata") -> str:
+    """The model's camera in words: what it was trained for, or the unknown-camera state and the fix."""
+    if meta.camera is None:
+        return ("unknown camera: the model's metadata carries none (exported before the camera contract, or "
+                "trained on runs of several or unknown cameras); export-onnx --set-camera MODEL --vehicle V "
+                "records the vehicle config whose camera it was trained with")
+    return "trained for " + meta.camera.describe()
 
 
 def default_output_ranges(speed_norm_mps: Any) -> Dict[str, Tuple[float, float]]:
@@ -104,6 +209,8 @@ class ModelMetadata:
     # data_hash, init_model, epochs, frames, git_commit, created (ISO 8601), tool versions ...
     provenance: Dict[str, Any] = field(default_factory=dict)
     schema_version: int = SCHEMA_VERSION
+    # The camera the model was trained for; None = unknown (exports before this field).
+    camera: Optional[TrainedCamera] = None
 
     def __post_init__(self) -> None:
         if not self.output_ranges:
@@ -116,7 +223,10 @@ class ModelMetadata:
         return ((self.sequence_length,) + chw) if self.layout == "NTCHW" else chw
 
     def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
+        doc = asdict(self)
+        if doc["camera"] is None:
+            del doc["camera"]  # unknown: written as exports before the field were, absent
+        return json.dumps(doc, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str, where: str = "model") -> "ModelMetadata":
@@ -154,6 +264,10 @@ class ModelMetadata:
         if "output_ranges" in kwargs:
             kwargs["output_ranges"] = {k: (float(kwargs["output_ranges"][k][0]), float(kwargs["output_ranges"][k][1]))
                                        for k in OUTPUT_RANGE_KEYS}
+        if kwargs.get("camera") is not None:
+            cam = kwargs["camera"]
+            kwargs["camera"] = TrainedCamera(**{k: (int(cam[k]) if CAMERA_KEYS[k][0] == "int" else float(cam[k]))
+                                                for k in CAMERA_KEYS})
         meta = cls(**kwargs)
         meta.validate(where)
         return meta
@@ -161,7 +275,10 @@ class ModelMetadata:
     def validate(self, where: str = "model") -> None:
         """UserError naming the first field that breaks the contract (types, ranges, finiteness)."""
         values = vars(self)
-        problem, fix = _problem({f.name: values[f.name] for f in fields(self)})
+        d = {f.name: values[f.name] for f in fields(self)}
+        if isinstance(d["camera"], TrainedCamera):
+            d["camera"] = asdict(d["camera"])
+        problem, fix = _problem(d)
         if problem:
             raise UserError("%s: metadata %s: %s" % (where, problem, fix))
 
@@ -261,6 +378,25 @@ def _ranges(v: Any) -> str:
     return ""
 
 
+def _camera_problem(v: Any) -> str:
+    """What is wrong with a trained camera object (None is fine: unknown), or ""."""
+    if not isinstance(v, Mapping):
+        return "camera is %s, expected an object with %s (or null: unknown)" % (_show(v), ", ".join(CAMERA_KEYS))
+    lacking = [k for k in CAMERA_KEYS if k not in v]
+    if lacking:
+        return "camera lacks %s" % ", ".join(lacking)
+    for key, (kind, lo, hi) in CAMERA_KEYS.items():
+        x = v[key]
+        if kind == "int":
+            if not (_is_int(x) and lo <= x <= hi):
+                return "camera %s is %s, expected an integer in [%d, %d]" % (key, _show(x), lo, hi)
+        elif not (_finite(x) and lo <= _as_float(x) <= hi):
+            return "camera %s is %s, expected a number in [%g, %g]" % (key, _show(x), lo, hi)
+    if v["crop_top"] + v["crop_bottom"] >= v["height"]:
+        return "camera crop_top %d + crop_bottom %d leave no rows of %d" % (v["crop_top"], v["crop_bottom"], v["height"])
+    return ""
+
+
 def _scaling(value_scale: Any, mean: Any, std: Any) -> str:
     """The float32 affine of preprocessing, ``pixel * value_scale / std - mean / std`` for pixels 0..255, stays
     finite and nonzero (value_scale, mean and std are already checked one by one)."""
@@ -293,6 +429,10 @@ def _problem(d: Mapping[str, Any]) -> Tuple[str, str]:
                 return why, FIX
     if "output_ranges" in d:
         why = _ranges(d["output_ranges"])
+        if why:
+            return why, FIX
+    if d.get("camera") is not None:
+        why = _camera_problem(d["camera"])
         if why:
             return why, FIX
     layout, t = d.get("layout"), d.get("sequence_length", 1)

@@ -1,6 +1,12 @@
 """``export-onnx``: export a policy to ONNX with the branchpilot metadata contract.
 
-  export-onnx --arch cil [--checkpoint ckpt.pt] --out model.onnx [--opset 13] [--fp16] [--int8 --calib DIR]
+  export-onnx --arch cil [--checkpoint ckpt.pt] --out model.onnx [--vehicle V] [--opset 13] [--fp16] [--int8 --calib DIR]
+  export-onnx --set-camera model.onnx --vehicle V [--out other.onnx]
+
+``--vehicle`` names the vehicle config (deploy/vehicles/V.toml or a path) whose camera the training frames were
+recorded with: the metadata then carries that camera (inference.metadata.TrainedCamera) and ``drive --check``
+compares it with the truck's; without it the camera stays unknown. ``--set-camera`` rewrites only the camera in
+an existing model's metadata (the graph and its weights are copied byte for byte), in place unless ``--out``.
 
 Writes ``--out`` (fp32); ``--fp16`` also writes ``<out>.fp16.onnx``; ``--int8`` also writes
 ``<out>.int8.onnx`` calibrated on the frames of a recorded run, and ``<out>.int8.json`` with its
@@ -32,7 +38,13 @@ from torch import nn
 
 from inference.cliutil import run_cli, setup_logging
 from inference.errors import UserError
-from inference.metadata import ModelMetadata, default_output_ranges
+from inference.metadata import (
+    METADATA_KEY,
+    ModelMetadata,
+    TrainedCamera,
+    default_output_ranges,
+    vehicle_camera,
+)
 from models.inputs import COMMANDS, example_batch
 from models.onnx_fold import fold_lstm_weights
 from models.onnx_meta import (  # noqa: F401 - re-exported: the export API
@@ -69,7 +81,7 @@ def _git_commit() -> str:
 
 
 def build_metadata(module: nn.Module, precision: str = "fp32", provenance: Optional[Dict[str, Any]] = None,
-                   opset: int = DEFAULT_OPSET) -> ModelMetadata:
+                   opset: int = DEFAULT_OPSET, camera: Optional[TrainedCamera] = None) -> ModelMetadata:
     cfg = module.config
     t = int(module.sequence_length)
     prov: Dict[str, Any] = {
@@ -85,7 +97,8 @@ def build_metadata(module: nn.Module, precision: str = "fp32", provenance: Optio
         mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0), speed_norm_mps=float(cfg.speed_norm_mps),
         input_names=INPUT_NAMES, output_names=OUTPUT_NAMES,
         # tanh steer, sigmoid gas and brake (models/common.py); the speed head is in units of speed_norm_mps
-        output_ranges=default_output_ranges(float(cfg.speed_norm_mps)), precision=precision, provenance=prov)
+        output_ranges=default_output_ranges(float(cfg.speed_norm_mps)), precision=precision, provenance=prov,
+        camera=camera)
     meta.validate("export")
     return meta
 
@@ -156,8 +169,10 @@ def parity(module: nn.Module, sess, precision: str = "fp32") -> Dict[str, float]
 
 
 def export_onnx(module: nn.Module, out_path: Union[str, Path], *, provenance: Optional[Dict[str, Any]] = None,
-                opset: int = DEFAULT_OPSET, fp16: bool = False, check_parity: bool = True) -> Path:
-    """Export ``module`` to ``out_path`` (fp16 when ``fp16``) with its metadata; checker + ORT parity.
+                opset: int = DEFAULT_OPSET, fp16: bool = False, check_parity: bool = True,
+                camera: Optional[TrainedCamera] = None) -> Path:
+    """Export ``module`` to ``out_path`` (fp16 when ``fp16``) with its metadata (``camera``: the camera it was
+    trained for, None = unknown); checker + ORT parity.
 
     Nothing is left at ``out_path`` when a check fails."""
     out_path = Path(out_path)
@@ -167,7 +182,7 @@ def export_onnx(module: nn.Module, out_path: Union[str, Path], *, provenance: Op
         from models.fp16 import convert_to_fp16
 
         model = convert_to_fp16(model)
-    set_metadata(model, build_metadata(module, precision, provenance, opset))
+    set_metadata(model, build_metadata(module, precision, provenance, opset, camera))
     try:
         onnx.checker.check_model(model, full_check=True)
     except onnx.checker.ValidationError as exc:
@@ -183,6 +198,34 @@ def export_onnx(module: nn.Module, out_path: Union[str, Path], *, provenance: Op
     return out_path
 
 
+def set_camera(model_path: Union[str, Path], camera: Optional[TrainedCamera],
+               out_path: Optional[Union[str, Path]] = None) -> Path:
+    """Rewrite only the camera of ``model_path``'s metadata (the graph, its weights and every other metadata
+    field stay as they are, defaults not filled in), into ``out_path`` (default: in place, atomically)."""
+    import dataclasses
+    import json
+
+    src = Path(model_path)
+    if not src.is_file():
+        raise UserError("%s: no such model: give the .onnx to rewrite" % src)
+    try:
+        model = onnx.load(str(src))
+    except Exception as exc:  # protobuf raises DecodeError and others for a file that is not ONNX
+        raise UserError("%s: not an ONNX model (%s): give a .onnx written by export-onnx"
+                        % (src, str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__)) from None
+    get_metadata(model, str(src))  # the model's own metadata must hold before anything is added to it
+    entry = next(p for p in model.metadata_props if p.key == METADATA_KEY)
+    doc = json.loads(entry.value)
+    doc["camera"] = dataclasses.asdict(camera) if camera is not None else None
+    entry.value = json.dumps(doc, sort_keys=True)
+    get_metadata(model, str(src))  # and after
+    out = Path(out_path) if out_path else src
+    tmp = out.with_name(out.name + ".tmp")
+    onnx.save(model, str(tmp))
+    os.replace(str(tmp), str(out))
+    return out
+
+
 def sibling(out: Path, tag: str, suffix: str = ".onnx") -> Path:
     """model.onnx -> model.<tag>.onnx"""
     return out.with_name(out.stem + "." + tag + suffix)
@@ -195,6 +238,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arch", help="architecture: %s (default: the checkpoint's)" % ", ".join(ARCHITECTURES))
     p.add_argument("--checkpoint", help="checkpoint .pt written by finetune (default: random init)")
     p.add_argument("--out", required=False, help="output .onnx path")
+    p.add_argument("--vehicle", help="vehicle config (name in deploy/vehicles or a .toml) whose camera the training "
+                                     "frames were recorded with: written into the metadata (default: unknown camera)")
+    p.add_argument("--set-camera", metavar="MODEL", help="rewrite only the camera of MODEL's metadata from --vehicle "
+                                                        "(weights untouched), in place unless --out")
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset (13: TensorRT 8.2 / JetPack 4.6)")
     p.add_argument("--fp16", action="store_true", help="also write <out>.fp16.onnx")
     p.add_argument("--int8", action="store_true", help="also write <out>.int8.onnx, static int8 (needs --calib)")
@@ -232,6 +279,17 @@ def _parse_overrides(items: List[str]) -> Dict[str, Any]:
 def _main(argv: List[str]) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
+    camera = vehicle_camera(args.vehicle) if args.vehicle else None
+    if args.set_camera:
+        if args.arch or args.checkpoint or args.fp16 or args.int8 or args.overrides:
+            raise UserError("--set-camera rewrites the camera of an existing model: give it only --vehicle and --out")
+        if camera is None:
+            raise UserError("--set-camera needs --vehicle V: the vehicle config whose camera the model was trained with")
+        out = set_camera(args.set_camera, camera, args.out)
+        print("wrote camera %s into %s (weights untouched)" % (camera.describe(), out))
+        return 0
+    if camera is None:
+        log.warning("no --vehicle: the model's camera stays unknown (drive --check warns on it)")
     if not args.out:
         raise UserError("--out is required: pass the .onnx path to write")
     if args.int8 and not args.calib:
@@ -255,10 +313,11 @@ def _main(argv: List[str]) -> int:
         module = build_model(args.arch, **_parse_overrides(args.overrides))
         provenance.update({"init": "random", "seed": args.seed})
     module.eval()
-    export_onnx(module, out, provenance=provenance, opset=args.opset)
+    export_onnx(module, out, provenance=provenance, opset=args.opset, camera=camera)
     print("wrote %s (fp32, parity ok)" % out)
     if args.fp16:
-        path16 = export_onnx(module, sibling(out, "fp16"), provenance=provenance, opset=args.opset, fp16=True)
+        path16 = export_onnx(module, sibling(out, "fp16"), provenance=provenance, opset=args.opset, fp16=True,
+                             camera=camera)
         print("wrote %s (fp16, parity ok)" % path16)
     if args.int8:
         from models.quantize import quantize_int8
