@@ -39,7 +39,7 @@ from firmware_bridge.safety import NeutralReason, SafetyInputs, frame_stale, jud
 from firmware_bridge.types import NEUTRAL, Controls, Telemetry, age_s
 from inference.config import VehicleConfig
 from inference.interfaces import CommandSource, ControlLink, DrivePolicy, FrameSource, StepObserver
-from inference.monitors import BackwardsMonitor, OverrunMonitor
+from inference.monitors import BackwardsMonitor, EchoMonitor, OverrunMonitor
 from inference.observers import StepRecord, standard_observers, status_text
 from inference.postprocess import PostProcessor, output_fault
 from inference.preprocess import FrameBuffer, Preprocessor
@@ -207,6 +207,7 @@ class DriveLoop:
         self._step_times: Deque[int] = deque(maxlen=64)  # for the loop rate on the status line
         self._overrun = OverrunMonitor(self.period_s)
         self._backwards = BackwardsMonitor(cfg.channels.throttle.channel, cfg.channels.throttle.reversed)
+        self._echo = EchoMonitor(cfg.channels.steering.channel, cfg.channels.throttle.channel)
         # What the model declares its outputs to be (output_fault refuses what lies far outside).
         self._output_ranges = dict(policy.meta.output_ranges) if policy is not None else {}
 
@@ -319,10 +320,13 @@ class DriveLoop:
         sent (latched). Any of them forgets the sequence history and the steering filter."""
         backwards = self._backwards.update(self._sent_last.throttle if self._sent_last.engaged else 0.0,
                                            tel.ground_speed_mps, tel.course_deg, tel.heading_deg, dt_s)
+        echo = self._echo.update(self._sent_last, tel, now)  # servo outputs vs what was sent (latched)
         if stalled:
             self._check_camera_alive(frame, now)
         if backwards:
             reason, cause = backwards, NeutralReason.MOVING_BACKWARDS
+        elif echo:
+            reason, cause = echo, NeutralReason.ACTUATION_ECHO
         elif stalled:
             reason, cause = "camera stalled", NeutralReason.STALE_FRAME
         elif frame_stale(inputs.frame_age_s, inputs.limits, inputs.loop_period_s):
