@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Dict, List, Set
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("firmware_bridge", "inference", "models", "finetune", "sitl", "deploy", "bench", "branchpilot")
+PACKAGES = ("firmware_bridge", "inference", "models", "finetune", "sitl", "deploy", "bench", "branchpilot",
+            "experiments")
 
 # Which project packages each package may import (ARCHITECTURE.md, "Packages and what each may import").
 ALLOWED = {
@@ -19,13 +20,12 @@ ALLOWED = {
     "models": {"firmware_bridge", "inference"},
     "sitl": {"firmware_bridge", "inference"},
     "finetune": {"firmware_bridge", "inference", "models"},
-    "bench": set(PACKAGES) - {"bench", "branchpilot"},
+    "bench": set(PACKAGES) - {"bench", "branchpilot", "experiments"},
     # The top floor: the command lines that combine packages (drive --sim needs sitl, --check deploy).
-    "branchpilot": set(PACKAGES) - {"branchpilot", "bench"},
+    "branchpilot": set(PACKAGES) - {"branchpilot", "bench", "experiments"},
+    # Research scripts and pipelines: they may run anything; nothing imports them.
+    "experiments": set(PACKAGES) - {"experiments"},
 }
-# Recipes and benchmarks are scripts, not layers: they may run anything (models/zoo trains with finetune and
-# benchmarks with sitl).
-SCRIPTS = ("bench", "models.zoo")
 # No departures: what combines packages lives on the top floor (branchpilot/), nothing reaches upwards.
 LAZY_DEPARTURES: Set[tuple] = set()
 
@@ -118,8 +118,6 @@ def test_packages_import_only_what_the_architecture_allows():
     bad = []
     for name, targets in import_graph().items():
         pkg = _package_of(name)
-        if name.startswith(SCRIPTS):
-            continue
         for t in targets:
             tp = _package_of(t)
             if tp != pkg and tp not in ALLOWED[pkg] and (name, t) not in LAZY_DEPARTURES:
@@ -130,3 +128,11 @@ def test_packages_import_only_what_the_architecture_allows():
 def test_the_cycle_finder_finds_a_cycle():
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_nothing_imports_the_top_floor():
+    """branchpilot/ (the commands), experiments/ (research) and bench/ are imported by no package."""
+    top = ("branchpilot", "experiments", "bench")
+    bad = ["%s -> %s" % (n, t) for n, ts in import_graph().items() for t in ts
+           if _package_of(t) in top and _package_of(n) != _package_of(t)]
+    assert bad == []

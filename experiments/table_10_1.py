@@ -4,11 +4,11 @@ weathers, W2 = the held-out ones). A cell: success rate (successes/episodes), th
 successful episodes (expert time / policy time; "-" without a success) and the speed ratio over all of them
 (policy route progress per second / the expert's mean speed on the same episodes).
 
-  .venv/bin/python models/zoo/table_10_1.py cil_sim=bench_cil/bench.json supercam=bench_sc/bench.json [...]
-  .venv/bin/python models/zoo/table_10_1.py --weathers clear_noon,wet_cloudy_noon \\
-      cil_sim=models/zoo/cil_sim/bench_corl2017.json,models/zoo/cil_sim/bench_town3.json supercam=...
-  .venv/bin/python models/zoo/table_10_1.py --out models/zoo/supercam/table_10_1.md \\
-      cil_sim='models/zoo/supercam/bench/cil_*.json' supercam_lstm_attn_sim='models/zoo/supercam/bench/sc_*.json'
+  .venv/bin/python experiments/table_10_1.py cil_sim=bench_cil/bench.json supercam=bench_sc/bench.json [...]
+  .venv/bin/python experiments/table_10_1.py --weathers clear_noon,wet_cloudy_noon \\
+      cil_sim=experiments/reports/cil_sim/bench_corl2017.json,experiments/reports/cil_sim/bench_town3.json supercam=...
+  .venv/bin/python experiments/table_10_1.py --out experiments/reports/supercam/table_10_1.md \\
+      cil_sim='experiments/reports/supercam/bench/cil_*.json' supercam_lstm_attn_sim='experiments/reports/supercam/bench/sc_*.json'
 
 Several reports of one model (e.g. one per town) are merged: ``supercam=a.json,b.json`` or a quoted glob. An
 episode (task, town, weather, start, goal) that two reports of one model both hold counts once (the later one).

@@ -1,6 +1,6 @@
 """Train the bundled LSTM + attention SuperCam (models/zoo/supercam_lstm_attn_sim.onnx) on 2 CPU cores.
 
-The thesis's best camera model (ch. 7.4, Table 10-1) on the bundled cil's data (models/zoo/train_cil_sim.sh's
+The thesis's best camera model (ch. 7.4, Table 10-1) on the bundled cil's data (experiments/train_cil_sim.sh's
 collections), history T = 4 frames 0.1 s apart (the thesis's data ran at 10 fps; the 20 fps collection is
 sampled at the same spacing). A sequence model costs T conv stacks per sample, which 2 shared cores cannot
 train in the time this was made in, so the recipe is:
@@ -17,7 +17,7 @@ train in the time this was made in, so the recipe is:
 The run of record (models/zoo/README.md, SuperCam card): the bundled cil's collections plus issue 18's pace
 data (/work/data/pace, the same data the cil's pace fix trains on), whole episodes held out:
 
-  .venv/bin/python models/zoo/train_supercam_sim.py \
+  .venv/bin/python experiments/train_supercam_sim.py \
       --data data/zoo/town1_train data/zoo/town1_train_b data/zoo/town1_f data/zoo/town1_traffic \
              data/zoo/town1_fr_s26 data/zoo/town1_fr_s27 data/pace/cover data/pace/traffic \
       --episode-stride 1,1,1,1,2,2,1,1 --repeat 1,1,1,1,1,1,2,2 --cache data/supercam/features \
@@ -45,7 +45,7 @@ from typing import Dict, List
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from finetune.data import FrameSet, load_groups, scan_groups  # noqa: E402
 from finetune.loss import branch_masked_loss, select_branch, weights_named  # noqa: E402
@@ -296,7 +296,7 @@ def main(argv: List[str] = None) -> int:
     model.load_state_dict(best["state"])
     model.eval()
     after = history[-1]["val"] if best["epoch"] == len(history) else evaluate()  # the last epoch's, if best
-    provenance = {"init_model": init_desc, "tool": "models/zoo/train_supercam_sim.py", "data": list(args.data),
+    provenance = {"init_model": init_desc, "tool": "experiments/train_supercam_sim.py", "data": list(args.data),
                   "epochs": best["epoch"], "epochs_run": args.epochs, "frames": int(len(train_idx)),
                   "val_frames": int(len(val_idx)), "val_loss": after["loss"], "freeze": "convs (cached features)",
                   "augmentation": "none", "seed": args.seed, "init_sha256_12": init_sha[:12], "frame_spacing_s": args.frame_spacing}

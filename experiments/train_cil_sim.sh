@@ -4,13 +4,13 @@
 # scratch -> six continuation stages (no stage 7: tried, not shipped) -> export (done by finetune). Retrain whenever the renderer, the
 # camera config (deploy/vehicles/sim.toml) or the model contract changes. See models/zoo/README.md.
 #
-#   models/zoo/train_cil_sim.sh [WORK_DIR]      (default data/zoo; about 95 min on 2 free CPU cores)
+#   experiments/train_cil_sim.sh [WORK_DIR]      (default data/zoo; about 95 min on 2 free CPU cores)
 #
 # Issue 18: these weights alone drive at about 0.55 m/s (pace 0.28 against the expert); the expert's pace
 # comes from deploy/vehicles/sim.toml's [governor], not from a retrained model (the data fix,
-# sitl collect --cruise 2.0 --speed-noise-fraction 0.15 --end-radius 2, is in models/zoo/README.md, "Pace").
+# sitl collect --cruise 2.0 --speed-noise-fraction 0.15 --end-radius 2, is in experiments/reports/cil_sim/investigations.md, "Pace").
 set -euo pipefail
-cd "$(dirname "$0")/../.."
+cd "$(dirname "$0")/.."
 work=${1:-data/zoo}
 bin=.venv/bin
 mkdir -p "$work"
@@ -83,7 +83,7 @@ $bin/finetune --data "${data[@]}" --init "$work/stage5/model.onnx" --rehearse no
 # moved the speed behaviour in stage 7), and the image pathway and speed head stay as stage 6 left them
 # (--freeze perception+speed): unfrozen, the same data also sped the model up (stage 8 without the freeze,
 # pace 1.01) and it met town1's and town2's cars at other moments. One epoch (5 min at 429 frames/s).
-# (Stage 7 / 7b, tried and not shipped, are in models/zoo/README.md, "Junction variety".)
+# (Stage 7 / 7b, tried and not shipped, are in experiments/reports/cil_sim/investigations.md, "Junction variety".)
 [ -d "$work/town4_forks" ] || $bin/sitl collect --town town4 --weathers train --episodes 40 --fps 10 --cover --through P,Q \
   --traffic 2 --out "$work/town4_forks" --seed 61
 [ -d "$work/town4_cover" ] || $bin/sitl collect --town town4 --weathers train --episodes 12 --fps 10 --cover --traffic 2 \

@@ -1,4 +1,4 @@
-"""models/zoo/bench_tables.py: bench reports split by town/weather merge into the one run's report."""
+"""experiments/bench_tables.py: bench reports split by town/weather merge into the one run's report."""
 import json
 import subprocess
 import sys
@@ -30,7 +30,7 @@ def test_parts_merge_and_the_table_counts_them(root, tmp_path):
         f = tmp_path / ("part%d.json" % i)
         f.write_text(json.dumps(rep.to_json()))
         files.append(str(f))
-    r = subprocess.run([sys.executable, "models/zoo/bench_tables.py", "--out", str(tmp_path / "merged")] + files,
+    r = subprocess.run([sys.executable, "experiments/bench_tables.py", "--out", str(tmp_path / "merged")] + files,
                        capture_output=True, text=True, cwd=root, timeout=120)
     assert r.returncode == 0, r.stderr
     merged = json.loads((tmp_path / "merged.json").read_text())
@@ -50,6 +50,6 @@ def test_reports_of_different_models_are_refused(root, tmp_path):
         f = tmp_path / (m + ".json")
         f.write_text(json.dumps(BenchReport(model=m, suite="corl2017").to_json()))
         files.append(str(f))
-    r = subprocess.run([sys.executable, "models/zoo/bench_tables.py"] + files, capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "experiments/bench_tables.py"] + files, capture_output=True, text=True,
                        cwd=root, timeout=120)
     assert r.returncode != 0 and "different models" in r.stderr

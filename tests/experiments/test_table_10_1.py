@@ -1,9 +1,9 @@
-"""models/zoo/table_10_1.py: the Table 10-1 layout from sitl bench reports (success, pace, speed ratio)."""
+"""experiments/table_10_1.py: the Table 10-1 layout from sitl bench reports (success, pace, speed ratio)."""
 import importlib.util
 import json
 from pathlib import Path
 
-SCRIPT = Path(__file__).resolve().parents[2] / "models" / "zoo" / "table_10_1.py"
+SCRIPT = Path(__file__).resolve().parents[2] / "experiments" / "table_10_1.py"
 
 
 def _module():

@@ -5,7 +5,7 @@
 # camera and on the original one. Rerun it whenever models/zoo/cil_sim.onnx changes: the untuned model's
 # benches are kept per model hash, the fine-tune and its benches per model hash and recipe.
 #
-#   models/zoo/finetune_highcam.sh [WORK_DIR]            (default data/highcam)
+#   experiments/finetune_highcam.sh [WORK_DIR]            (default data/highcam)
 #
 # The defaults are the README's "rehearsal, 10 epochs" row: the first 700 frames of the 4 episodes, the
 # fine-tuning defaults (lr 5e-5, batch 32, 10 epochs), steering-first loss, half of every batch rehearsed.
@@ -22,16 +22,16 @@
 #   EXTRA=""            more finetune options, e.g. EXTRA="--freeze perception" or EXTRA="--lr 2e-5"
 #   MODEL=models/zoo/cil_sim.onnx   the model to fine-tune (a candidate: give REHEARSE a rehearsal set too)
 #
-#   PICK=command models/zoo/finetune_highcam.sh                 700 frames picked by command (4 episodes)
-#   PICK=command COVER=8 models/zoo/finetune_highcam.sh         ... from 11 episodes
-#   EPOCHS=2 models/zoo/finetune_highcam.sh                     issue 19's first try
-#   REHEARSE=none models/zoo/finetune_highcam.sh                no rehearsal (the 12-14 recipe)
+#   PICK=command experiments/finetune_highcam.sh                 700 frames picked by command (4 episodes)
+#   PICK=command COVER=8 experiments/finetune_highcam.sh         ... from 11 episodes
+#   EPOCHS=2 experiments/finetune_highcam.sh                     issue 19's first try
+#   REHEARSE=none experiments/finetune_highcam.sh                no rehearsal (the 12-14 recipe)
 #
 # Time (README, "Fine-tuning on 700 labelled frames"): on the shared 2-core CPU at load 10-22, collect
 # about 1 min per 4 episodes, each 24-episode bench 3-7 min, the fine-tune 25-33 min; 4 benches on a first
 # run, 2 on a rerun with the same model.
 set -euo pipefail
-cd "$(dirname "$0")/../.."
+cd "$(dirname "$0")/.."
 work=${1:-data/highcam}
 bin=${BIN:-.venv/bin}
 threads=${THREADS:-2}

@@ -3,13 +3,13 @@
 # training weathers in the benchmark's closed loop (sitl collect --policy, sitl/dagger.py), the expert labels
 # every frame it saw, and the model is trained further on its original data plus these on-policy runs.
 #
-#   models/zoo/dagger_cil_sim.sh [WORK_DIR] [MODEL]     (default data/dagger, models/zoo/cil_sim.onnx)
+#   experiments/dagger_cil_sim.sh [WORK_DIR] [MODEL]     (default data/dagger, models/zoo/cil_sim.onnx)
 #
 # Only town1 and the four training weathers: town2, town3 and the two test weathers stay held out, and
 # --skip-bench-routes 3 keeps the benchmark's own town1 start/goal pairs out of the data. The result is
-# WORK_DIR/round1/model.onnx; models/zoo/README.md ("DAgger") has the measurements.
+# WORK_DIR/round1/model.onnx; experiments/reports/cil_sim/investigations.md has the measurements.
 set -euo pipefail
-cd "$(dirname "$0")/../.."
+cd "$(dirname "$0")/.."
 work=${1:-data/dagger}
 model=${2:-models/zoo/cil_sim.onnx}
 bin=${BIN:-.venv/bin}
@@ -25,7 +25,7 @@ mkdir -p "$work"
   --traffic 6 --lead-cars 0.4 --skip-bench-routes 3 --expert-share 0.2 --seed 42 --out "$work/policy_traffic"
 
 # 2. Continue the model's training (stage 5's settings: batch 32, lr 1e-4, steer-first loss, dropout 0.1) on
-#    the aggregate: its own training data (models/zoo/train_cil_sim.sh's six collections) and the new runs.
+#    the aggregate: its own training data (experiments/train_cil_sim.sh's six collections) and the new runs.
 data=("$zoo/town1_train" "$zoo/town1_train_b" "$zoo/town1_f" "$zoo/town1_traffic" "$zoo/town1_fr_s26"
       "$zoo/town1_fr_s27" "$work/policy_cover" "$work/policy_traffic")
 arch_sets=(--arch-set branch_dropout=0.1 --arch-set join_dropout=0.1 --arch-set speed_fc_dropout=0.1

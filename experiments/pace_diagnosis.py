@@ -1,9 +1,9 @@
 """What limits the bundled model's speed (issue 18): the measurements of the model card, reproducible.
 
-  python models/zoo/pace_diagnosis.py data MODEL.onnx RUN_FOLDER...   # gas vs the speed input, open loop
-  python models/zoo/pace_diagnosis.py loop MODEL.onnx [--limit 90]    # drive --sim's route, closed loop
-  python models/zoo/pace_diagnosis.py labels RUN_FOLDER...            # the data's gas labels by speed
-  python models/zoo/pace_diagnosis.py follow MODEL.onnx [--town T --weather W --start A --goal B]
+  python experiments/pace_diagnosis.py data MODEL.onnx RUN_FOLDER...   # gas vs the speed input, open loop
+  python experiments/pace_diagnosis.py loop MODEL.onnx [--limit 90]    # drive --sim's route, closed loop
+  python experiments/pace_diagnosis.py labels RUN_FOLDER...            # the data's gas labels by speed
+  python experiments/pace_diagnosis.py follow MODEL.onnx [--town T --weather W --start A --goal B]
                                                                      # behind a car: brake vs the gap
 
 ``data``: on every 5th frame of the runs, the commanded branch's gas at the recorded speed and at speed

@@ -1,10 +1,10 @@
 """Why a fine-tune on the new camera (deploy/vehicles/sim_highcam.toml) leaves the road: the README's
 700-frame experiment (issue 19), reproducible.
 
-  python models/zoo/highcam_diagnosis.py frames MODEL.onnx... --runs RUN_FOLDER...   # open loop, per command
-  python models/zoo/highcam_diagnosis.py episode MODEL.onnx --task navigation --start CG_1 --goal BF_1 \
+  python experiments/highcam_diagnosis.py frames MODEL.onnx... --runs RUN_FOLDER...   # open loop, per command
+  python experiments/highcam_diagnosis.py episode MODEL.onnx --task navigation --start CG_1 --goal BF_1 \
       [--vehicle sim_highcam] [--weather clear_noon]                                # one bench episode, traced
-  python models/zoo/highcam_diagnosis.py commands RUN_FOLDER... [--max-frames 700]   # the frames' command mix
+  python experiments/highcam_diagnosis.py commands RUN_FOLDER... [--max-frames 700]   # the frames' command mix
 
 ``frames``: on every frame of the runs (with the runs' vehicle crop), each model's commanded branch
 against the expert's label, per command: steer MAE, mean signed steer (label and model), gas, and the
@@ -22,7 +22,7 @@ import os
 import sys
 
 import numpy as np
-from pace_diagnosis import label_runs as _runs  # the sibling script (models/zoo is on sys.path when run)
+from pace_diagnosis import label_runs as _runs  # the sibling script (experiments/ is on sys.path when run)
 
 NAMES = {2: "FOLLOW", 3: "LEFT", 4: "RIGHT", 5: "STRAIGHT"}
 

@@ -1,4 +1,4 @@
-"""models/zoo/train_supercam_sim.py end to end on a tiny cil: conv features cached once (keyed by the init's
+"""experiments/train_supercam_sim.py end to end on a tiny cil: conv features cached once (keyed by the init's
 sha256) and reused, per-folder repeats, whole episodes held out, an ONNX export with its frame spacing."""
 import hashlib
 import importlib.util
@@ -15,7 +15,7 @@ from models.inputs import road_scene  # noqa: E402
 from models.onnx_load import load_from_onnx  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "models" / "zoo" / "train_supercam_sim.py"
+SCRIPT = ROOT / "experiments" / "train_supercam_sim.py"
 TINY_CIL = ROOT / "tests" / "data" / "tiny_cil.onnx"
 
 

@@ -1,6 +1,6 @@
 """One benchmark episode with traffic, traced car by car: why the model did or did not slow for a car.
 
-  python models/zoo/traffic_trace.py MODEL.onnx --town town1 --start JK_0 --goal EF_0 [--weather clear_noon] \
+  python experiments/traffic_trace.py MODEL.onnx --town town1 --start JK_0 --goal EF_0 [--weather clear_noon] \
       [--suite corl2017 --task navigation_dynamic | --suite follow --task navigation_follow] [--tail 60] \
       [--set governor.slow_margin_mps=0]
 
@@ -14,7 +14,7 @@ import argparse
 import math
 import sys
 
-from highcam_diagnosis import (  # the sibling script (models/zoo is on sys.path when run)
+from highcam_diagnosis import (  # the sibling script (experiments/ is on sys.path when run)
     add_episode_args,
     find_task,
 )

@@ -1,7 +1,7 @@
 """Merge ``sitl bench`` reports of one model (runs split by town or weather) and print the README's table.
 
-  .venv/bin/python models/zoo/bench_tables.py --out PREFIX a/bench.json b/bench.json ...   # PREFIX.{json,md}
-  .venv/bin/python models/zoo/bench_tables.py a/bench.json ...                          # the table only
+  .venv/bin/python experiments/bench_tables.py --out PREFIX a/bench.json b/bench.json ...   # PREFIX.{json,md}
+  .venv/bin/python experiments/bench_tables.py a/bench.json ...                          # the table only
 
 The merged report is ``sitl.bench.BenchReport``'s (the same bench.json/bench.md a single run writes, without
 the per-episode trajectory pages); its ``created`` is the earliest of the parts'. The table has a row per
@@ -15,7 +15,7 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Dict, List
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sitl.bench import BenchReport, EpisodeResult  # noqa: E402
 from sitl.weather import TEST_WEATHERS, TRAIN_WEATHERS  # noqa: E402
