@@ -4,8 +4,9 @@
 
     _sense        newest frame and telemetry, now, time since the last step
     _freshness    frame age, camera stall, telemetry age -> the step's SafetyInputs
-    _hold_reason  camera stalled, the safety layer's stale-frame rule (frame_stale), or the truck moving
-                  backwards under forward throttle (BackwardsMonitor, latched): no policy, neutral
+    _hold_reason  camera stalled, the safety layer's stale-frame rule (frame_stale), the truck moving
+                  backwards under forward throttle (BackwardsMonitor, latched), or the servo outputs
+                  disagreeing with what was sent (EchoMonitor, latched): no policy, neutral
     command       the route's Command for now (stop -> _brake and hold; goal reached -> _brake, then the end)
     _drive        model input (_model_input: the camera's PreparedFrame or the same Preprocessor here,
                   + FrameBuffer for sequence models), one ONNX run, an output outside the model's declared
