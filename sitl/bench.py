@@ -184,22 +184,28 @@ def episode_traffic(town, task: Task, route, seed: int, cars: int = TRAFFIC_CARS
     return traffic
 
 
-def make_tasks(town, suite: str = "corl2017", per_task: int = 5, seed: int = 0) -> List[Task]:
+def make_tasks(town, suite: str = "corl2017", per_task: int = 5, seed: int = 0, warn: bool = True) -> List[Task]:
     """``per_task`` start/goal pairs of each task of ``suite`` in ``town``, chosen reproducibly from the
-    planner's routes between the town's places."""
+    planner's routes between the town's places (fewer, with a warning unless ``warn`` is off, where the town
+    has too few)."""
     if suite not in SUITES:
         raise UserError("unknown suite %r: use one of %s" % (suite, ", ".join(SUITES)))
     rng = random.Random("%s/%s/%d" % (town.name, suite, seed))
     names = sorted(town.places)
+    # Where the places (a third and two thirds along each road) give too few pairs of a task (town2 has 14
+    # navigation_dynamic pairs that differ from its navigation ones, the full protocol asks for 25), the
+    # search goes on over those and the town's spare places (half way along each road): a town's pairs for
+    # fewer episodes are the ones they always were.
+    wider = sorted(set(names) | set(getattr(town, "spare_places", {})))
     out: List[Task] = []
     for task in SUITES[suite]:
         lo, hi = TASK_LENGTH_M[task]
         found: List[Task] = []
         seen = set()
-        for _ in range(_PAIR_ATTEMPTS):
+        for attempt in range(2 * _PAIR_ATTEMPTS if len(wider) > len(names) else _PAIR_ATTEMPTS):
             if len(found) >= per_task:
                 break
-            a, b = rng.sample(names, 2)
+            a, b = rng.sample(names if attempt < _PAIR_ATTEMPTS else wider, 2)
             if (a, b) in seen:
                 continue
             seen.add((a, b))
@@ -213,7 +219,7 @@ def make_tasks(town, suite: str = "corl2017", per_task: int = 5, seed: int = 0) 
                 ok = False  # differ from the static navigation pairs
             if ok and lo <= r.length_m <= hi:
                 found.append(Task(task, town.name, a, b, round(r.length_m, 2), tuple(c.name for c in r.commands)))
-        if len(found) < per_task:
+        if len(found) < per_task and warn:
             log.warning("%s: only %d of %d %s tasks found", town.name, len(found), per_task, task)
         out += found
     return out

@@ -16,6 +16,11 @@ traffic): they are drawn into the frames and the expert slows down and stops beh
 the data shows braking for traffic; ``--lead-cars 0.5`` starts half the episodes behind a slower car on
 the truck's own route, so that following and stopping are common in the data. ``--through F,J`` keeps to routes that turn or cross at those
 intersections, ``--through F:RIGHT`` to routes that turn right at F (more data where a model is weak).
+
+Held-out towns (docs/heldout.md: generated seeds from 1000000 on that no decision used, and hand-made towns
+whose role is held-out, town2) are refused unless ``--allow-heldout``: data from them is data no model may
+train on, so collecting it is a decision to make on purpose (an evaluation set), and a seed whose data
+does train a model moves to the training side (``sitl/towns/heldout_spent.json``).
 """
 import argparse
 import logging
@@ -49,7 +54,11 @@ LEAD_AHEAD_M = (4.0, 8.0)  # --lead-cars: metres ahead of the start on the truck
 
 
 def add_collect_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--town", default="town1", help="town name (town1 = training, town2 = held out) or a .json")
+    p.add_argument("--town", default="town1",
+                   help="town name (town1 = training, town2 = held out), gen:SEED (below 1000000: training) or a .json")
+    p.add_argument("--allow-heldout", action="store_true",
+                   help="collect in a held-out town (docs/heldout.md): for an evaluation set; a held-out seed whose "
+                        "data trains a model must move to the training side")
     p.add_argument("--weathers", default="train",
                    help="comma list of weathers, or train / test / all (CoRL 2017 split); default %(default)s")
     p.add_argument("--episodes", type=int, default=10, help="number of episodes = runs written")
@@ -285,6 +294,16 @@ def _check_policy_args(args: argparse.Namespace) -> None:
                         "speed noise: drop --fps, --end-radius and --speed-noise-fraction")
 
 
+def refuse_heldout(town: Town, allow: bool) -> None:
+    """One line, unless ``allow``, when ``town`` is held out (``sitl.towngen.town_split``)."""
+    from sitl.towngen import HELDOUT_FIRST_SEED, town_split
+
+    if town_split(town) == "held-out" and not allow:
+        raise UserError("sitl collect: %s is held out (docs/heldout.md: generated seeds >= %d and town2 are for "
+                        "testing only): collect in a training town (town1, town4, gen:SEED with SEED < %d) or pass "
+                        "--allow-heldout for an evaluation set" % (town.name, HELDOUT_FIRST_SEED, HELDOUT_FIRST_SEED))
+
+
 def _run_name(out: Path, town: str, weather: str, seed: int, episode: int) -> Path:
     base = "%s_%s_s%d_e%03d" % (town, weather, seed, episode)
     p = out / base
@@ -310,6 +329,7 @@ def main_collect(args: argparse.Namespace) -> int:
     if not (1 <= args.jpeg_quality <= 100):
         raise UserError("--jpeg-quality %d: give 1 .. 100" % args.jpeg_quality)
     town = load_town(args.town)
+    refuse_heldout(town, bool(getattr(args, "allow_heldout", False)))
     through = [n.strip().upper() for n in args.through.split(",") if n.strip()]
     unknown = [n for n in through if n.split(":")[0] not in town.intersections or
                (":" in n and n.split(":", 1)[1] not in ("LEFT", "RIGHT", "STRAIGHT"))]

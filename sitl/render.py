@@ -87,20 +87,23 @@ GRASS, KERB, ASPHALT, MARKING, MARKING_YELLOW, KERB_RED = 0, 1, 2, 3, 4, 5
 KERB_STRIPE_M = 0.3  # red-and-white kerb blocks (1/5 of a 1.5 m block)
 DOUBLE_LINE_GAP_M = 0.05  # between the two lines of a double solid centre line
 
-STYLE_KEYS = {"centre_line": ("dashed", "double_solid"), "centre_colour": ("white", "yellow"),
-              "edge_lines": (True, False), "kerb": ("plain", "striped"), "objects": ("avenue", "industrial")}
+STYLE_KEYS = {"centre_line": ("dashed", "double_solid", "none"), "centre_colour": ("white", "yellow"),
+              "edge_lines": (True, False), "kerb": ("plain", "striped"),
+              "objects": ("avenue", "industrial", "mixed")}
 
 
 def town_style(town: Town) -> Dict:
     """The town's looks (``style`` in its JSON) with town1's defaults; a bad value fails by name."""
     style = {"centre_line": "dashed", "centre_colour": "white", "edge_lines": True, "kerb": "plain",
              "objects": "avenue", "asphalt_scale": (1.0, 1.0, 1.0), "grass_scale": (1.0, 1.0, 1.0),
-             "asphalt_noise_scale": 1.0}
+             "asphalt_noise_scale": 1.0, "dash_m": DASH_M, "gap_m": GAP_M}
     for k, v in dict(getattr(town, "style", {}) or {}).items():
         if k not in style:
             raise ValueError("%s: style key %r: use %s" % (town.where, k, ", ".join(sorted(style))))
         if k in STYLE_KEYS and v not in STYLE_KEYS[k]:
             raise ValueError("%s: style %s=%r: use one of %s" % (town.where, k, v, STYLE_KEYS[k]))
+        if k in ("dash_m", "gap_m") and not (isinstance(v, (int, float)) and 0.2 <= v <= 3.0):
+            raise ValueError("%s: style %s=%r: give metres, 0.2 .. 3" % (town.where, k, v))
         style[k] = tuple(float(x) for x in v) if k.endswith("_scale") and k != "asphalt_noise_scale" else v
     return style
 
@@ -153,94 +156,109 @@ def roadside_objects(town: Town) -> List[Prism]:
         placed.append((x, y, r))
         return True
 
-    if town_style(town)["objects"] == "industrial":
+    kind = town_style(town)["objects"]
+    if kind == "industrial":
         return _industrial_objects(town, rng, half_road, add_if_free)
     for road in town.roads:
-        pts = road.centre
-        h = np.arctan2(*np.gradient(pts, axis=0).T[::-1])
-        s = road.s
-        for side in (1.0, -1.0):
-            # Trees every 6-14 m, 1.2-3.5 m from the kerb: a 1/5 avenue.
-            u = float(rng.uniform(2.0, 8.0))
-            while u < road.length_m - 2.0:
-                i = int(np.searchsorted(s, u))
-                off = side * (half_road + rng.uniform(1.2, 3.5))
-                x, y = pts[i, 0] - off * math.sin(h[i]), pts[i, 1] + off * math.cos(h[i])
-                crown = float(rng.uniform(0.35, 0.7))
-                if add_if_free(x, y, crown):
-                    trunk = float(rng.uniform(0.5, 0.9))
-                    g = int(rng.integers(70, 120))
-                    out.append(Prism(x, y, 0.05, 0.05, 0.0, 0.0, trunk, (40, 60, 90)))
-                    out.append(Prism(x, y, crown, crown, float(rng.uniform(0, math.pi)), trunk,
-                                     trunk + crown * rng.uniform(1.6, 2.4), (40, g, 45)))
-                u += float(rng.uniform(6.0, 14.0))
-            # Street-light poles every 15 m on one side, 0.5 m behind the kerb.
-            if side > 0:
-                u = 7.5
-                while u < road.length_m - 4.0:
-                    i = int(np.searchsorted(s, u))
-                    off = half_road + 0.5
-                    x, y = pts[i, 0] - off * math.sin(h[i]), pts[i, 1] + off * math.cos(h[i])
-                    if add_if_free(x, y, 0.0):
-                        out.append(Prism(x, y, 0.03, 0.03, float(h[i]), 0.0, 1.4, (120, 120, 125)))
-                    u += 15.0
-            # Buildings set back 5-9 m: 1/5 of a 2-4 storey house.
-            u = float(rng.uniform(4.0, 10.0))
+        if kind == "mixed" and rng.random() < 0.5:  # generated towns: each road one kind or the other
+            _industrial_road(road, rng, half_road, add_if_free, out)
+        else:
+            _avenue_road(road, rng, half_road, add_if_free, out)
+    return out
+
+
+def _avenue_road(road, rng, half_road: float, add_if_free, out: List[Prism]) -> None:
+    """town1's roadside along one road: trees, street-light poles and houses."""
+    pts = road.centre
+    h = np.arctan2(*np.gradient(pts, axis=0).T[::-1])
+    s = road.s
+    for side in (1.0, -1.0):
+        # Trees every 6-14 m, 1.2-3.5 m from the kerb: a 1/5 avenue.
+        u = float(rng.uniform(2.0, 8.0))
+        while u < road.length_m - 2.0:
+            i = int(np.searchsorted(s, u))
+            off = side * (half_road + rng.uniform(1.2, 3.5))
+            x, y = pts[i, 0] - off * math.sin(h[i]), pts[i, 1] + off * math.cos(h[i])
+            crown = float(rng.uniform(0.35, 0.7))
+            if add_if_free(x, y, crown):
+                trunk = float(rng.uniform(0.5, 0.9))
+                g = int(rng.integers(70, 120))
+                out.append(Prism(x, y, 0.05, 0.05, 0.0, 0.0, trunk, (40, 60, 90)))
+                out.append(Prism(x, y, crown, crown, float(rng.uniform(0, math.pi)), trunk,
+                                 trunk + crown * rng.uniform(1.6, 2.4), (40, g, 45)))
+            u += float(rng.uniform(6.0, 14.0))
+        # Street-light poles every 15 m on one side, 0.5 m behind the kerb.
+        if side > 0:
+            u = 7.5
             while u < road.length_m - 4.0:
                 i = int(np.searchsorted(s, u))
-                hl, hw = float(rng.uniform(1.2, 2.5)), float(rng.uniform(1.0, 2.0))
-                off = side * (half_road + rng.uniform(5.0, 9.0) + hw)
+                off = half_road + 0.5
                 x, y = pts[i, 0] - off * math.sin(h[i]), pts[i, 1] + off * math.cos(h[i])
-                if add_if_free(x, y, math.hypot(hl, hw)):
-                    shade = rng.integers(110, 200, size=3)
-                    out.append(Prism(x, y, hl, hw, float(h[i]), 0.0, float(rng.uniform(1.2, 2.6)),
-                                     (int(shade[0]), int(shade[1]), int(shade[2]))))
-                u += float(rng.uniform(6.0, 12.0))
-    return out
+                if add_if_free(x, y, 0.0):
+                    out.append(Prism(x, y, 0.03, 0.03, float(h[i]), 0.0, 1.4, (120, 120, 125)))
+                u += 15.0
+        # Buildings set back 5-9 m: 1/5 of a 2-4 storey house.
+        u = float(rng.uniform(4.0, 10.0))
+        while u < road.length_m - 4.0:
+            i = int(np.searchsorted(s, u))
+            hl, hw = float(rng.uniform(1.2, 2.5)), float(rng.uniform(1.0, 2.0))
+            off = side * (half_road + rng.uniform(5.0, 9.0) + hw)
+            x, y = pts[i, 0] - off * math.sin(h[i]), pts[i, 1] + off * math.cos(h[i])
+            if add_if_free(x, y, math.hypot(hl, hw)):
+                shade = rng.integers(110, 200, size=3)
+                out.append(Prism(x, y, hl, hw, float(h[i]), 0.0, float(rng.uniform(1.2, 2.6)),
+                                 (int(shade[0]), int(shade[1]), int(shade[2]))))
+            u += float(rng.uniform(6.0, 12.0))
 
 
 def _industrial_objects(town: Town, rng, half_road: float, add_if_free) -> List[Prism]:
-    """town3's roadside: clipped hedges 0.8-2 m behind the kerb (long low boxes), white bollards with a red
-    top every 4-6 m at the kerb, and warehouses / container stacks (long, flat-roofed, blue, grey, orange)."""
+    """town3's roadside along every road (``_industrial_road``)."""
     out: List[Prism] = []
     for road in town.roads:
-        pts = road.centre
-        h = np.arctan2(*np.gradient(pts, axis=0).T[::-1])
-        s = road.s
-        for side in (1.0, -1.0):
-            def at(u: float, off: float, s=s, pts=pts, h=h, side=side):  # bound now (ruff B023)
-                i = int(np.searchsorted(s, u))
-                return pts[i, 0] - side * off * math.sin(h[i]), pts[i, 1] + side * off * math.cos(h[i]), float(h[i])
-
-            u = float(rng.uniform(1.0, 5.0))
-            while u < road.length_m - 3.0:  # hedges: 0.6-1.6 m long pieces, gaps between rows
-                run = float(rng.uniform(3.0, 9.0))
-                off = half_road + float(rng.uniform(1.0, 2.2))
-                g = int(rng.integers(55, 95))
-                v = u
-                while v < min(u + run, road.length_m - 3.0):
-                    x, y, hh = at(v, off)
-                    if add_if_free(x, y, 0.35):
-                        out.append(Prism(x, y, 0.4, 0.22, hh, 0.0, 0.35, (30, g, 35)))
-                    v += 0.8
-                u += run + float(rng.uniform(3.0, 8.0))
-            if side < 0:
-                u = 2.5
-                while u < road.length_m - 2.5:  # bollards at the kerb
-                    x, y, hh = at(u, half_road + 0.5)
-                    if add_if_free(x, y, 0.0):
-                        out.append(Prism(x, y, 0.025, 0.025, hh, 0.0, 0.16, (235, 235, 235)))
-                        out.append(Prism(x, y, 0.026, 0.026, hh, 0.16, 0.2, (40, 40, 200)))
-                    u += float(rng.uniform(4.0, 6.0))
-            u = float(rng.uniform(3.0, 8.0))
-            while u < road.length_m - 4.0:  # warehouses and container stacks, set back 4-7 m
-                hl, hw = float(rng.uniform(2.5, 5.0)), float(rng.uniform(1.2, 2.2))
-                x, y, hh = at(u, half_road + float(rng.uniform(4.0, 7.0)) + hw)
-                if add_if_free(x, y, math.hypot(hl, hw)):
-                    colour = [(150, 90, 40), (130, 130, 135), (40, 110, 210), (60, 60, 150)][int(rng.integers(0, 4))]
-                    out.append(Prism(x, y, hl, hw, hh, 0.0, float(rng.uniform(0.6, 1.4)), colour))
-                u += float(rng.uniform(8.0, 14.0))
+        _industrial_road(road, rng, half_road, add_if_free, out)
     return out
+
+
+def _industrial_road(road, rng, half_road: float, add_if_free, out: List[Prism]) -> None:
+    """town3's roadside along one road: clipped hedges 0.8-2 m behind the kerb (long low boxes), white
+    bollards with a red top every 4-6 m at the kerb, and warehouses / container stacks (long, flat-roofed,
+    blue, grey, orange)."""
+    pts = road.centre
+    h = np.arctan2(*np.gradient(pts, axis=0).T[::-1])
+    s = road.s
+    for side in (1.0, -1.0):
+        def at(u: float, off: float, s=s, pts=pts, h=h, side=side):  # bound now (ruff B023)
+            i = int(np.searchsorted(s, u))
+            return pts[i, 0] - side * off * math.sin(h[i]), pts[i, 1] + side * off * math.cos(h[i]), float(h[i])
+
+        u = float(rng.uniform(1.0, 5.0))
+        while u < road.length_m - 3.0:  # hedges: 0.6-1.6 m long pieces, gaps between rows
+            run = float(rng.uniform(3.0, 9.0))
+            off = half_road + float(rng.uniform(1.0, 2.2))
+            g = int(rng.integers(55, 95))
+            v = u
+            while v < min(u + run, road.length_m - 3.0):
+                x, y, hh = at(v, off)
+                if add_if_free(x, y, 0.35):
+                    out.append(Prism(x, y, 0.4, 0.22, hh, 0.0, 0.35, (30, g, 35)))
+                v += 0.8
+            u += run + float(rng.uniform(3.0, 8.0))
+        if side < 0:
+            u = 2.5
+            while u < road.length_m - 2.5:  # bollards at the kerb
+                x, y, hh = at(u, half_road + 0.5)
+                if add_if_free(x, y, 0.0):
+                    out.append(Prism(x, y, 0.025, 0.025, hh, 0.0, 0.16, (235, 235, 235)))
+                    out.append(Prism(x, y, 0.026, 0.026, hh, 0.16, 0.2, (40, 40, 200)))
+                u += float(rng.uniform(4.0, 6.0))
+        u = float(rng.uniform(3.0, 8.0))
+        while u < road.length_m - 4.0:  # warehouses and container stacks, set back 4-7 m
+            hl, hw = float(rng.uniform(2.5, 5.0)), float(rng.uniform(1.2, 2.2))
+            x, y, hh = at(u, half_road + float(rng.uniform(4.0, 7.0)) + hw)
+            if add_if_free(x, y, math.hypot(hl, hw)):
+                colour = [(150, 90, 40), (130, 130, 135), (40, 110, 210), (60, 60, 150)][int(rng.integers(0, 4))]
+                out.append(Prism(x, y, hl, hw, hh, 0.0, float(rng.uniform(0.6, 1.4)), colour))
+            u += float(rng.uniform(8.0, 14.0))
 
 
 def car_prisms(x_m: float, y_m: float, yaw_rad: float, bgr: Tuple[int, int, int] = (60, 60, 170)) -> List[Prism]:
@@ -305,12 +323,14 @@ class GroundTexture:
                 continue
             hd = np.arctan2(*np.gradient(centre, axis=0).T[::-1])
             normal = np.stack([-np.sin(hd), np.cos(hd)], axis=1)
-            if style["centre_line"] == "double_solid":
+            if getattr(road, "one_way", False):  # two lanes the same way (a roundabout): a white lane divider
+                dashes(centre, s, style["dash_m"], style["gap_m"], MARKING, width_px(CENTRE_LINE_M))
+            elif style["centre_line"] == "double_solid":
                 for side in (1.0, -1.0):
                     line = centre + side * (DOUBLE_LINE_GAP_M + EDGE_LINE_M) / 2.0 * normal
                     cv2.polylines(self.labels, [px(line)], False, line_cls, width_px(EDGE_LINE_M), cv2.LINE_8, shift)
-            else:
-                dashes(centre, s, DASH_M, GAP_M, line_cls, width_px(CENTRE_LINE_M))
+            elif style["centre_line"] == "dashed":
+                dashes(centre, s, style["dash_m"], style["gap_m"], line_cls, width_px(CENTRE_LINE_M))
             if style["edge_lines"]:
                 for side in (1.0, -1.0):
                     edge = centre + side * (road_w / 2.0 - 0.1) * normal

@@ -15,6 +15,11 @@ position along it: LEFT/RIGHT/STRAIGHT from ``lead_m`` before each intersection'
 distances are measured along the waypoint polyline, the geometry ``inference/route.py`` follows, so the
 two agree; their defaults are ``RouteConfig``'s ``turn_lead_m`` / ``turn_exit_m``.
 
+An edge may carry options (a fourth element, ``{"one_way": true, "places": false}``): a one-way road
+is driven only from its first node to its last (a roundabout's ring, counter-clockwise), and a road
+without places never starts or ends a route. ``load_town("gen:SEED")`` is a town generated from a seed
+(``sitl/towngen.py``).
+
 Frames: ENU metres at the town's home (x east, y north); yaw 0 = east, counter-clockwise, as
 ``sitl/vehicle.py``. Loading a town is pure geometry (milliseconds); the on-road raster is built on the
 first ``on_road`` query, the camera textures in ``sitl/render.py``.
@@ -177,6 +182,18 @@ def line_intersection(p: np.ndarray, d: np.ndarray, q: np.ndarray, e: np.ndarray
 
 # --------------------------------------------------------------------------- the town
 
+EDGE_OPTIONS = {"one_way": False, "places": True}
+
+
+def _edge_options(raw, edge, where: str) -> Dict[str, bool]:
+    """An edge's options (its fourth element): ``one_way`` (driven only from its first node to its last) and
+    ``places`` (False: no start/goal places on it); a wrong key or value fails naming the edge."""
+    if not isinstance(raw, dict) or any(k not in EDGE_OPTIONS or not isinstance(v, bool) for k, v in raw.items()):
+        raise UserError("%s: edge %s options %r: give a JSON object of %s with true/false"
+                        % (where, "-".join(str(x) for x in edge[:2]), raw, ", ".join(EDGE_OPTIONS)))
+    return dict(EDGE_OPTIONS, **raw)
+
+
 @dataclass(frozen=True)
 class Road:
     """One road between two intersection nodes: a dense centreline from ``a`` to ``b``."""
@@ -187,6 +204,7 @@ class Road:
     centre: np.ndarray = field(repr=False)  # (N, 2) dense centreline, a -> b
     s: np.ndarray = field(repr=False)  # (N,) arclength
     lane_width_m: float = LANE_WIDTH_M  # the town's (``Town.lane_width_m``)
+    one_way: bool = False  # driven only a -> b (a roundabout's ring)
 
     @property
     def length_m(self) -> float:
@@ -241,7 +259,8 @@ class Town:
             self.home_lat_deg = float(home["lat_deg"])
             self.home_lon_deg = float(home["lon_deg"])
             raw_nodes = {str(k): np.asarray(v, dtype=float) for k, v in spec["nodes"].items()}
-            raw_edges = [(str(e[0]), str(e[1]), [np.asarray(p, dtype=float) for p in (e[2] if len(e) > 2 else [])])
+            raw_edges = [(str(e[0]), str(e[1]), [np.asarray(p, dtype=float) for p in (e[2] if len(e) > 2 else [])],
+                          _edge_options(e[3] if len(e) > 3 else {}, e, self.where))
                          for e in spec["edges"]]
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise UserError("%s: malformed town file (%s): see sitl/towns/town1.json for the format"
@@ -266,12 +285,21 @@ class Town:
         # Looks (sitl/render.py): markings, kerb, surface colours, roadside objects; {} = town1's.
         self.style: Dict = dict(spec.get("style", {}))
         self.frame = LocalFrame(self.home_lat_deg, self.home_lon_deg)
+        self._no_places: set = set()  # indices of the roads without places (_build fills it)
         self.nodes, self.roads = self._build(raw_nodes, raw_edges)
         self._adj: Dict[str, List[Tuple[int, bool]]] = {n: [] for n in self.nodes}
+        # The ways a vehicle may leave each node (road, forward): a one-way road only from its node a.
+        self._leave: Dict[str, List[Tuple[int, bool]]] = {n: [] for n in self.nodes}
         for r in self.roads:
             self._adj[r.a].append((r.index, True))
             self._adj[r.b].append((r.index, False))
+            self._leave[r.a].append((r.index, True))
+            if not r.one_way:
+                self._leave[r.b].append((r.index, False))
         self.places = self._make_places()
+        # Half way along every road: drawn from only where the places above give too few start/goal pairs
+        # for a task (sitl.bench.make_tasks), so the towns' benchmark pairs stay what they were.
+        self.spare_places = self._make_places(((0.5, "h"),))
         # Named routes (start, goal): ``default`` is where ``sitl`` and ``drive --sim`` start the truck.
         self.routes: Dict[str, Tuple[str, str]] = {}
         for rname, pair in dict(spec.get("routes", {})).items():
@@ -288,19 +316,21 @@ class Town:
     # ------------------------------------------------------------------ construction
 
     def _build(self, nodes: Dict[str, np.ndarray], edges) -> Tuple[Dict[str, np.ndarray], List[Road]]:
-        for a, b, _ in edges:
+        for a, b, _, _ in edges:
             for n in (a, b):
                 if n not in nodes:
                     raise UserError("%s: edge %s-%s names unknown node %s: add it to nodes" % (self.where, a, b, n))
         # Fold bends (degree-2 nodes) into their roads as rounded corners.
         # A via point is [x, y] or [x, y, radius_m] (that curve's own radius, tighter or wider than the town's).
-        for a, b, via in edges:
+        for a, b, via, _ in edges:
             for p in via:
                 if p.shape not in ((2,), (3,)) or (p.shape == (3,) and not p[2] >= 1.0):
                     raise UserError("%s: edge %s-%s via point %s: use [x, y] or [x, y, radius_m >= 1]"
                                     % (self.where, a, b, p.tolist()))
         chains = [[a] + [("via", p[:2], float(p[2]) if len(p) == 3 else self.curve_radius_m) for p in via] + [b]
-                  for a, b, via in edges]
+                  for a, b, via, _ in edges]
+        # Per chain: (direction of travel along the list: 0 both ways, +1 first -> last, -1 last -> first; places).
+        kinds = [(1 if o["one_way"] else 0, o["places"]) for _, _, _, o in edges]
         while True:
             degree: Dict[str, int] = {}
             for c in chains:
@@ -314,12 +344,17 @@ class Town:
             if len(pair) != 2:  # a loop road starting and ending at the same bend
                 break
             c1, c2 = chains[pair[0]], chains[pair[1]]
+            (d1, p1), (d2, p2) = kinds[pair[0]], kinds[pair[1]]
             if c1[-1] != bend:
-                c1 = c1[::-1]
+                c1, d1 = c1[::-1], -d1
             if c2[0] != bend:
-                c2 = c2[::-1]
+                c2, d2 = c2[::-1], -d2
+            if d1 != d2 or p1 != p2:
+                raise UserError("%s: node %s joins two roads of different kinds (one-way, places): make it an "
+                                "intersection or give both roads the same options" % (self.where, bend))
             merged = c1[:-1] + [("via", nodes[bend], self.curve_radius_m)] + c2[1:]
             chains = [c for i, c in enumerate(chains) if i not in pair] + [merged]
+            kinds = [k for i, k in enumerate(kinds) if i not in pair] + [(d1, p1)]
         degree = {}
         for c in chains:
             for end in (c[0], c[-1]):
@@ -329,24 +364,44 @@ class Town:
                 raise UserError("%s: node %s is a dead end (%d road): towns must be closed networks"
                                 % (self.where, n, d))
         keep = {n: p for n, p in nodes.items() if n in degree}
+        # A one-way road runs a -> b: its chain in the direction of travel.
+        chains = [c[::-1] if d < 0 else c for c, (d, _) in zip(chains, kinds)]
         roads = []
-        for c in sorted(chains, key=lambda c: (c[0], c[-1])):
+        for i in sorted(range(len(chains)), key=lambda i: (chains[i][0], chains[i][-1])):
+            c = chains[i]
             corners = np.array([keep[c[0]]] + [v[1] for v in c[1:-1]] + [keep[c[-1]]])
             radii = [self.curve_radius_m] + [v[2] for v in c[1:-1]] + [self.curve_radius_m]
             centre = fillet_polyline(corners, radii, keep_straight_m=self.intersection_trim_m + 0.5)
-            roads.append(Road(len(roads), c[0], c[-1], centre, cumulative_length(centre), self.lane_width_m))
+            if not kinds[i][1]:
+                self._no_places.add(len(roads))
+            roads.append(Road(len(roads), c[0], c[-1], centre, cumulative_length(centre), self.lane_width_m,
+                              one_way=kinds[i][0] != 0))
         return keep, roads
 
-    def _make_places(self) -> Dict[str, Place]:
-        """Start/goal spots: one third and two thirds along every road (both lanes usable)."""
+    def _make_places(self, spots: Sequence[Tuple[float, object]] = ((1.0 / 3.0, 0), (2.0 / 3.0, 1)),
+                     ) -> Dict[str, Place]:
+        """Start/goal spots: one third and two thirds along every road (both lanes usable) that has places;
+        ``spots`` (fraction along the road, name suffix) for others. A second road between the same two nodes
+        (a block's two sides folded into roads) names its places ``AB2_0``..."""
         out = {}
+        seen: Dict[str, int] = {}
         for r in self.roads:
-            for k, frac in enumerate((1.0 / 3.0, 2.0 / 3.0)):
-                name = "%s%s_%d" % (r.a, r.b, k)
+            if r.index in self._no_places:
+                continue
+            base = r.a + r.b
+            seen[base] = seen.get(base, 0) + 1
+            if seen[base] > 1:
+                base += str(seen[base])
+            for frac, k in spots:
+                name = "%s_%s" % (base, k)
                 out[name] = Place(name, r.index, frac * r.length_m)
         return out
 
     # ------------------------------------------------------------------ queries
+
+    def exits(self, node: str) -> List[Tuple[int, bool]]:
+        """The ways to leave ``node``: (road index, forward = towards its node b); a one-way road only one way."""
+        return list(self._leave[node])
 
     @property
     def intersections(self) -> Dict[str, int]:
@@ -435,11 +490,11 @@ class Town:
     def place(self, name_or_place: Union[str, Place]) -> Place:
         if isinstance(name_or_place, Place):
             return name_or_place
-        try:
-            return self.places[name_or_place]
-        except KeyError:
+        got = self.places.get(name_or_place) or self.spare_places.get(name_or_place)
+        if got is None:
             raise UserError("%s: no place %r: use one of %s" % (self.name, name_or_place,
-                                                                ", ".join(sorted(self.places)))) from None
+                                                                ", ".join(sorted(self.places))))
+        return got
 
     # ------------------------------------------------------------------ planner
 
@@ -458,13 +513,14 @@ class Town:
         """Legs ``(road, forward, s_from, s_to)`` (s along the road from its node a)."""
         best: Optional[Tuple[float, List]] = None
         ra = self.roads[a.road]
-        for fwd in (True, False):
+        ways = (True,) if ra.one_way else (True, False)
+        for fwd in ways:
             if a.road == b.road and ((fwd and b.s_m > a.s_m) or (not fwd and b.s_m < a.s_m)):
                 cost = abs(b.s_m - a.s_m)
                 if best is None or cost < best[0]:
                     best = (cost, [(a.road, fwd, a.s_m, b.s_m)])
         # Dijkstra over (node, arrived-by road) states; leaving by the arrival road would be a U-turn.
-        for fwd in (True, False):
+        for fwd in ways:
             exit_node = ra.b if fwd else ra.a
             first_cost = (ra.length_m - a.s_m) if fwd else a.s_m
             first = (a.road, fwd, a.s_m, ra.length_m if fwd else 0.0)
@@ -478,7 +534,7 @@ class Town:
                 seen.add((node, via))
                 if best is not None and cost >= best[0]:
                     break
-                for road, forward in self._adj[node]:
+                for road, forward in self._leave[node]:
                     if road == via:
                         continue
                     r = self.roads[road]
@@ -554,7 +610,16 @@ class Route:
         self.heading = headings(self.path)
         dh = np.gradient(np.unwrap(self.heading))
         self.curvature = dh / np.maximum(np.gradient(self.s), 1e-9)  # 1/m, + = left
+        self._wp_pieces, self._corner_pts = wp_pieces, corners
+        self._wp: Optional[Tuple[np.ndarray, np.ndarray, List[Waypoint], List[Tuple[str, CommandCode, int]]]] = None
+        self._s_on_wp: Optional[np.ndarray] = None  # _project: on first use of what depends on it
 
+    def _waypoints(self) -> Tuple[np.ndarray, np.ndarray, List[Waypoint], List[Tuple[str, CommandCode, int]]]:
+        """(waypoint polyline, its arclength, the waypoints, (node, command, waypoint index) per corner),
+        built on first use like ``_project``."""
+        if self._wp is not None:
+            return self._wp
+        town, wp_pieces, corners = self.town, self._wp_pieces, self._corner_pts
         # Waypoint polyline: each leg's lane simplified, joined through the intersection corners.
         wp_pts: List[np.ndarray] = []
         is_corner: List[Optional[CommandCode]] = []
@@ -573,36 +638,77 @@ class Route:
                 wp_pts.append(corners[i][0])
                 is_corner.append(corners[i][2])
         wp = np.asarray(wp_pts)
-        self.waypoints_enu = wp
-        self.s_wp = cumulative_length(wp)
+        s_wp = cumulative_length(wp)
         # Explicit commands: each intersection's at its corner; FOLLOW on the interior waypoints of a
         # curve (they bend the polyline, but a curve is no turn: route.py honours an explicit FOLLOW).
         seg = np.arctan2(*np.diff(wp, axis=0).T[::-1])
         bend = np.zeros(len(wp))
         bend[1:-1] = np.degrees(np.abs((np.diff(seg) + math.pi) % (2 * math.pi) - math.pi))
-        self.waypoints = []
+        waypoints = []
         for k, ((x, y), c) in enumerate(zip(wp, is_corner)):
             if c is None and 0 < k < len(wp) - 1 and bend[k] >= CURVE_MARK_MIN_DEG:
                 c = CommandCode.FOLLOW
             lat, lon = town.to_geodetic(float(x), float(y))
-            self.waypoints.append(Waypoint(float(x), float(y), lat, lon, c))
-        corner_idx = [i for i, c in enumerate(is_corner) if c is not None]
+            waypoints.append(Waypoint(float(x), float(y), lat, lon, c))
+        at = [(node, cmd, wi) for (_, node, cmd), wi in zip(corners, [i for i, c in enumerate(is_corner) if c is not None])]
+        self._wp = (wp, s_wp, waypoints, at)
+        return self._wp
 
-        # Project every dense path sample onto the waypoint polyline, in order.
-        self.s_on_wp = self._project_monotone(self.path, wp, self.s_wp)
-        self.manoeuvres: List[Manoeuvre] = []
-        self.command = np.full(len(self.path), int(CommandCode.FOLLOW), dtype=np.int8)
+    @property
+    def waypoints_enu(self) -> np.ndarray:
+        """(M, 2) the waypoint polyline (ENU m)."""
+        return self._waypoints()[0]
+
+    @property
+    def s_wp(self) -> np.ndarray:
+        """(M,) arclength along the waypoint polyline."""
+        return self._waypoints()[1]
+
+    @property
+    def waypoints(self) -> List[Waypoint]:
+        """The GPS waypoints a route file or mission carries, with their explicit commands."""
+        return self._waypoints()[2]
+
+    def _project(self) -> None:
+        """Project every dense path sample onto the waypoint polyline, in order, and place the manoeuvres
+        and the command windows on it. Done on first use: the benchmark's task search and the traffic's
+        cars need only the path and the commands (``commands``), and this is 90% of a route's cost."""
+        if self._s_on_wp is not None:
+            return
+        s_on_wp = self._project_monotone(self.path, self.waypoints_enu, self.s_wp)
+        manoeuvres: List[Manoeuvre] = []
+        command = np.full(len(self.path), int(CommandCode.FOLLOW), dtype=np.int8)
         prev_corner = -math.inf
-        for (_, node, cmd), wi in zip(corners, corner_idx):
+        for node, cmd, wi in self._waypoints()[3]:
             s_corner = float(self.s_wp[wi])
-            k = int(np.argmin(np.abs(self.s_on_wp - s_corner)))
-            self.manoeuvres.append(Manoeuvre(node, cmd, s_corner, float(self.s[k])))
+            k = int(np.argmin(np.abs(s_on_wp - s_corner)))
+            manoeuvres.append(Manoeuvre(node, cmd, s_corner, float(self.s[k])))
             # Intersections closer than lead + exit: the later command takes over, but not before the
             # earlier intersection's corner (the truck must still finish that manoeuvre).
             start = max(s_corner - self.lead_m, prev_corner)
-            m = (self.s_on_wp >= start) & (self.s_on_wp < s_corner + self.exit_m)
-            self.command[m] = int(cmd)
+            m = (s_on_wp >= start) & (s_on_wp < s_corner + self.exit_m)
+            command[m] = int(cmd)
             prev_corner = s_corner
+        self._manoeuvres, self._command = manoeuvres, command
+        self._s_on_wp = s_on_wp  # last: another thread sees it only when the rest is there
+
+    @property
+    def s_on_wp(self) -> np.ndarray:
+        """Arclength along the waypoint polyline of every dense path sample."""
+        self._project()
+        return self._s_on_wp
+
+    @property
+    def manoeuvres(self) -> List[Manoeuvre]:
+        """The intersection traversals, in route order."""
+        self._project()
+        return self._manoeuvres
+
+    @property
+    def command(self) -> np.ndarray:
+        """(N,) int8: the ground-truth command code at every dense path sample."""
+        self._project()
+        return self._command
 
     @staticmethod
     def _project_monotone(pts: np.ndarray, poly: np.ndarray, s_poly: np.ndarray, window: int = 6) -> np.ndarray:
@@ -633,7 +739,7 @@ class Route:
     @property
     def commands(self) -> List[CommandCode]:
         """The intersection commands in route order."""
-        return [m.command for m in self.manoeuvres]
+        return [cmd for _, _, cmd in self._corner_pts]
 
     def command_at(self, s_m: float) -> CommandCode:
         """Ground-truth command at arclength ``s_m`` along the lane path."""
@@ -677,14 +783,21 @@ _CACHE: Dict[str, Town] = {}
 
 
 def load_town(name: str) -> Town:
-    """A shipped town by name (``town1``, ``town2``) or a path to a town JSON file."""
+    """A shipped town by name (``town1``, ``town2``), ``gen:SEED`` (a generated town, ``sitl/towngen.py``)
+    or a path to a town JSON file."""
     if name in _CACHE:
         return _CACHE[name]
+    if name.startswith("gen:"):
+        from sitl.towngen import generated_town
+
+        town = _CACHE[name] = generated_town(name)
+        return town
     p = Path(name).expanduser()
     if not (p.suffix == ".json" and p.is_file()):
         p = TOWNS_DIR / (name + ".json")
     if not p.is_file():
-        raise UserError("unknown town %r: use one of %s or a town .json path" % (name, ", ".join(town_names())))
+        raise UserError("unknown town %r: use one of %s, gen:SEED (a generated town) or a town .json path"
+                        % (name, ", ".join(town_names())))
     try:
         spec = json.loads(p.read_text(encoding="utf-8"))
     except ValueError as exc:

@@ -56,8 +56,8 @@ def test_collect_writes_one_valid_run_per_episode(tmp_path, capsys):
 
 def test_a_full_episode_reaches_the_goal_with_commands_and_noise(tmp_path):
     out = tmp_path / "full"
-    main_collect(args("--town", "town2", "--weathers", "test", "--episodes", "1", "--out", str(out),
-                      "--seed", "1", "--fps", "10"))
+    main_collect(args("--town", "town2", "--allow-heldout", "--weathers", "test", "--episodes", "1", "--out", str(out),
+                      "--seed", "1", "--fps", "10"))  # a held-out evaluation set (docs/heldout.md)
     run = RunReader(find_runs([out])[0])
     rows = run.rows
     assert run.meta["weather"] in ("wet_cloudy_noon", "soft_rain_sunset")

@@ -137,3 +137,34 @@ def test_lane_offset_in_own_and_opposite_lane():
     assert off == pytest.approx(0.2, abs=0.03) and not opposite
     node = town.nodes["F"]
     assert town.lane_offset(node[0] + 0.5, node[1], 0.0)[2]
+
+
+def test_one_way_roads_places_and_spare_places():
+    """Edge options: a one-way road is planned only from its first node to its last (a roundabout's ring);
+    a road without places starts and ends no route; spare places (half way) resolve by name; two roads
+    between the same nodes keep apart names."""
+    spec = {"home": {"lat_deg": 0, "lon_deg": 0},
+            "nodes": {"A": [0, 0], "B": [40, 0], "C": [80, 0], "D": [0, 30], "E": [40, 30], "F": [80, 30]},
+            "edges": [["A", "B"], ["B", "C"], ["D", "E"], ["E", "F"], ["A", "D"], ["C", "F"],
+                      ["B", "E", [], {"one_way": True, "places": False}]]}
+    town = Town("t", spec)  # A, C, D, F fold into corners: three roads between B and E
+    assert sorted((r.a, r.b, r.one_way) for r in town.roads) == [("B", "E", True), ("E", "B", False), ("E", "B", False)]
+    mid = next(r for r in town.roads if r.one_way)
+    assert sorted(town.places) == ["EB2_0", "EB2_1", "EB_0", "EB_1"]  # none on the one-way road
+    assert sorted(town.spare_places) == ["EB2_h", "EB_h"]
+    assert town.place("EB_h").s_m == pytest.approx(town.roads[town.place("EB_h").road].length_m / 2)
+    assert (mid.index, True) in town.exits("B") and (mid.index, False) not in town.exits("E")
+    used = 0
+    for a in sorted(town.places):
+        for b in sorted(town.places):
+            if a != b:
+                legs = town.route(a, b).legs
+                assert all(fwd for road, fwd, _, _ in legs if road == mid.index), (a, b)
+                used += any(road == mid.index for road, _, _, _ in legs)
+    assert used > 0  # it is used, the right way only
+    with pytest.raises(UserError, match="options"):
+        Town("t", dict(spec, edges=spec["edges"][:6] + [["B", "E", [], {"oneway": True}]]))
+    # a corner joining a one-way road and a two-way one cannot fold into one road
+    bad = dict(spec, edges=[["A", "B", [], {"one_way": True}]] + spec["edges"][1:6] + [["B", "E"]])
+    with pytest.raises(UserError, match="joins two roads of different kinds"):
+        Town("t", bad)
