@@ -28,7 +28,13 @@ is ``sitl.render.Renderer`` in-process through ``sitl.mjpeg.SimCamera`` (renders
 import json
 import logging
 import math
+import os
+import pickle
 import random
+import selectors
+import struct
+import subprocess
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -40,10 +46,13 @@ from firmware_bridge.transport import memory_pair
 from inference.config import VehicleConfig, load_vehicle_config
 from inference.drive import DriveLoop
 from inference.route import RouteFollower
-from inference.types import CommandCode
 from sitl.autopilot import SimAutopilot, SimClock
 from sitl.expert import ReferenceRun, drive_reference
 from sitl.params import default_parm_file
+from sitl.stats import fmt_rate, wilson
+
+# The tasks live in sitl.tasks (below sitl.world and sitl.towngen); their names stay importable from here.
+from sitl.tasks import _PAIR_ATTEMPTS, SUITES, TASK_LENGTH_M, Task, _turns, make_tasks  # noqa: F401
 from sitl.traffic import Traffic, add_lead_car
 from sitl.vehicle import BicycleModel, VehicleParams
 
@@ -70,11 +79,6 @@ def autopilot_dt_s(drive_period_s: float, quantum_s: float = 0.0) -> float:
         if abs(q - round(q)) < 1e-6 and round(q) >= 1:
             return drive_period_s / k
     return quantum_s
-# follow: navigation routes with the traffic of navigation_dynamic plus a slower car on the truck's own route
-# just ahead of its start (FOLLOW_LEAD_AHEAD_M): what the random traffic of navigation_dynamic almost never
-# makes, a car to catch up with and follow (brake, keep the gap, stop when it stops) for the whole route.
-SUITES: Dict[str, Tuple[str, ...]] = {"corl2017": ("straight", "one_turn", "navigation", "navigation_dynamic"),
-                                      "follow": ("navigation_follow",)}
 # Time limit: TIMEOUT_EXPERT_FACTOR x the expert's time on the same episode + TIMEOUT_EXTRA_S. A policy
 # must keep at least about half the teacher's pace to succeed: CARLA's CoRL 2017 limit (route at 10 km/h
 # + 10 s) is likewise 2-3x what its autopilot needs at 20-30 km/h. The 10 s absorb the start (the expert
@@ -91,10 +95,6 @@ GOAL_RADIUS_M = 2.0
 # course). Such a stop counts as reaching the goal where the truck really is within GOAL_RADIUS_M + this;
 # without it, the real firmware's one_turn FJ_0 -> JK_0 "stopped" 2.01 m from the goal (docs/conformance.md).
 GOAL_STOP_SLACK_M = 0.5
-# Task shapes (route length between, in metres): a straight is a stretch of road without a turn, the CoRL
-# "one turn" has exactly one, navigation two or more.
-TASK_LENGTH_M = {"straight": (12.0, 80.0), "one_turn": (15.0, 120.0), "navigation": (30.0, 400.0),
-                 "navigation_dynamic": (30.0, 400.0), "navigation_follow": (30.0, 400.0)}
 # navigation_dynamic (CoRL 2017's "navigation with dynamic obstacles"): other 1/5 cars driving their own
 # lanes. How many, and how fast: a light town at the ego's pace (the expert cruises 1.2-2.5 m/s).
 TRAFFIC_CARS = 6
@@ -106,18 +106,6 @@ FOLLOW_LEAD_AHEAD_M = (10.0, 20.0)
 # Two 1/5 cars (0.9 x 0.36 m bodies, sitl.render.car_prisms; the X-Maxx 0.6 m wide) touch when their
 # centres are closer than about half a car length plus the other's half width.
 COLLISION_M = 0.6
-# Attempts at random start/goal pairs per wanted task before giving up (a town may have few of a kind).
-_PAIR_ATTEMPTS = 400
-
-
-@dataclass(frozen=True)
-class Task:
-    name: str  # straight | one_turn | navigation | navigation_dynamic | navigation_follow
-    town: str
-    start: str
-    goal: str
-    length_m: float
-    commands: Tuple[str, ...]  # intersection commands in order
 
 
 @dataclass(frozen=True)
@@ -161,10 +149,6 @@ def _mean(xs: Sequence[Optional[float]], nd: int = 3) -> Optional[float]:
     return round(sum(v) / len(v), nd) if v else None
 
 
-def _turns(route) -> int:
-    return sum(1 for c in route.commands if c in (CommandCode.LEFT, CommandCode.RIGHT))
-
-
 def episode_traffic(town, task: Task, route, seed: int, cars: int = TRAFFIC_CARS) -> Optional[Traffic]:
     """The other cars of an episode as they start (None for the tasks without traffic): ``cars`` random ones
     for navigation_dynamic and navigation_follow, and for navigation_follow a lead car on ``route`` (the
@@ -184,45 +168,15 @@ def episode_traffic(town, task: Task, route, seed: int, cars: int = TRAFFIC_CARS
     return traffic
 
 
-def make_tasks(town, suite: str = "corl2017", per_task: int = 5, seed: int = 0, warn: bool = True) -> List[Task]:
-    """``per_task`` start/goal pairs of each task of ``suite`` in ``town``, chosen reproducibly from the
-    planner's routes between the town's places (fewer, with a warning unless ``warn`` is off, where the town
-    has too few)."""
-    if suite not in SUITES:
-        raise UserError("unknown suite %r: use one of %s" % (suite, ", ".join(SUITES)))
-    rng = random.Random("%s/%s/%d" % (town.name, suite, seed))
-    names = sorted(town.places)
-    # Where the places (a third and two thirds along each road) give too few pairs of a task (town2 has 14
-    # navigation_dynamic pairs that differ from its navigation ones, the full protocol asks for 25), the
-    # search goes on over those and the town's spare places (half way along each road): a town's pairs for
-    # fewer episodes are the ones they always were.
-    wider = sorted(set(names) | set(getattr(town, "spare_places", {})))
-    out: List[Task] = []
-    for task in SUITES[suite]:
-        lo, hi = TASK_LENGTH_M[task]
-        found: List[Task] = []
-        seen = set()
-        for attempt in range(2 * _PAIR_ATTEMPTS if len(wider) > len(names) else _PAIR_ATTEMPTS):
-            if len(found) >= per_task:
-                break
-            a, b = rng.sample(names if attempt < _PAIR_ATTEMPTS else wider, 2)
-            if (a, b) in seen:
-                continue
-            seen.add((a, b))
-            try:
-                r = town.route(a, b)
-            except UserError:  # Town.route: no U-turn-free route between these two: try another pair
-                continue
-            n = _turns(r)
-            ok = (n == 0) if task == "straight" else (n == 1) if task == "one_turn" else (n >= 2)
-            if task == "navigation_dynamic" and any(f.start == a and f.goal == b for f in out):
-                ok = False  # differ from the static navigation pairs
-            if ok and lo <= r.length_m <= hi:
-                found.append(Task(task, town.name, a, b, round(r.length_m, 2), tuple(c.name for c in r.commands)))
-        if len(found) < per_task and warn:
-            log.warning("%s: only %d of %d %s tasks found", town.name, len(found), per_task, task)
-        out += found
-    return out
+def expert_reference(town, task: Task, route, cfg: VehicleConfig, seed: int,
+                     vehicle_params: Optional[VehicleParams] = None,
+                     traffic_cars: int = TRAFFIC_CARS) -> ReferenceRun:
+    """The expert's drive of an episode (``sitl.expert.drive_reference``) by the benchmark's rules, on its own
+    copy of the episode's traffic. No camera: the same run in every weather."""
+    return drive_reference(town, route, vehicle_params or VehicleParams(), speed_limit_mps=cfg.limits.speed_limit_mps,
+                           throttle_cap=cfg.limits.throttle_cap,
+                           traffic=episode_traffic(town, task, route, seed, traffic_cars),
+                           control_dt_s=1.0 / cfg.loop_rate_hz, goal_radius_m=GOAL_RADIUS_M, collision_m=COLLISION_M)
 
 
 class _TimedRenderer:
@@ -252,7 +206,8 @@ class LockstepEpisode:
     def __init__(self, town, weather, task: Task, policy, cfg: VehicleConfig, *, renderer=None,
                  vehicle_params: Optional[VehicleParams] = None, time_limit_s: Optional[float] = None,
                  params_file: Optional[str] = None, seed: int = 0, ardupilot: Optional[str] = None,
-                 expert: bool = True, traffic_cars: Optional[int] = None) -> None:
+                 expert: bool = True, traffic_cars: Optional[int] = None,
+                 reference: Optional[ReferenceRun] = None) -> None:
         from sitl.mjpeg import SimCamera
         from sitl.render import CameraParams, Renderer  # heavy (texture build): only when an episode is made
         from sitl.world import to_inference_route
@@ -302,12 +257,12 @@ class LockstepEpisode:
         # firmware's prepare() (its EKF takes ~40 s of simulated time to use the GPS) must not let them drive
         # on meanwhile, or its episode would not be the one the expert and our autopilot drove.
         self._traffic_moving = False
-        # The expert first, on its own copy of the traffic (same seed: the same cars in the same places).
-        self.reference = (drive_reference(town, self.route, self.vehicle.params,
-                                          speed_limit_mps=cfg.limits.speed_limit_mps,
-                                          throttle_cap=cfg.limits.throttle_cap, traffic=self._traffic(seed),
-                                          control_dt_s=1.0 / cfg.loop_rate_hz, goal_radius_m=GOAL_RADIUS_M,
-                                          collision_m=COLLISION_M) if expert else None)
+        # The expert first, on its own copy of the traffic (same seed: the same cars in the same places);
+        # ``reference``: that run already made (it needs no camera, so it is the same in every weather).
+        self.cpu_time: Callable[[], float] = time.process_time  # sitl.batch: the episode thread's share
+        if reference is None and expert:
+            reference = expert_reference(town, task, self.route, cfg, seed, self.vehicle.params, self.traffic_cars)
+        self.reference = reference if expert else None
         self.time_limit_s = time_limit_s if time_limit_s is not None else time_limit_for(self.route.length_m,
                                                                                          self.reference)
         self.renderer.traffic = self.traffic
@@ -391,7 +346,7 @@ class LockstepEpisode:
     def _run(self) -> EpisodeResult:
         self.prepare()
         t_wall = time.perf_counter()  # the driving only: the real-time factor is about the closed loop
-        t_cpu = time.process_time()  # this process's CPU time (all threads): fair on a shared, loaded machine
+        t_cpu = self.cpu_time()  # this process's CPU time (all threads): fair on a shared, loaded machine
         sim_start = self.sim_s
         goal = self.route.path[-1]
         s_hint = 0.0
@@ -430,7 +385,7 @@ class LockstepEpisode:
         return EpisodeResult(task=t.name, town=t.town, weather=self.weather.name, start=t.start, goal=t.goal,
                              outcome=outcome, success=outcome == "success", sim_s=round(self.sim_s - sim_start, 3),
                              wall_s=round(time.perf_counter() - t_wall, 3),
-                             cpu_s=round(time.process_time() - t_cpu, 3), time_limit_s=round(self.time_limit_s, 2),
+                             cpu_s=round(self.cpu_time() - t_cpu, 3), time_limit_s=round(self.time_limit_s, 2),
                              route_length_m=round(self.route.length_m, 2), progress_m=round(s_hint, 2),
                              steps=self.loop.steps, engaged_steps=engaged, stop_reason=self.loop.stop_reason,
                              stage_ms=self._stage_ms(), expert_outcome=ref.outcome if ref else "",
@@ -474,6 +429,13 @@ class BenchReport:
     traces: List[Dict[str, object]] = field(default_factory=list, repr=False)
     autopilot: str = "sitl.autopilot"  # or "ardupilot:BIN", the real firmware (sitl bench --ardupilot)
     created: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+    # How it ran (run_bench): jobs, batch, batch_rows_exact, episodes_per_task, seed, weathers.
+    run: Dict[str, object] = field(default_factory=dict)
+    # Per town: its split (training / held-out / spent, sitl.towngen.town_split) and geometry digest.
+    towns: Dict[str, Dict[str, str]] = field(default_factory=dict)
+    elapsed_s: Optional[float] = None  # the whole run's wall time (setup and every process included)
+    # Wall seconds the driving took, episodes side by side (--batch) counted once; None: sum of wall_s.
+    drive_wall_s: Optional[float] = None
 
     def table(self) -> List[Dict[str, object]]:
         """One row per (task, town, weather): episodes, successes, rate, off-road and timeout counts; the
@@ -492,6 +454,7 @@ class BenchReport:
             ok = sum(e.success for e in eps)
             rows.append({"task": task, "town": town, "weather": weather, "episodes": n, "success": ok,
                          "success_rate": round(ok / n, 3) if n else 0.0,
+                         "success_ci95": [round(v, 3) for v in wilson(ok, n)],
                          "offroad": sum(e.outcome == "offroad" for e in eps),
                          "timeout": sum(e.outcome == "timeout" for e in eps),
                          "collision": sum(e.outcome == "collision" for e in eps),
@@ -504,9 +467,35 @@ class BenchReport:
         return rows
 
     def realtime_factor(self) -> float:
-        """Simulated seconds per wall second."""
-        wall = sum(e.wall_s for e in self.episodes)
+        """Simulated seconds per wall second of driving (episodes side by side in a batch counted once)."""
+        wall = self.drive_wall_s if self.drive_wall_s is not None else sum(e.wall_s for e in self.episodes)
         return sum(e.sim_s for e in self.episodes) / wall if wall > 0 else 0.0
+
+    def summary(self) -> List[Dict[str, object]]:
+        """Success per task over all towns and weathers, and per town and weather split, with the 95% Wilson
+        interval: the rows of the markdown's summary table."""
+        from sitl.weather import TEST_WEATHERS, TRAIN_WEATHERS
+
+        def split(w: str) -> str:
+            return "training weathers" if w in TRAIN_WEATHERS else "new weathers" if w in TEST_WEATHERS else w
+
+        groups: List[Tuple[str, List[EpisodeResult]]] = [("all", list(self.episodes))]
+        for label, key in (("task %s", lambda e: e.task), ("town %s", lambda e: e.town),
+                           ("%s", lambda e: split(e.weather)), ("%s", lambda e: "%s, %s" % (e.town, split(e.weather)))):
+            values: List[str] = []
+            for e in self.episodes:
+                if key(e) not in values:
+                    values.append(key(e))
+            if len(values) > 1:
+                groups += [(label % v, [e for e in self.episodes if key(e) == v]) for v in values]
+        out = []
+        for scope, eps in groups:
+            ok = sum(e.success for e in eps)
+            out.append({"scope": scope, "episodes": len(eps), "success": ok,
+                        "success_rate": round(ok / len(eps), 3) if eps else 0.0,
+                        "success_ci95": [round(v, 3) for v in wilson(ok, len(eps))],
+                        "pace": _mean([e.pace for e in eps])})
+        return out
 
     def cpu_realtime_factor(self) -> float:
         """Simulated seconds per CPU second of this process (what the run costs, whatever else runs)."""
@@ -526,11 +515,12 @@ class BenchReport:
 
     def to_json(self) -> Dict[str, object]:
         return {"model": self.model, "suite": self.suite, "autopilot": self.autopilot, "created": self.created,
+                "run": self.run, "towns": self.towns, "elapsed_s": self.elapsed_s, "drive_wall_s": self.drive_wall_s,
                 "realtime_factor": round(self.realtime_factor(), 2),
                 "cpu_realtime_factor": round(self.cpu_realtime_factor(), 2), "stage_ms_per_step": self.stage_ms(),
                 "mean_pace": self.mean_pace(),
                 "time_limit_rule": "%g x expert time + %g s" % (TIMEOUT_EXPERT_FACTOR, TIMEOUT_EXTRA_S),
-                "table": self.table(),
+                "table": self.table(), "summary": self.summary(),
                 "episodes": [asdict(e) for e in self.episodes]}
 
     def to_markdown(self) -> str:
@@ -542,13 +532,25 @@ class BenchReport:
                  "wall ms per drive step: " + ", ".join("%s %.2f" % kv for kv in self.stage_ms().items()), "",
                  "pace = expert time to goal / policy time to goal (successful episodes); speeds are route "
                  "progress / time; time limit %g x the expert's time + %g s; mean pace %s"
-                 % (TIMEOUT_EXPERT_FACTOR, TIMEOUT_EXTRA_S, _fmt(self.mean_pace(), "%.2f")), "",
-                 "| task | town | weather | episodes | success | rate | pace | speed m/s | expert m/s | off-road "
-                 "| collision | timeout | stopped | expert collision |",
-                 "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                 % (TIMEOUT_EXPERT_FACTOR, TIMEOUT_EXTRA_S, _fmt(self.mean_pace(), "%.2f")), ""]
+        if self.elapsed_s is not None:
+            lines += ["%d episodes in %.0f s wall (%.1f s an episode; --jobs %s, --batch %s)" % (
+                len(self.episodes), self.elapsed_s, self.elapsed_s / max(1, len(self.episodes)),
+                self.run.get("jobs", 1), self.run.get("batch", 1)), ""]
+        if self.towns:
+            lines += ["towns: " + ", ".join("%s (%s)" % (k, v.get("split", "?")) for k, v in self.towns.items()), ""]
+        lines += ["rate = successes / episodes with its 95% Wilson interval (how sure the rate is: 3 of 3 is "
+                  "44-100%)", "",
+                  "| scope | episodes | success | rate | pace |", "|---|---|---|---|---|"]
+        for r in self.summary():
+            lines.append("| %s | %d | %d | %s | %s |" % (r["scope"], r["episodes"], r["success"],
+                                                       fmt_rate(r["success"], r["episodes"]), _fmt(r["pace"], "%.2f")))
+        lines += ["", "| task | town | weather | episodes | success | rate | pace | speed m/s | expert m/s | off-road "
+                  "| collision | timeout | stopped | expert collision |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in self.table():
-            lines.append("| %s | %s | %s | %d | %d | %.0f%% | %s | %s | %s | %d | %d | %d | %d | %d |" % (
-                r["task"], r["town"], r["weather"], r["episodes"], r["success"], 100 * r["success_rate"],
+            lines.append("| %s | %s | %s | %d | %d | %s | %s | %s | %s | %d | %d | %d | %d | %d |" % (
+                r["task"], r["town"], r["weather"], r["episodes"], r["success"], fmt_rate(r["success"], r["episodes"]),
                 _fmt(r["pace"], "%.2f"), _fmt(r["mean_speed_mps"], "%.2f"), _fmt(r["expert_mean_speed_mps"], "%.2f"),
                 r["offroad"], r["collision"], r["timeout"], r["stopped"], r["expert_collision"]))
         return "\n".join(lines) + "\n"
@@ -576,41 +578,301 @@ class BenchReport:
         return write_bench_report(out_dir, self.to_json(), self.traces, maps)
 
 
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One planned episode: ``index`` is its place in the report (town, weather, task order)."""
+
+    index: int
+    town: str
+    weather: str
+    task: Task
+    seed: int
+
+
+def plan_episodes(towns: Sequence[str], weathers: Sequence[str], suite: str = "corl2017", episodes_per_task: int = 5,
+                  seed: int = 0, tasks: Sequence[str] = ()) -> List[EpisodeSpec]:
+    """Every episode of a run, in report order: per town its tasks (``make_tasks``; only ``tasks`` of them
+    if given) in each weather, the k-th task's episodes seeded ``seed + k`` in every weather. The same
+    episodes whatever ``--jobs`` and ``--batch`` are."""
+    from sitl.world import load_town
+
+    out: List[EpisodeSpec] = []
+    for town_name in towns:
+        town = load_town(town_name)
+        chosen = make_tasks(town, suite, episodes_per_task, seed)
+        for weather_name in weathers:
+            for i, task in enumerate(chosen):
+                if tasks and task.name not in tasks:
+                    continue
+                out.append(EpisodeSpec(len(out), town.name, weather_name, task, seed + i))
+    return out
+
+
+def episode_groups(plan: Sequence[EpisodeSpec], batch: int) -> List[List[EpisodeSpec]]:
+    """The plan in groups run together: task by task, all weathers of a task next to each other (their expert
+    reference is the same run), cut into groups of ``batch`` episodes (``batch`` 1: one task's weathers per
+    group, run one after the other). Depends only on the plan and ``batch``, never on ``--jobs``."""
+    order = sorted(plan, key=lambda e: (e.town, e.seed, e.index))
+    size = batch if batch > 1 else max(1, len({e.weather for e in plan}))
+    return [order[i:i + size] for i in range(0, len(order), size)]
+
+
+class EpisodeRunner:
+    """What one process needs to run episodes: the policy session (built once), a renderer per (town,
+    weather) (the last ``keep_renderers``), and the expert's reference run per (town, task, seed), which
+    needs no camera and so serves every weather."""
+
+    def __init__(self, model_path: str, vehicle: str = "sim", overrides: Sequence[str] = (),
+                 time_limit_s: Optional[float] = None, ardupilot: Optional[str] = None, keep_renderers: int = 6,
+                 single_thread: bool = False) -> None:
+        from inference.policy import Policy
+
+        # The benchmark runs on this machine's CPU whatever the vehicle config asks for (TensorRT on the TX2);
+        # with --jobs or --batch each process keeps to one core's thread (--set policy.intra_op_threads=N wins).
+        base = ['policy.providers=["CPUExecutionProvider"]'] + (["policy.intra_op_threads=1"] if single_thread else [])
+        self.cfg = load_vehicle_config(vehicle, base + list(overrides))
+        if single_thread:  # OpenCV's own pool too (its per-pixel results do not depend on it)
+            import cv2
+
+            cv2.setNumThreads(1)
+        self.policy = Policy(model_path, self.cfg.policy)
+        self.policy.warmup()
+        self.time_limit_s, self.ardupilot = time_limit_s, ardupilot
+        self.keep_renderers = max(1, keep_renderers)
+        self._renderers: Dict[Tuple[str, str], object] = {}
+        self._references: Dict[Tuple[str, Task, int], ReferenceRun] = {}
+
+    def renderer(self, town, weather):
+        from sitl.render import CameraParams, Renderer
+
+        key = (town.name, weather.name)
+        got = self._renderers.pop(key, None)
+        if got is None:
+            got = Renderer(town, weather, CameraParams.from_config(self.cfg.camera))
+        self._renderers[key] = got  # most recently used last
+        while len(self._renderers) > self.keep_renderers:
+            self._renderers.pop(next(iter(self._renderers)))
+        return got
+
+    def reference(self, town, spec: EpisodeSpec) -> ReferenceRun:
+        key = (town.name, spec.task, spec.seed)
+        if key not in self._references:
+            route = town.route(spec.task.start, spec.task.goal, self.cfg.route)
+            self._references[key] = expert_reference(town, spec.task, route, self.cfg, spec.seed)
+        return self._references[key]
+
+    def _episode(self, spec: EpisodeSpec, policy) -> "LockstepEpisode":
+        from sitl.weather import get_weather
+        from sitl.world import load_town
+
+        town, weather = load_town(spec.town), get_weather(spec.weather)
+        return LockstepEpisode(town, weather, spec.task, policy, self.cfg, renderer=self.renderer(town, weather),
+                               time_limit_s=self.time_limit_s, seed=spec.seed, ardupilot=self.ardupilot,
+                               reference=self.reference(town, spec))
+
+    def run_group(self, group: Sequence[EpisodeSpec], batch: int,
+                  each: Optional[Callable[[int, EpisodeResult, Dict, float], None]] = None,
+                  ) -> List[Tuple[int, EpisodeResult, Dict, float]]:
+        """Run a group, one after the other or (``batch`` > 1) side by side on one batched policy: per
+        episode (index, result, trace, wall seconds of driving it accounts for: its own one after the
+        other, the group's in the first of a batch), also handed to ``each`` as soon as it is done."""
+        from sitl.weather import get_weather
+        from sitl.world import load_town
+
+        for spec in group:  # the references and renderers first: a batch's threads only drive
+            town = load_town(spec.town)
+            self.reference(town, spec)
+        out: List[Tuple[int, EpisodeResult, Dict, float]] = []
+        if batch <= 1:
+            for spec in group:
+                ep = self._episode(spec, self.policy)
+                res = ep.run()
+                out.append((spec.index, res, ep.report_trace(), res.wall_s))
+                if each is not None:
+                    each(*out[-1])
+            return out
+        from sitl.batch import run_batched
+
+        for spec in group:
+            self.renderer(load_town(spec.town), get_weather(spec.weather))
+        t0 = time.perf_counter()
+        done = run_batched(lambda client, k: self._episode(group[k], client), len(group), self.policy)
+        wall = time.perf_counter() - t0
+        for k, (spec, (ep, res)) in enumerate(zip(group, done)):
+            out.append((spec.index, res, ep.report_trace(), wall if k == 0 else 0.0))
+            if each is not None:
+                each(*out[-1])
+        return out
+
+
+@dataclass(frozen=True)
+class Progress:
+    """Where a run stands: episodes done of total, wall seconds so far, and the estimated seconds left (by
+    route length: long navigation episodes weigh more than short straights)."""
+
+    done: int
+    total: int
+    elapsed_s: float
+    eta_s: Optional[float]
+
+
+# Per-episode fixed cost in metres of route for the ETA (connect, arm, expert, texture): a 0 m episode
+# still takes about what 10 m of driving does.
+_ETA_FIXED_M = 10.0
+
+
+# --------------------------------------------------------------------------- --jobs: worker processes
+
+_FRAME_LEN = struct.Struct(">Q")
+
+
+def write_frame(stream, obj) -> None:
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    stream.write(_FRAME_LEN.pack(len(data)) + data)
+    stream.flush()
+
+
+def read_frame(stream):
+    head = stream.read(_FRAME_LEN.size)
+    if len(head) < _FRAME_LEN.size:
+        raise EOFError
+    n = _FRAME_LEN.unpack(head)[0]
+    data = stream.read(n)
+    if len(data) < n:
+        raise EOFError
+    return pickle.loads(data)
+
+
+def run_groups(groups: Sequence, batch: int, jobs: int, runner_kwargs: Dict,
+               on_result: Callable[[int, object, Dict, float], None]) -> None:
+    """Run ``groups`` on ``jobs`` worker processes; ``on_result(index, result, trace, wall_s)`` per episode
+    as each group comes back (in the order groups finish)."""
+    env = dict(os.environ)
+    # One core each: ONNX Runtime's session and OpenCV get one thread (EpisodeRunner single_thread), and so
+    # does any OpenMP runtime a library brings.
+    env.setdefault("OMP_NUM_THREADS", "1")
+    workers: List[subprocess.Popen] = []
+    pending = list(reversed(list(groups)))
+    sel = selectors.DefaultSelector()
+    try:
+        for k in range(min(jobs, len(pending))):
+            w = subprocess.Popen([sys.executable, "-m", "sitl.bench_worker"], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, env=env)
+            workers.append(w)
+            write_frame(w.stdin, dict(runner_kwargs))
+            sel.register(w.stdout, selectors.EVENT_READ, k)
+        busy = 0
+        while busy or pending:
+            for key, _ in sel.select():
+                k = key.data
+                w = workers[k]
+                try:
+                    msg = read_frame(w.stdout)
+                except EOFError:
+                    code = w.wait(timeout=10)
+                    raise UserError("sitl bench: worker %d of %d exited (code %s) mid-run: see its messages above; "
+                                    "rerun with --jobs 1 to see the failure in this process" % (k + 1, jobs, code)
+                                    ) from None
+                if msg[0] == "user_error":
+                    raise UserError(msg[1])
+                if msg[0] == "error":
+                    raise RuntimeError("sitl bench worker %d failed:\n%s" % (k + 1, msg[1]))
+                if msg[0] == "done":
+                    busy -= 1
+                    for item in msg[1]:
+                        on_result(*item)
+                if pending:
+                    write_frame(w.stdin, ("group", pending.pop(), batch))
+                    busy += 1
+        for w in workers:
+            write_frame(w.stdin, ("stop",))
+    finally:
+        sel.close()
+        for w in workers:
+            try:
+                w.stdin.close()
+            except OSError:
+                pass
+        for w in workers:
+            try:
+                w.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                w.kill()
+                w.wait()
+
+
 def run_bench(model_path: str, *, suite: str = "corl2017", towns: Sequence[str] = ("town1",),
               weathers: Sequence[str] = ("clear_noon",), episodes_per_task: int = 5, vehicle: str = "sim",
               tasks: Sequence[str] = (),
               overrides: Sequence[str] = (), time_limit_s: Optional[float] = None, seed: int = 0,
               progress: Callable[[EpisodeResult], None] = lambda e: None,
-              ardupilot: Optional[str] = None) -> BenchReport:
+              ardupilot: Optional[str] = None, jobs: int = 1, batch: int = 1,
+              status: Optional[Callable[[Progress], None]] = None) -> BenchReport:
     """Run the suite (only ``tasks`` of it, if given); the policy session and each (town, weather)
-    renderer are built once. The episodes of a task are the same whichever other tasks run. ``ardupilot``:
-    the real firmware's SITL binary as the autopilot (one fresh process per episode, in lockstep)."""
-    from inference.policy import Policy
-    from sitl.render import CameraParams, Renderer
-    from sitl.weather import get_weather
-    from sitl.world import load_town
-
-    # The benchmark runs on this machine's CPU whatever the vehicle config asks for (TensorRT on the TX2).
+    renderer are built once per process. The episodes of a task are the same whichever other tasks run.
+    ``ardupilot``: the real firmware's SITL binary as the autopilot (one fresh process per episode, in
+    lockstep). ``jobs``: processes side by side (``sitl.bench_worker``), each taking the next group of
+    ``episode_groups``; ``batch``: episodes of a group driven side by side on one batched policy
+    (``sitl.batch``). The report is the same for every ``jobs`` (its episodes in plan order), and for every
+    ``batch`` where the model's batch rows are exact (``sitl.batch.rows_exact``, in the report)."""
     if suite in SUITES and any(t not in SUITES[suite] for t in tasks):
         raise UserError("--tasks %s: the %s suite has %s" % (",".join(tasks), suite, ",".join(SUITES[suite])))
-    cfg = load_vehicle_config(vehicle, ["policy.providers=[\"CPUExecutionProvider\"]"] + list(overrides))
-    policy = Policy(model_path, cfg.policy)
-    policy.warmup()
+    if jobs < 1 or batch < 1:
+        raise UserError("--jobs %d --batch %d: give 1 or more of each" % (jobs, batch))
+    if ardupilot and (jobs > 1 or batch > 1):
+        raise UserError("--ardupilot: one firmware runs at a time here: drop --jobs and --batch")
+    t_start = time.perf_counter()
+    plan = plan_episodes(towns, weathers, suite, episodes_per_task, seed, tasks)
+    groups = episode_groups(plan, batch)
+    runner = EpisodeRunner(model_path, vehicle, overrides, time_limit_s, ardupilot, keep_renderers=len(weathers),
+                           single_thread=jobs > 1 or batch > 1)
+    exact: Optional[bool] = None
+    if batch > 1:
+        from sitl.batch import rows_exact
+
+        exact = rows_exact(runner.policy)
+        if not exact:
+            log.warning("%s: its batch rows differ from single-frame runs in the last bits: --batch %d gives "
+                        "outcomes of its own (the same for every --jobs), not those of --batch 1", model_path, batch)
     report = BenchReport(model=str(model_path), suite=suite,
                          autopilot="ardupilot:%s" % ardupilot if ardupilot else "sitl.autopilot")
-    for town_name in towns:
-        town = load_town(town_name)
-        chosen = make_tasks(town, suite, episodes_per_task, seed)
-        for weather_name in weathers:
-            weather = get_weather(weather_name)
-            renderer = Renderer(town, weather, CameraParams.from_config(cfg.camera))
-            for i, task in enumerate(chosen):
-                if tasks and task.name not in tasks:
-                    continue
-                ep = LockstepEpisode(town, weather, task, policy, cfg, renderer=renderer, time_limit_s=time_limit_s,
-                                     seed=seed + i, ardupilot=ardupilot)
-                res = ep.run()
-                report.episodes.append(res)
-                report.traces.append(ep.report_trace())
-                progress(res)
+    report.run = {"jobs": jobs, "batch": batch, "batch_rows_exact": exact, "episodes_per_task": episodes_per_task,
+                  "seed": seed, "weathers": list(weathers)}
+    from sitl.towngen import town_digest, town_split
+    from sitl.world import load_town
+
+    for name in towns:
+        t = load_town(name)
+        report.towns[t.name] = {"split": town_split(t), "digest": town_digest(t)}
+    weight = {e.index: e.task.length_m + _ETA_FIXED_M for e in plan}
+    total_w = sum(weight.values())
+    results: Dict[int, Tuple[EpisodeResult, Dict]] = {}
+    done_w = 0.0
+    drive_wall = 0.0
+
+    def collect(index: int, res: EpisodeResult, trace: Dict, wall: float) -> None:
+        nonlocal done_w, drive_wall
+        drive_wall += wall
+        results[index] = (res, trace)
+        done_w += weight[index]
+        progress(res)
+        if status is not None:
+            elapsed = time.perf_counter() - t_start
+            eta = elapsed * (total_w - done_w) / done_w if done_w > 0 else None
+            status(Progress(len(results), len(plan), elapsed, eta))
+
+    if jobs <= 1:
+        for group in groups:
+            runner.run_group(group, batch, collect)
+    else:
+        kwargs = dict(model_path=str(model_path), vehicle=vehicle, overrides=list(overrides),
+                      time_limit_s=time_limit_s, ardupilot=ardupilot, keep_renderers=len(weathers),
+                      single_thread=True, link_log_level=logging.getLogger("firmware_bridge.link").level)
+        run_groups(groups, batch, jobs, kwargs, collect)
+    for index in sorted(results):
+        res, trace = results[index]
+        report.episodes.append(res)
+        report.traces.append(trace)
+    report.elapsed_s = round(time.perf_counter() - t_start, 2)
+    report.drive_wall_s = round(drive_wall, 3)
     return report

@@ -4,6 +4,8 @@
        --camera-port 8554 [--route default] [--speed-factor 1] [--rc 7=1900] [--duration 60]
   sitl collect --town town1 --weathers train --episodes 20 --out data/sim
   sitl bench --model model.onnx --suite corl2017 --towns town1,town2 --weathers train --episodes-per-task 5 --out DIR
+  sitl bench --model model.onnx --towns town1 --weathers all --episodes-per-task 25 --jobs 2 --batch 6 --out DIR
+  sitl bench compare A/bench.json B/bench.json     paired test of two models on the same episodes
   sitl route --town town1 --route default --out route.waypoints
   sitl map --town town1 --out DIR
   sitl --ardupilot [BIN] ... / sitl bench --ardupilot [BIN] ...   the real ArduPilot firmware as the autopilot
@@ -14,6 +16,9 @@ the vehicle model sub-steps at 100 Hz) against the wall clock times ``--speed-fa
 every ``--link`` and the rendered camera as MJPEG on ``--camera-port`` (0 = no camera), and prints
 ``READY`` on stdout once both are up, then the endpoints (``sitl: MAVLink ...``, ``sitl: camera URL``, ``sitl: viewer URL``). ``--route NAME`` places the truck at the start of a route: a
 route of the town, ``START,GOAL`` place names, or ``default``.
+
+Wherever a town is taken, ``gen:SEED`` is a town generated from the seed (``sitl/towngen.py``; seeds from
+1000000 on are held out, docs/heldout.md).
 """
 import argparse
 import json
@@ -39,7 +44,8 @@ STATUS_PERIOD_S = 5.0  # simulated seconds between status lines (-v)
 
 
 def _add_run_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--town", default="town1", help="town name (town1, town2) or a town .json; default %(default)s")
+    p.add_argument("--town", default="town1",
+                   help="town name (town1, town2), gen:SEED (generated) or a town .json; default %(default)s")
     p.add_argument("--weather", default="clear_noon", help="weather name; default %(default)s")
     p.add_argument("--route", default="default",
                    help="where the truck starts: a route of the town, START,GOAL place names, or default")
@@ -115,18 +121,23 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--suite", default="corl2017",
                    help="corl2017 (straight, one_turn, navigation, navigation_dynamic) or follow (navigation_follow: "
                         "behind a slower lead car); default %(default)s")
-    b.add_argument("--towns", default="town1", help="comma list of towns; default %(default)s")
+    b.add_argument("--towns", default="town1", help="comma list of towns (names, gen:SEED, .json); default %(default)s")
     b.add_argument("--weathers", default="train", help="comma list, or train / test / all; default %(default)s")
     b.add_argument("--tasks", default="", help="comma list of the suite's tasks to run; default all")
     b.add_argument("--episodes-per-task", type=int, default=5)
     b.add_argument("--time-limit", type=float, help="seconds per episode (default: 2 x the expert's time on the episode + 10 s)")
     b.add_argument("--out", required=True, help="folder for bench.json and bench.md")
     b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--jobs", type=int, default=1,
+                   help="processes side by side, one core each (the report is the same for any N); default 1")
+    b.add_argument("--batch", type=int, default=1,
+                   help="episodes driven side by side in a process, their frames through the model in one run "
+                        "(sitl/batch.py; same outcomes where the model's batch rows are exact); default 1")
     _add_ardupilot_arg(b)
     add_config_args(b, default_vehicle="sim")
 
     r = sub.add_parser("route", help="write a town route as a QGC WPL 110 mission")
-    r.add_argument("--town", default="town1")
+    r.add_argument("--town", default="town1", help="town name, gen:SEED or a town .json")
     r.add_argument("--route", default="default")
     r.add_argument("--out", required=True, help=".waypoints file to write")
     r.add_argument("--expert-json", default="",
@@ -136,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-v", "--verbose", action="count", default=0)
 
     m = sub.add_parser("map", help="top-down town image + its georeference (map.png, map.json)")
-    m.add_argument("--town", default="town1")
+    m.add_argument("--town", default="town1", help="town name, gen:SEED or a town .json")
     m.add_argument("--weather", default="clear_noon")
     m.add_argument("--out", required=True)
     m.add_argument("--max-px", type=int, default=1600, help="longest side of the image")
@@ -428,21 +439,107 @@ def main_bench(args: argparse.Namespace) -> int:
     towns = [t.strip() for t in args.towns.split(",") if t.strip()]
     weathers = [w.name for w in parse_weathers(args.weathers)]
 
+    if not (1 <= args.jobs <= 64) or not (1 <= args.batch <= 64):
+        raise UserError("--jobs %d --batch %d: give 1 .. 64 each (--jobs up to the free cores)" % (args.jobs, args.batch))
+    status = StatusLine(sys.stderr)
+
     def progress(e) -> None:
         pace = "pace %.2f" % e.pace if e.pace is not None else "pace -"
+        status.clear()
         print("%-10s %-6s %-18s %s -> %s: %-8s %.1f/%.1f m in %.1f s sim (%.1f s wall), %s (%.2f m/s, expert "
               "%s m/s in %s s)" % (
                   e.task, e.town, e.weather, e.start, e.goal, e.outcome, e.progress_m, e.route_length_m, e.sim_s,
                   e.wall_s, pace, e.mean_speed_mps, e.expert_mean_speed_mps, e.expert_time_s), flush=True)
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    report = run_bench(args.model, suite=args.suite, towns=towns, weathers=weathers, tasks=tasks,
-                       episodes_per_task=args.episodes_per_task, vehicle=args.vehicle, overrides=args.overrides,
-                       time_limit_s=args.time_limit, seed=args.seed, progress=progress,
-                       ardupilot=resolve_ardupilot(args.ardupilot))
+    try:
+        report = run_bench(args.model, suite=args.suite, towns=towns, weathers=weathers, tasks=tasks,
+                           episodes_per_task=args.episodes_per_task, vehicle=args.vehicle, overrides=args.overrides,
+                           time_limit_s=args.time_limit, seed=args.seed, progress=progress,
+                           ardupilot=resolve_ardupilot(args.ardupilot), jobs=args.jobs, batch=args.batch,
+                           status=lambda p: status.show(progress_text(p)))
+    finally:
+        status.clear()
     j, m = report.write(Path(args.out).expanduser())
     print(report.to_markdown())
     print("wrote %s and %s" % (j, m))
+    return 0
+
+
+def _duration(s: float) -> str:
+    s = int(round(s))
+    return "%dh%02dm" % (s // 3600, s % 3600 // 60) if s >= 3600 else "%dm%02ds" % (s // 60, s % 60)
+
+
+def progress_text(p) -> str:
+    """``sitl bench: 12/600 episodes (2%), 3m10s, ETA 2h01m``: the ETA from the route lengths left."""
+    eta = "ETA %s" % _duration(p.eta_s) if p.eta_s is not None else "ETA -"
+    return "sitl bench: %d/%d episodes (%.0f%%), %s, %s" % (p.done, p.total, 100.0 * p.done / max(1, p.total),
+                                                         _duration(p.elapsed_s), eta)
+
+
+class StatusLine:
+    """A progress line on ``stream``: redrawn in place (carriage return) on a terminal, a plain line each time
+    otherwise, so a log file holds whole lines and no control characters."""
+
+    def __init__(self, stream) -> None:
+        self.stream = stream
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self._shown = False
+
+    def show(self, text: str) -> None:
+        if self.tty:
+            self.stream.write("\r\x1b[K" + text)
+            self._shown = True
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def clear(self) -> None:
+        if self.tty and self._shown:
+            self.stream.write("\r\x1b[K")
+            self.stream.flush()
+            self._shown = False
+
+
+def main_compare(argv: List[str]) -> int:
+    """``sitl bench compare A.json B.json``: which differences between two models are real."""
+    from sitl.stats import ALPHA, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, compare, load_report
+
+    p = argparse.ArgumentParser(prog="sitl bench compare",
+                                description="Paired comparison of two sitl bench reports on the episodes both ran: "
+                                            "exact McNemar test on success, paired bootstrap on pace.")
+    p.add_argument("a", metavar="A.json", help="bench.json of model A (a folder holding one works too)")
+    p.add_argument("b", metavar="B.json", help="bench.json of model B")
+    p.add_argument("--resamples", type=int, default=BOOTSTRAP_RESAMPLES, help="bootstrap resamples; default %(default)s")
+    p.add_argument("--seed", type=int, default=BOOTSTRAP_SEED, help="bootstrap seed; default %(default)s")
+    p.add_argument("--out", help="also write the comparison here: FILE.json and FILE.md")
+    p.add_argument("-v", "--verbose", action="count", default=0)
+    args = p.parse_args(argv)
+    if not (100 <= args.resamples <= 1_000_000):
+        raise UserError("--resamples %d: give 100 .. 1000000" % args.resamples)
+
+    def path(x: str) -> str:
+        q = Path(x).expanduser()
+        return str(q / "bench.json") if q.is_dir() else str(q)
+
+    a, b = path(args.a), path(args.b)
+    cmp = compare(load_report(a), load_report(b), a, b, args.resamples, args.seed)
+    md = cmp.to_markdown()
+    print(md)
+    real = [(r.scope, r.success_verdict, r.p_success_adj) for r in cmp.rows if r.success_verdict != "no real difference"]
+    real += [(r.scope + " (pace)", r.pace_verdict, r.p_pace_adj) for r in cmp.rows
+             if r.pace_verdict not in ("no real difference", "-")]
+    if real:
+        print("real differences (p < %g): %s" % (ALPHA, "; ".join("%s: %s (p %.3g)" % x for x in real)))
+    else:
+        print("no real difference at p < %g on %d paired episodes" % (ALPHA, cmp.matched))
+    if args.out:
+        out = Path(args.out).expanduser()
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.with_suffix(".json").write_text(json.dumps(cmp.to_json(), indent=2) + "\n", encoding="utf-8")
+        out.with_suffix(".md").write_text(md, encoding="utf-8")
+        print("wrote %s and %s" % (out.with_suffix(".json"), out.with_suffix(".md")))
     return 0
 
 
@@ -503,6 +600,9 @@ def main_map(args: argparse.Namespace) -> int:
 def _main(argv: List[str]) -> int:
     if not argv or (argv[0] not in SUBCOMMANDS and argv[0] not in ("-h", "--help")):
         argv = ["run"] + list(argv)
+    if argv[:2] == ["bench", "compare"]:
+        setup_logging(0)
+        return main_compare(list(argv[2:]))
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     if args.cmd == "collect":

@@ -1,6 +1,6 @@
 """Generated towns: a new town from a seed (``--town gen:SEED``), and which seeds are held out.
 
-Role: an unlimited supply of towns no decision has looked at. ``generate_spec(seed)`` draws a town file
+Role: an unlimited supply of towns no decision has looked at. ``generate_spec(seed, build)`` draws a town file
 (the format of ``sitl/towns/*.json``, so everything that takes a town takes it) from a jittered grid of
 intersections:
 
@@ -30,13 +30,12 @@ Held out (docs/heldout.md): seeds below HELDOUT_FIRST_SEED are for training and 
 on are held out, except those listed in ``sitl/towns/heldout_spent.json`` (held-out seeds that informed a
 decision, moved to the training side). ``sitl collect`` refuses a held-out town unless ``--allow-heldout``.
 """
-import functools
 import hashlib
 import json
 import math
 import random
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -463,20 +462,19 @@ def connectivity_problem(town) -> str:
     return ""
 
 
-def check_spec(spec: Dict, name: str = "generated town") -> str:
-    """'' if the town is usable, else why not (the generator draws again)."""
-    from sitl.world import Town
+def check_spec(spec: Dict, build: Callable[[str, Dict], object], name: str = "generated town") -> str:
+    """'' if the town ``build(name, spec)`` makes (``sitl.world.Town``) is usable, else why not (the
+    generator draws again)."""
+    from sitl.tasks import SUITES, make_tasks
 
     try:
-        town = Town(name, spec)
+        town = build(name, spec)
     except UserError as exc:
         return str(exc)
     for check in (_leave_angle_problem, _curvature_problem, _clearance_problem, connectivity_problem):
         why = check(town)
         if why:
             return why
-    from sitl.bench import SUITES, make_tasks
-
     tasks = make_tasks(town, "corl2017", PROTOCOL_PAIRS, 0, warn=False)
     for task in SUITES["corl2017"]:
         n = sum(t.name == task for t in tasks)
@@ -487,35 +485,23 @@ def check_spec(spec: Dict, name: str = "generated town") -> str:
 
 # --------------------------------------------------------------------------- the entry points
 
-def generate_spec(seed: int) -> Dict:
-    """The town file of ``gen:SEED`` (a dict in the format of sitl/towns/*.json; a fresh copy each call)."""
+def generate_spec(seed: int, build: Callable[[str, Dict], object]) -> Dict:
+    """The town file of ``gen:SEED`` (a dict in the format of sitl/towns/*.json); ``build(name, spec)`` makes
+    the town a draw is checked on (``sitl.world.Town``: this module sits below sitl.world, which calls it as
+    ``sitl.world.generated_spec(seed)``)."""
     if not (isinstance(seed, int) and 0 <= seed <= MAX_SEED):
         raise UserError("seed %r: give a whole number 0 .. %d" % (seed, MAX_SEED))
-    return json.loads(_spec_json(seed))
-
-
-@functools.lru_cache(maxsize=256)
-def _spec_json(seed: int) -> str:
     d = _Draw(seed)
     rejected = []
     for draw in range(MAX_DRAWS):
         spec = _draw_spec(d, seed)
-        why = check_spec(spec, town_name(seed))
+        why = check_spec(spec, build, town_name(seed))
         if not why:
             spec["generated"]["draws"] = draw + 1
-            return json.dumps(spec)
+            return spec
         rejected.append(why)
     raise UserError("gen:%d: no usable town in %d draws (last: %s): use another seed and report this one"
                     % (seed, MAX_DRAWS, rejected[-1]))
-
-
-def generated_town(name_or_seed):
-    """The ``Town`` of ``gen:SEED`` (or a seed)."""
-    from sitl.world import Town
-
-    seed = name_or_seed if isinstance(name_or_seed, int) else parse_seed(str(name_or_seed))
-    spec = generate_spec(seed)
-    return Town(spec["name"], spec, where=spec["name"])
 
 
 def spec_digest(spec: Dict) -> str:

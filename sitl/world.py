@@ -24,6 +24,7 @@ Frames: ENU metres at the town's home (x east, y north); yaw 0 = east, counter-c
 ``sitl/vehicle.py``. Loading a town is pure geometry (milliseconds); the on-road raster is built on the
 first ``on_road`` query, the camera textures in ``sitl/render.py``.
 """
+import functools
 import heapq
 import json
 import math
@@ -782,15 +783,28 @@ def town_names() -> List[str]:
 _CACHE: Dict[str, Town] = {}
 
 
+@functools.lru_cache(maxsize=256)
+def _generated_spec_json(seed: int) -> str:
+    from sitl.towngen import generate_spec
+
+    return json.dumps(generate_spec(seed, lambda name, spec: Town(name, spec, where=name)))
+
+
+def generated_spec(seed: int) -> Dict:
+    """The town file of ``gen:SEED`` (``sitl.towngen``; a fresh copy each call, drawn once per process)."""
+    return json.loads(_generated_spec_json(seed))
+
+
 def load_town(name: str) -> Town:
     """A shipped town by name (``town1``, ``town2``), ``gen:SEED`` (a generated town, ``sitl/towngen.py``)
     or a path to a town JSON file."""
     if name in _CACHE:
         return _CACHE[name]
     if name.startswith("gen:"):
-        from sitl.towngen import generated_town
+        from sitl.towngen import parse_seed
 
-        town = _CACHE[name] = generated_town(name)
+        spec = generated_spec(parse_seed(name))
+        town = _CACHE[name] = Town(spec["name"], spec, where=spec["name"])
         return town
     p = Path(name).expanduser()
     if not (p.suffix == ".json" and p.is_file()):

@@ -110,7 +110,8 @@ def test_report_table_markdown_json(tmp_path):
                                 ep("straight", "success", "wet_sunset")])
     rows = rep.table()
     assert rows[0] == {"task": "straight", "town": "town1", "weather": "clear_noon", "episodes": 2, "success": 1,
-                       "success_rate": 0.5, "offroad": 1, "timeout": 0, "collision": 0, "stopped": 0,
+                       "success_rate": 0.5, "success_ci95": [0.095, 0.905], "offroad": 1, "timeout": 0, "collision": 0,
+                       "stopped": 0,
                        "pace": None, "mean_speed_mps": 0.0, "expert_mean_speed_mps": None, "expert_success": 0,
                        "expert_collision": 0}
     assert rows[1]["timeout"] == 1 and rows[2]["weather"] == "wet_sunset"
@@ -119,7 +120,8 @@ def test_report_table_markdown_json(tmp_path):
     data = json.loads(j.read_text())
     assert data["realtime_factor"] == 20.0 and len(data["episodes"]) == 4
     md = m.read_text()
-    assert "| straight | town1 | clear_noon | 2 | 1 | 50% | - | 0.00 | - | 1 | 0 | 0 | 0 | 0 |" in md
+    assert "| straight | town1 | clear_noon | 2 | 1 | 50% (9-91%) | - | 0.00 | - | 1 | 0 | 0 | 0 | 0 |" in md
+    assert "| all | 4 | 2 | 50% (15-85%) | - |" in md  # the summary: every rate with its 95% Wilson interval
 
 
 def test_cell_pace_is_the_mean_over_successful_episodes():

@@ -17,9 +17,9 @@ from inference.config import load_vehicle_config
 from sitl import towngen
 from sitl.bench import SUITES, make_tasks
 from sitl.expert import drive_reference
-from sitl.towngen import HELDOUT_FIRST_SEED, connectivity_problem, generate_spec, town_digest, town_split
+from sitl.towngen import HELDOUT_FIRST_SEED, connectivity_problem, town_digest, town_split
 from sitl.vehicle import VehicleParams
-from sitl.world import load_town
+from sitl.world import generated_spec, load_town
 
 ROOT = Path(__file__).resolve().parents[2]
 SEEDS = range(50)
@@ -39,8 +39,10 @@ def towns():
 
 def test_same_seed_same_town_in_other_processes_whatever_the_hash_seed():
     seeds = [0, 7, HELDOUT_FIRST_SEED + 3]
-    code = ("import json, sys; from sitl.towngen import generated_town, town_digest, spec_digest, generate_spec; "
-            "print(json.dumps([[town_digest(generated_town(s)), spec_digest(generate_spec(s))] for s in %r]))" % seeds)
+    code = ("import json; from sitl.towngen import town_digest, spec_digest; "
+            "from sitl.world import generated_spec, load_town; "
+            "print(json.dumps([[town_digest(load_town('gen:%%d' %% s)), spec_digest(generated_spec(s))] for s in %r]))"
+            % seeds)
     outs = []
     for hash_seed in ("1", "4242"):  # set and dict order of strings differ between these two
         env = dict(os.environ, PYTHONHASHSEED=hash_seed)
@@ -48,7 +50,7 @@ def test_same_seed_same_town_in_other_processes_whatever_the_hash_seed():
         assert r.returncode == 0, r.stderr
         outs.append(json.loads(r.stdout))
     assert outs[0] == outs[1]
-    here = [[town_digest(towngen.generated_town(s)), towngen.spec_digest(generate_spec(s))] for s in seeds]
+    here = [[town_digest(load_town("gen:%d" % s)), towngen.spec_digest(generated_spec(s))] for s in seeds]
     assert here == outs[0]
     assert len({d for d, _ in here}) == 3  # different seeds, different towns
 
@@ -82,7 +84,7 @@ def test_fifty_seeds_are_connected_and_varied(towns):
         degrees = set(town.intersections.values())
         kinds["T"] += 3 in degrees
         kinds["X"] += 4 in degrees
-        g = generate_spec(seed)["generated"]
+        g = generated_spec(seed)["generated"]
         kinds["Y fork"] += bool(g["forks"])
         kinds["roundabout"] += g["roundabout"]
         lanes.add(town.lane_width_m)
@@ -98,7 +100,7 @@ def test_fifty_seeds_are_connected_and_varied(towns):
 
 
 def test_roundabout_is_one_way_counter_clockwise_right_in_straight_past_right_out(towns):
-    seed = next(s for s in SEEDS if generate_spec(s)["generated"]["roundabout"])
+    seed = next(s for s in SEEDS if generated_spec(s)["generated"]["roundabout"])
     town = towns[seed]
     ring = [r for r in town.roads if r.one_way]
     assert len(ring) >= 3 and all(r.a.islower() and r.b.islower() for r in ring)
@@ -176,11 +178,11 @@ def junction_routes(town, nodes):
 def test_expert_with_noise_drives_every_roundabout_and_fork_manoeuvre_on_the_road(towns):
     """As test_town4 does for its forks: every (junction, approach, command) of a roundabout and of a Y fork,
     with noise injection, stays on the road and in its lane."""
-    with_ring = next(s for s in SEEDS if generate_spec(s)["generated"]["roundabout"])
-    with_fork = next(s for s in SEEDS if generate_spec(s)["generated"]["forks"])
+    with_ring = next(s for s in SEEDS if generated_spec(s)["generated"]["roundabout"])
+    with_fork = next(s for s in SEEDS if generated_spec(s)["generated"]["forks"])
     rng = np.random.default_rng(29)
     for seed, nodes in ((with_ring, [n for n in towns[with_ring].nodes if n.islower()]),
-                        (with_fork, generate_spec(with_fork)["generated"]["forks"][:1])):
+                        (with_fork, generated_spec(with_fork)["generated"]["forks"][:1])):
         town = towns[seed]
         routes = junction_routes(town, nodes)
         # a roundabout node: in (RIGHT) and on or out from the ring (STRAIGHT, RIGHT); a fork: LEFT and RIGHT
@@ -197,8 +199,8 @@ def test_generated_looks_render(towns):
     from sitl.render import MARKING, MARKING_YELLOW, TEXEL_M, GroundTexture, Renderer, roadside_objects
     from sitl.weather import get_weather
 
-    seed = next(s for s in SEEDS if generate_spec(s)["style"]["centre_line"] == "none"
-                and generate_spec(s)["generated"]["roundabout"])
+    seed = next(s for s in SEEDS if generated_spec(s)["style"]["centre_line"] == "none"
+                and generated_spec(s)["generated"]["roundabout"])
     town = towns[seed]
     tex = GroundTexture(town, get_weather("clear_noon"), [])
 
@@ -210,7 +212,7 @@ def test_generated_looks_render(towns):
 
     assert all(marked(r) == 0.0 for r in town.roads if not r.one_way)  # no centre line in this town...
     assert all(marked(r) > 0.2 for r in town.roads if r.one_way)  # ...but the roundabout's lanes are divided
-    mixed = towns[next(s for s in SEEDS if generate_spec(s)["style"]["objects"] == "mixed")]
+    mixed = towns[next(s for s in SEEDS if generated_spec(s)["style"]["objects"] == "mixed")]
     heights = {round(o.z1_m, 2) for o in roadside_objects(mixed)}
     assert 1.4 in heights and 0.35 in heights  # street lamps (avenue) and hedges (industrial) in one town
     task = make_tasks(mixed, "corl2017", 1, 0)[2]
@@ -230,7 +232,7 @@ def test_seed_split_and_spent_seeds(tmp_path, monkeypatch):
                                             "date": "2026-12-25"}]}))
     monkeypatch.setattr(towngen, "SPENT_FILE", spent)
     assert towngen.is_heldout_seed(HELDOUT_FIRST_SEED + 6) and not towngen.is_heldout_seed(HELDOUT_FIRST_SEED + 7)
-    assert town_split(towngen.generated_town(HELDOUT_FIRST_SEED + 7)) == "spent"
+    assert town_split(load_town("gen:%d" % (HELDOUT_FIRST_SEED + 7))) == "spent"
     spent.write_text("{\"spent\": [{\"seed\": 3}]}")
     with pytest.raises(UserError, match="each entry"):
         towngen.spent_seeds()
