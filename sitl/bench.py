@@ -529,7 +529,9 @@ class BenchReport:
                  "%.1fx per CPU s)"
                  % (self.model, self.autopilot, self.created, len(self.episodes), self.realtime_factor(),
                     self.cpu_realtime_factor()), "",
-                 "wall ms per drive step: " + ", ".join("%s %.2f" % kv for kv in self.stage_ms().items()), "",
+                 "wall ms per drive step: " + ", ".join("%s %.2f" % kv for kv in self.stage_ms().items())
+                 + (" (with --batch %s these include the other episodes' turns)" % self.run["batch"]
+                    if int(self.run.get("batch", 1) or 1) > 1 else ""), "",
                  "pace = expert time to goal / policy time to goal (successful episodes); speeds are route "
                  "progress / time; time limit %g x the expert's time + %g s; mean pace %s"
                  % (TIMEOUT_EXPERT_FACTOR, TIMEOUT_EXTRA_S, _fmt(self.mean_pace(), "%.2f")), ""]
