@@ -14,7 +14,11 @@ the goal, after ``--frames-per-episode`` frames, or when the truck leaves the ro
 ``--traffic N`` puts N other cars in the town (``sitl.traffic``, as in the benchmark's navigation with
 traffic): they are drawn into the frames and the expert slows down and stops behind a car in its lane, so
 the data shows braking for traffic; ``--lead-cars 0.5`` starts half the episodes behind a slower car on
-the truck's own route, so that following and stopping are common in the data. ``--through F,J`` keeps to routes that turn or cross at those
+the truck's own route, so that following and stopping are common in the data. ``--stopped-cars P`` puts a car
+stopped in the truck's lane (it drives off 5-8 s after the truck pulls up) and ``--pedestrians P`` a person
+crossing ahead (mid-block or past a junction, stepping out in front of the truck) on the route of a share P
+of the episodes (``sitl.traffic.add_stopped_car``, ``add_crossing_person``): the expert stops, waits and goes
+on. ``--through F,J`` keeps to routes that turn or cross at those
 intersections, ``--through F:RIGHT`` to routes that turn right at F (more data where a model is weak).
 
 Held-out towns (docs/heldout.md: generated seeds from 1000000 on that no decision used, and hand-made towns
@@ -37,7 +41,7 @@ from inference.config import load_vehicle_config
 from inference.recording import LabelRow, RunWriter
 from sitl.expert import Expert, ExpertConfig
 from sitl.render import CameraParams, Renderer
-from sitl.traffic import Traffic, add_lead_car
+from sitl.traffic import Traffic, add_crossing_person, add_lead_car, add_stopped_car
 from sitl.vehicle import BicycleModel, VehicleParams
 from sitl.weather import parse_weathers
 from sitl.world import Route, Town, load_town
@@ -51,6 +55,9 @@ MIN_ROUTE_M = 30.0  # shorter routes are mostly start-up; every route also cross
 TIMEOUT_S_PER_M = 1.7
 ROUTE_CANDIDATES = 6  # random routes drawn per episode to balance the commands (see _pick_route)
 LEAD_AHEAD_M = (4.0, 8.0)  # --lead-cars: metres ahead of the start on the truck's route (add_lead_car)
+# --stopped-cars / --pedestrians: metres ahead of the start (the truck starts at 0-1.5 m/s and is at its cruise
+# by about 5 m); the benchmark's road_users tasks use 10-20 m (sitl.traffic.ROAD_USER_AHEAD_M).
+ROAD_USER_AHEAD_M = (5.0, 15.0)
 
 
 def add_collect_args(p: argparse.ArgumentParser) -> None:
@@ -86,6 +93,12 @@ def add_collect_args(p: argparse.ArgumentParser) -> None:
                    help="other cars in the town; the expert brakes for the one ahead (0 = none); default %(default)s")
     p.add_argument("--lead-cars", type=float, default=0.0,
                    help="share of episodes (0..1) that start behind a slower car on the same route; default %(default)s")
+    p.add_argument("--stopped-cars", type=float, default=0.0,
+                   help="share of episodes (0..1) with a car stopped in the truck's lane ahead (it drives off 5-8 s "
+                        "after the truck pulls up behind it); default %(default)s")
+    p.add_argument("--pedestrians", type=float, default=0.0,
+                   help="share of episodes (0..1) with a person crossing the route ahead (mid-block or past a "
+                        "junction; they step out in front of the truck); default %(default)s")
     p.add_argument("--cover", action="store_true",
                    help="balance the town's manoeuvres (intersection, approach, command) rather than only the "
                         "commands: every turn of the town gets driven, the rare ones too")
@@ -230,7 +243,8 @@ def drive_episode(town: Town, route: Route, renderer: Renderer, writer, rng: np.
         st = vehicle.state
         ego = (st.x_m, st.y_m, st.yaw_rad)
         gap = traffic.gap_ahead_m(ego) if traffic is not None else None
-        act = expert.act(st, dt, gap_ahead_m=gap)
+        cap = traffic.speed_cap_mps(ego) if traffic is not None else None
+        act = expert.act(st, dt, gap_ahead_m=gap, speed_cap_mps=cap)
         car_ahead += gap is not None
         if traffic is not None:
             image = renderer.render(st.x_m, st.y_m, st.yaw_rad, t_s=st.t_s, others=traffic.prisms())
@@ -262,10 +276,13 @@ def drive_episode(town: Town, route: Route, renderer: Renderer, writer, rng: np.
             if traffic is not None:
                 s = vehicle.state
                 traffic.step(dt / substeps, ego=(s.x_m, s.y_m, s.yaw_rad), ego_speed_mps=s.speed_mps)
-        if traffic is not None and traffic.nearest_m(vehicle.state.x_m, vehicle.state.y_m) < COLLISION_M:
+        s = vehicle.state
+        if traffic is not None and traffic.collision((s.x_m, s.y_m, s.yaw_rad), COLLISION_M):
             outcome = "collision"
             break
+    met = [e for e in traffic.encounters() if e["met"]] if traffic is not None else []
     return {"frames": frames, "perturbed": perturbed, "car_ahead": car_ahead, "outcome": outcome,
+            "road_users_met": len(met), "road_users_stopped_for": sum(bool(e["truck_stopped"]) for e in met),
             "route_m": route.length_m,
             "progress_m": expert.s_m, "max_lateral_m": max_lat, "sim_s": vehicle.state.t_s}
 
@@ -326,6 +343,13 @@ def main_collect(args: argparse.Namespace) -> int:
         raise UserError("--traffic %d: give 0 (no other cars) .. 30" % args.traffic)
     if not (0.0 <= args.lead_cars <= 1.0) or (args.lead_cars and not args.traffic):
         raise UserError("--lead-cars %g: give a share 0 .. 1, with --traffic N" % args.lead_cars)
+    stopped_share = float(getattr(args, "stopped_cars", 0.0) or 0.0)
+    people_share = float(getattr(args, "pedestrians", 0.0) or 0.0)
+    for flag, v in (("--stopped-cars", stopped_share), ("--pedestrians", people_share)):
+        if not (0.0 <= v <= 1.0):
+            raise UserError("%s %g: give a share of the episodes, 0 .. 1" % (flag, v))
+    if (stopped_share or people_share) and getattr(args, "policy", ""):
+        raise UserError("--stopped-cars/--pedestrians: expert collection only: drop them with --policy")
     if not (1 <= args.jpeg_quality <= 100):
         raise UserError("--jpeg-quality %d: give 1 .. 100" % args.jpeg_quality)
     town = load_town(args.town)
@@ -390,19 +414,28 @@ def main_collect(args: argparse.Namespace) -> int:
             renderers[weather.name] = Renderer(town, weather, cam)
         route = pick()
         traffic = None
-        if args.traffic:
+        lead = stopped = person = False
+        if args.traffic or stopped_share or people_share:
             x0, y0, _ = route.pose_at(0.0)
             trng = random.Random("collect/%d/%d" % (args.seed, ep))
             traffic = Traffic(town, args.traffic, trng, (x0, y0))
-            if trng.random() < args.lead_cars:  # a slower car 4-8 m ahead on the truck's own route
+            if args.traffic and trng.random() < args.lead_cars:  # a slower car 4-8 m ahead on the truck's route
                 add_lead_car(traffic, route, trng, ahead_m=LEAD_AHEAD_M)
+                lead = True
+            # Drawn only when asked for, after the lead car: the data of the older options stays as it was.
+            if stopped_share and trng.random() < stopped_share:
+                add_stopped_car(traffic, route, trng, ahead_m=ROAD_USER_AHEAD_M)
+                stopped = True
+            if people_share and trng.random() < people_share:
+                add_crossing_person(traffic, route, trng, ahead_m=ROAD_USER_AHEAD_M)
+                person = True
         meta = {"town": town.name, "weather": weather.name, "episode": ep, "seed": args.seed,
                 "route": {"start": route.start.name, "goal": route.goal.name, "length_m": round(route.length_m, 2),
                           "commands": [m.command.name for m in route.manoeuvres]},
                 "expert": {"noise_fraction": expert_cfg.noise_fraction, "fps": fps,
                            "speed_noise_fraction": expert_cfg.speed_noise_fraction, "end_radius_m": end_radius,
                            "cruise_mps": [expert_cfg.cruise_min_mps, expert_cfg.cruise_max_mps]}, "traffic": args.traffic,
-                "lead_car": bool(traffic is not None and traffic.cars and traffic.cars[-1].route is route)}
+                "lead_car": lead, "stopped_car": stopped, "person_crossing": person}
         with RunWriter(_run_name(out, town.name, weather.name, args.seed, ep), camera=camera_meta,
                        vehicle=cfg.name, extra_meta=meta, jpeg_quality=args.jpeg_quality) as writer:
             summary = drive_episode(town, route, renderers[weather.name], writer, rng, fps=fps,
@@ -415,15 +448,18 @@ def main_collect(args: argparse.Namespace) -> int:
     frames = sum(s["frames"] for _, s in totals)
     off = sum(s["outcome"] == "off_road" for _, s in totals)
     hit = sum(s["outcome"] == "collision" for _, s in totals)
+    met = sum(s["road_users_met"] for _, s in totals)
     if cover is not None:
         driven = sum(n > 0 for n in cover.counts.values())
         print("sitl collect: --cover drove %d of the town's %d manoeuvres (intersection, approach, command)"
               % (driven, len(cover.counts)))
     print("sitl collect: %d episodes, %d frames (%.0f%% perturbed, %d with a car ahead), intersections %s, "
-          "%d off-road, %d collisions, %.1f s (%.0f frames/s) -> %s"
+          "%s%d off-road, %d collisions, %.1f s (%.0f frames/s) -> %s"
           % (len(totals), frames, 100.0 * sum(s["perturbed"] for _, s in totals) / max(frames, 1),
              sum(s["car_ahead"] for _, s in totals),
-             " ".join("%s=%d" % kv for kv in sorted(manoeuvres.items())), off, hit, wall, frames / max(wall, 1e-9),
+             " ".join("%s=%d" % kv for kv in sorted(manoeuvres.items())),
+             "%d stopped cars and people met (stopped for %d), " % (met, sum(s["road_users_stopped_for"] for _, s in totals))
+             if stopped_share or people_share else "", off, hit, wall, frames / max(wall, 1e-9),
              out))
     return 0
 

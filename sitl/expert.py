@@ -168,9 +168,11 @@ class Expert:
             return None
         return -self._snoise_brake
 
-    def act(self, state: VehicleState, dt_s: float, gap_ahead_m: Optional[float] = None) -> ExpertAction:
+    def act(self, state: VehicleState, dt_s: float, gap_ahead_m: Optional[float] = None,
+            speed_cap_mps: Optional[float] = None) -> ExpertAction:
         """The label and the applied action for this control step. ``gap_ahead_m``: distance to a car in
-        the truck's lane ahead (``sitl.traffic``), which the expert slows down and stops for."""
+        the truck's lane ahead (``sitl.traffic``), which the expert slows down and stops for; ``speed_cap_mps``:
+        the highest speed the road users ahead allow (``Traffic.speed_cap_mps``: a stopped car, a person)."""
         c, p, route = self.cfg, self.params, self.route
         self.s_m, lateral = route.project(state.x_m, state.y_m, s_hint_m=self.s_m)
         v = max(state.speed_mps, 0.0)
@@ -198,6 +200,8 @@ class Expert:
         target = min(self._cruise, max(float(self.v_profile[i]), CREEP_MPS))
         if gap_ahead_m is not None:
             target = min(target, speed_for_gap(self._cruise, gap_ahead_m))
+        if speed_cap_mps is not None:
+            target = min(target, speed_cap_mps if speed_cap_mps >= 0.05 else 0.0)
         if self.done:
             target = 0.0
         u = target / p.max_speed_mps + c.speed_kp * (target - v)
@@ -245,7 +249,8 @@ def drive_reference(town, route: Route, params: VehicleParams, *, speed_limit_mp
     no MAVLink. The throttle is capped like the companion's (``throttle_cap``); the expert decides every
     ``control_dt_s`` (the drive loop's period), the vehicle and ``traffic`` step at ``physics_dt_s``.
     The run ends by the benchmark's rules: within ``goal_radius_m`` of the goal, off the road, a car
-    closer than ``collision_m``, or ``time_limit_s`` (default: route at 0.3 m/s + 60 s)."""
+    closer than ``collision_m`` or a person touched (``Traffic.collision``), or ``time_limit_s`` (default: route
+    at 0.3 m/s + 60 s)."""
     cruise = reference_cruise_mps(speed_limit_mps)
     cfg = ExpertConfig(noise_fraction=0.0, cruise_min_mps=cruise, cruise_max_mps=cruise)
     vehicle = BicycleModel(params)
@@ -266,11 +271,13 @@ def drive_reference(town, route: Route, params: VehicleParams, *, speed_limit_mp
         if not town.on_road(st.x_m, st.y_m):
             outcome = "offroad"
             break
-        if traffic is not None and traffic.nearest_m(st.x_m, st.y_m) < collision_m:
+        ego = (st.x_m, st.y_m, st.yaw_rad)
+        if traffic is not None and traffic.collision(ego, collision_m):
             outcome = "collision"
             break
-        gap = traffic.gap_ahead_m((st.x_m, st.y_m, st.yaw_rad)) if traffic is not None else None
-        act = expert.act(st, control_dt_s, gap_ahead_m=gap)
+        gap = traffic.gap_ahead_m(ego) if traffic is not None else None
+        allowed = traffic.speed_cap_mps(ego) if traffic is not None else None
+        act = expert.act(st, control_dt_s, gap_ahead_m=gap, speed_cap_mps=allowed)
         u = max(-cap, min(cap, act.throttle_cmd))
         for _ in range(substeps):
             vehicle.step(act.steer_applied, u, h)

@@ -269,6 +269,28 @@ def car_prisms(x_m: float, y_m: float, yaw_rad: float, bgr: Tuple[int, int, int]
             Prism(cabin_x, cabin_y, 0.22, 0.16, yaw_rad, 0.17, 0.30, (120, 110, 100))]
 
 
+PERSON_TROUSERS_BGR = (70, 45, 35)  # dark blue jeans
+PERSON_SKIN_BGR = (120, 160, 215)
+
+
+def person_prisms(x_m: float, y_m: float, yaw_rad: float, height_m: float = 1.75,
+                  jacket_bgr: Tuple[int, int, int] = (0, 140, 255), walked_m: float = 0.0) -> List[Prism]:
+    """A person standing or walking at a pose (facing ``yaw_rad``), full size: two legs (dark trousers) that
+    swing with ``walked_m`` (a 0.7 m stride), a torso in a bright jacket (``jacket_bgr``: a colour no car has)
+    and a head. Upright, narrow and tall next to a car's low wide body (``car_prisms``)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    hip, shoulder = 0.5 * height_m, 0.82 * height_m
+    swing = 0.18 * math.sin(2.0 * math.pi * walked_m / 0.7)  # each foot up to 0.18 m ahead or behind
+    out = []
+    for side, fwd in ((1.0, swing), (-1.0, -swing)):
+        lx, ly = fwd, side * 0.1
+        out.append(Prism(x_m + c * lx - s * ly, y_m + s * lx + c * ly, 0.07, 0.07, yaw_rad, 0.0, hip,
+                         PERSON_TROUSERS_BGR))
+    out.append(Prism(x_m, y_m, 0.12, 0.22, yaw_rad, hip, shoulder, tuple(jacket_bgr)))
+    out.append(Prism(x_m, y_m, 0.1, 0.09, yaw_rad, shoulder + 0.03, height_m, PERSON_SKIN_BGR))
+    return out
+
+
 class GroundTexture:
     """The top-down raster of a town in one weather: BGR pyramid plus the class labels."""
 

@@ -15,11 +15,29 @@ ahead of it, so the recorded data shows the behaviour the benchmark asks for.
 
 A lead car (:func:`add_lead_car`: ``sitl collect --lead-cars``, DAgger's, ``sitl bench``'s follow suite) is
 one more car on the truck's own route, a little ahead of its start and slower than the truck's cruise.
+
+Road users the truck must stop for (issue 31; ``sitl bench``'s road_users tasks, ``sitl collect
+--stopped-cars/--pedestrians``), each placed on the truck's own route and measured by whether the truck met it
+and stopped for it (:meth:`Traffic.encounters`):
+
+* a stopped car (:func:`add_stopped_car`): broken down in the truck's lane. It sits until the truck has been
+  within ``STOPPED_WAKE_M`` of it for its hold time (5-8 s), then drives off along the truck's route. There is
+  no passing (the CoRL benchmark has none): a truck that does not stop drives into it, one that stops waits
+  and goes on behind it;
+* a person crossing (:func:`add_crossing_person`): an adult (full size: the truck meets real people, not
+  1/5 ones) standing on the pavement at a point of the route, mid-block or just past a junction, who does
+  not wait for a gap: they step out when the truck, going on at its speed, would reach their path just as
+  they reach its lane (or once it has stopped within ``PERSON_STOPPED_TRUCK_M``), walk across at their own
+  pace and walk on away from the road. A truck that does not react hits them at any speed; one that brakes
+  waits and goes on once they are across its lane.
+
+The expert stops for both (:meth:`Traffic.stop_distance_m`, a braking law on the distance along its route)
+and slows to ``PERSON_CAUTION_MPS`` passing a person waiting at the kerb, as a careful driver does.
 """
 import math
 import random
 from dataclasses import dataclass
-from typing import List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -49,6 +67,46 @@ CONFLICT_M = 0.9
 CONFLICT_RANGE_M = 4.0
 Pose = Tuple[float, float, float]
 _TS = np.arange(0.0, HORIZON_S + 1e-9, HORIZON_STEP_S)
+
+# The truck's body around its reference point (the rear axle, sitl.vehicle): the X-Maxx is 0.75 m long and 0.6 m
+# wide, its rear bumper ~0.15 m behind the axle, its front bumper ~0.6 m ahead (sitl.render's bonnet ends 0.54 m
+# ahead of the axle). A person touches it within PERSON_RADIUS_M of that box.
+TRUCK_REAR_M = 0.15
+TRUCK_FRONT_M = 0.6
+TRUCK_HALF_WIDTH_M = 0.3
+# Stopped cars: the hold clock starts when the truck is this close (rear axle to the car's centre; the expert
+# stops STOPPED_STOP_GAP_M behind it), and the car sits for a hold drawn from STOPPED_HOLD_S. A truck that does
+# not brake reaches it within the hold from any speed above 0.3 m/s ((3.0 - 0.6) m / 5 s = 0.48 m/s, and the
+# model without its speed governor drives at ~0.55 m/s).
+STOPPED_WAKE_M = 3.0
+STOPPED_HOLD_S = (5.0, 8.0)
+STOPPED_STOP_GAP_M = 1.5  # centre to rear axle: 0.45 m half car + 0.6 m of truck ahead of the axle + ~0.45 m
+STOPPED_TRUCK_MPS = 0.05  # "stood still" for the encounter record
+# People: adults at full size (1.6-1.85 m: the truck's paths and campus have real people, not 1/5 ones),
+# walking 0.8-1.4 m/s (an adult's pace), from PERSON_KERB_M beyond one kerb to as far beyond the other, then on
+# away from the road for PERSON_WALK_ON_M.
+PERSON_HEIGHT_M = (1.6, 1.85)
+PERSON_MPS = (0.8, 1.4)
+PERSON_RADIUS_M = 0.2  # half the shoulders (0.45 m) and a little
+PERSON_KERB_M = (0.4, 0.9)
+PERSON_WALK_ON_M = 2.5
+# A person steps out once the truck, at its speed (at least PERSON_TRIGGER_MIN_MPS), would reach their path
+# within the time they need to reach the middle of its lane: a truck that does not react meets them there. A
+# truck stopped within PERSON_STOPPED_TRUCK_M of their path is let by as well (they cross in front of it).
+PERSON_TRIGGER_MIN_MPS = 0.3
+PERSON_STOPPED_TRUCK_M = 4.0
+# The expert: stops with its front PERSON_STOP_MARGIN_M (plus the person's radius) before the person's path and
+# waits until they are PERSON_CLEAR_M past the edge of its lane; within PERSON_CAUTION_M of a person waiting at
+# the kerb (within PERSON_CAUTION_LATERAL_M of its lane centre) it slows to PERSON_CAUTION_MPS.
+PERSON_STOP_MARGIN_M = 0.4
+PERSON_CLEAR_M = 0.35
+PERSON_CAUTION_M = 8.0
+PERSON_CAUTION_LATERAL_M = 3.0
+PERSON_CAUTION_MPS = 1.2
+# The expert's braking law for what it stops for: the speed from which it stops in the distance left at this
+# deceleration (firm for a person stepping out, the comfortable 1.5 m/s^2 of sitl.expert for a car).
+STOP_DECEL_PERSON_MPS2 = 2.5
+STOP_DECEL_CAR_MPS2 = 1.5
 
 assert CORRIDOR_HALF_M + CORRIDOR_GROWTH * LOOK_AHEAD_M < LANE_WIDTH_M - 0.1
 
@@ -84,6 +142,12 @@ class Car:
     s_m: float
     cruise_mps: float
     speed_mps: float = 0.0
+    # A stopped car (add_stopped_car): parked until hold_s after the truck first came within STOPPED_WAKE_M.
+    parked: bool = False
+    hold_s: float = 0.0
+    woken_t_s: Optional[float] = None
+    met: bool = False  # the truck came within STOPPED_WAKE_M while it was parked
+    truck_stopped: bool = False  # ... and stood still (below STOPPED_TRUCK_MPS) there before it drove off
 
     def pose(self) -> Pose:
         return self.route.pose_at(self.s_m)
@@ -116,6 +180,129 @@ def crossing(me: Pose, other: Pose, oncoming: bool = False) -> bool:
     return ahead > 0.0 and (c < 0.7 if oncoming else abs(c) < 0.7)
 
 
+def speed_to_stop(distance_m: float, decel_mps2: float) -> float:
+    """The highest speed from which the truck stops within ``distance_m`` at ``decel_mps2`` (0 at or past it)."""
+    return math.sqrt(2.0 * decel_mps2 * distance_m) if distance_m > 0.0 else 0.0
+
+
+def truck_touches(ego: Pose, x_m: float, y_m: float, radius_m: float) -> bool:
+    """Is a round body of ``radius_m`` at (x_m, y_m) in contact with the truck's box at ``ego``?"""
+    c, s = math.cos(ego[2]), math.sin(ego[2])
+    dx, dy = x_m - ego[0], y_m - ego[1]
+    along, across = dx * c + dy * s, -dx * s + dy * c
+    ex = max(-TRUCK_REAR_M - along, 0.0, along - TRUCK_FRONT_M)
+    ey = max(abs(across) - TRUCK_HALF_WIDTH_M, 0.0)
+    return math.hypot(ex, ey) < radius_m
+
+
+@dataclass
+class Person:
+    """A person crossing the truck's route at arclength ``s_cross_m``: from ``start`` to ``end`` (both off the
+    road), then on for PERSON_WALK_ON_M. ``side`` = +1 if they start left of the truck's lane (and cross the
+    oncoming lane first), -1 from the right."""
+
+    route: object  # the truck's sitl.world.Route
+    s_cross_m: float
+    start: Tuple[float, float]
+    end: Tuple[float, float]
+    side: float
+    speed_mps: float
+    height_m: float
+    bgr: Tuple[int, int, int]
+    walked_m: float = 0.0
+    state: str = "waiting"  # waiting | walking | gone (walked on past the far pavement)
+    met: bool = False  # they stepped out in front of the truck
+    truck_stopped: bool = False  # ... and the truck stood still before their path while they were in its way
+
+    @property
+    def length_m(self) -> float:
+        return math.hypot(self.end[0] - self.start[0], self.end[1] - self.start[1])
+
+    @property
+    def heading_rad(self) -> float:
+        return math.atan2(self.end[1] - self.start[1], self.end[0] - self.start[0])
+
+    def pose(self) -> Pose:
+        h = self.heading_rad
+        return self.start[0] + self.walked_m * math.cos(h), self.start[1] + self.walked_m * math.sin(h), h
+
+    def lateral_m(self) -> float:
+        """Where they are across the truck's lane: + left of its centre line at the crossing."""
+        x, y, _ = self.pose()
+        cx, cy, ch = self.route.pose_at(self.s_cross_m)
+        return -(x - cx) * math.sin(ch) + (y - cy) * math.cos(ch)
+
+    def in_the_way(self, lane_width_m: float) -> bool:
+        """Walking and not yet PERSON_CLEAR_M past the far edge of the truck's lane."""
+        if self.state != "walking":
+            return False
+        far = lane_width_m / 2.0 + PERSON_CLEAR_M
+        return self.lateral_m() * -self.side < far
+
+    def to_lane_centre_s(self) -> float:
+        """Seconds they need from where they stand to the middle of the truck's lane."""
+        return max(self.lateral_m() * self.side, 0.0) / self.speed_mps
+
+
+def add_stopped_car(traffic: "Traffic", route, rng: random.Random, ahead_m: Tuple[float, float],
+                    hold_s: Tuple[float, float] = STOPPED_HOLD_S, cruise_mps: Tuple[float, float] = CRUISE_MPS) -> Car:
+    """Append a car stopped in the truck's lane on ``route``, ``ahead_m`` (drawn) ahead of its start: it sits
+    until the truck has been within STOPPED_WAKE_M for ``hold_s`` (drawn), then drives on along ``route`` at a
+    cruise drawn from ``cruise_mps``. ``rng`` draws the distance, the hold and the cruise, in that order. Random
+    cars within 2 * STOP_GAP_M of it are dropped, as for a lead car."""
+    s = rng.uniform(*ahead_m)
+    hold = rng.uniform(*hold_s)
+    v = rng.uniform(*cruise_mps)
+    car = Car(route, s, v, 0.0, parked=True, hold_s=hold)
+    _place(traffic, car)
+    return car
+
+
+def add_crossing_person(traffic: "Traffic", route, rng: random.Random, ahead_m: Tuple[float, float],
+                        junction_share: float = 0.5) -> Person:
+    """Append a person who crosses ``route`` (the truck's): with probability ``junction_share`` just past the
+    route's first junction (2-5 m after it, where the truck turns or goes on into the next road), else
+    mid-block ``ahead_m`` (drawn) along it; from the left or the right pavement, at their own pace and height.
+    ``rng`` draws, in this order: junction or not, the place, the side, the pavement offsets, the pace, the
+    height, the colours."""
+    town = traffic.town
+    junction = rng.random() < junction_share
+    s_mid = rng.uniform(*ahead_m)
+    s_j = rng.uniform(2.0, 5.0)
+    firsts = [m.s_path_m for m in route.manoeuvres if m.s_path_m + s_j < route.length_m - 6.0]
+    s_cross = firsts[0] + s_j if junction and firsts and firsts[0] + s_j >= 6.0 else s_mid
+    s_cross = min(s_cross, max(route.length_m - 6.0, 0.5 * route.length_m))
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    kerb_a, kerb_b = rng.uniform(*PERSON_KERB_M), rng.uniform(*PERSON_KERB_M)
+    speed = rng.uniform(*PERSON_MPS)
+    height = rng.uniform(*PERSON_HEIGHT_M)
+    jacket = PERSON_JACKETS_BGR[int(rng.random() * len(PERSON_JACKETS_BGR)) % len(PERSON_JACKETS_BGR)]
+    cx, cy, ch = route.pose_at(s_cross)
+    nx, ny = -math.sin(ch), math.cos(ch)  # left of the truck's heading
+    lane = town.lane_width_m
+    # The road's edges, from the truck's lane centre: lane/2 to its right, 1.5 lanes to its left; plus the kerb.
+    left = 1.5 * lane + town.kerb_width_m
+    right = 0.5 * lane + town.kerb_width_m
+    a = (left + kerb_a) if side > 0 else -(right + kerb_a)
+    b = -(right + kerb_b) if side > 0 else (left + kerb_b)
+    person = Person(route, s_cross, (cx + a * nx, cy + a * ny), (cx + b * nx, cy + b * ny), side, speed, height,
+                    jacket)
+    traffic.people.append(person)
+    return person
+
+
+# High-visibility and everyday jackets (BGR): none is a car's red body or grey cabin (sitl.render.car_prisms).
+PERSON_JACKETS_BGR = ((0, 140, 255), (0, 220, 240), (200, 60, 200), (230, 160, 30), (40, 200, 40), (240, 240, 240))
+
+
+def _place(traffic: "Traffic", car: Car) -> None:
+    """Append ``car``, dropping random cars within 2 * STOP_GAP_M of it (the others keep their order)."""
+    x, y, _ = car.pose()
+    traffic.cars = [c for c, (cx, cy, _) in zip(traffic.cars, traffic.poses())
+                    if math.hypot(cx - x, cy - y) >= 2.0 * STOP_GAP_M]
+    traffic.cars.append(car)
+
+
 def add_lead_car(traffic: "Traffic", route, rng: random.Random, ahead_m: Tuple[float, float],
                  speed_mps: Tuple[float, float] = LEAD_CAR_MPS) -> Car:
     """Append a lead car to ``traffic``: on ``route`` (the truck's own), ``ahead_m`` (drawn uniformly) ahead of
@@ -127,10 +314,7 @@ def add_lead_car(traffic: "Traffic", route, rng: random.Random, ahead_m: Tuple[f
     ever is; ``sitl bench``'s follow suite places it 10-20 m ahead, where one can be."""
     v = rng.uniform(*speed_mps)
     lead = Car(route, rng.uniform(*ahead_m), v, v)
-    x, y, _ = lead.pose()
-    traffic.cars = [c for c, (cx, cy, _) in zip(traffic.cars, traffic.poses())
-                    if math.hypot(cx - x, cy - y) >= 2.0 * STOP_GAP_M]
-    traffic.cars.append(lead)
+    _place(traffic, lead)
     return lead
 
 
@@ -149,6 +333,9 @@ class Traffic:
         self.town, self.rng = town, rng
         self.yield_oncoming = yield_oncoming
         self.cars: List[Car] = []
+        self.people: List[Person] = []  # add_crossing_person
+        self.t_s = 0.0
+        self._ego_s: Dict[int, float] = {}  # the truck's last arclength on each road user's route (by id)
         names = sorted(town.places)
         for _ in range(attempts):
             if len(self.cars) >= n:
@@ -178,9 +365,12 @@ class Traffic:
                     if g is not None:
                         gap = g if gap is None else min(gap, g)
             want = speed_for_gap(car.cruise_mps, gap)
-            if want > 0.0 and self._must_wait(i, me, poses, ego, ego_speed_mps):
+            if car.parked or (want > 0.0 and self._must_wait(i, me, poses, ego, ego_speed_mps)):
                 want = 0.0
             wants.append(want)
+        self.t_s += dt_s
+        if ego is not None:
+            self._step_road_users(dt_s, ego, ego_speed_mps)
         for car, want in zip(self.cars, wants):
             if want < car.speed_mps:
                 car.speed_mps = max(want, car.speed_mps - BRAKE_MPS2 * dt_s)
@@ -189,6 +379,89 @@ class Traffic:
             car.s_m += car.speed_mps * dt_s
             if car.s_m >= car.route.length_m:  # arrived: carry on from its goal
                 self._new_route(car)
+
+    def _ego_s_on(self, route, ego: Pose) -> float:
+        """The truck's arclength on ``route`` (tracked from its last value, so a route crossing itself is
+        followed through the crossing)."""
+        key = id(route)
+        s, _ = route.project(ego[0], ego[1], s_hint_m=self._ego_s.get(key, 0.0))
+        self._ego_s[key] = s
+        return s
+
+    def _step_road_users(self, dt_s: float, ego: Pose, ego_speed_mps: float) -> None:
+        """Stopped cars wake and drive off, people step out and walk; what the truck did is recorded."""
+        still = abs(ego_speed_mps) < STOPPED_TRUCK_MPS
+        for car in self.cars:
+            if not car.parked:
+                continue
+            x, y, _ = car.pose()
+            if math.hypot(x - ego[0], y - ego[1]) <= STOPPED_WAKE_M:
+                car.met = True
+                car.truck_stopped = car.truck_stopped or still
+                if car.woken_t_s is None:
+                    car.woken_t_s = self.t_s
+            if car.woken_t_s is not None and self.t_s - car.woken_t_s >= car.hold_s:
+                car.parked = False
+        lane = self.town.lane_width_m
+        for p in self.people:
+            ahead = p.s_cross_m - self._ego_s_on(p.route, ego) - TRUCK_FRONT_M - PERSON_RADIUS_M  # front to path
+            if p.state == "waiting" and ahead > 0.0:
+                v = max(ego_speed_mps, PERSON_TRIGGER_MIN_MPS)
+                if ahead / v <= p.to_lane_centre_s() or (
+                        still and ahead + TRUCK_FRONT_M + PERSON_RADIUS_M <= PERSON_STOPPED_TRUCK_M):
+                    p.state, p.met = "walking", True
+            if p.state == "walking":
+                p.walked_m = min(p.walked_m + p.speed_mps * dt_s, p.length_m + PERSON_WALK_ON_M)
+                if p.walked_m >= p.length_m + PERSON_WALK_ON_M:
+                    p.state = "gone"
+            if still and ahead > -PERSON_RADIUS_M and p.in_the_way(lane):
+                p.truck_stopped = True
+
+    def speed_cap_mps(self, ego: Pose) -> Optional[float]:
+        """The highest speed the road users ahead on their routes allow the expert (None: no limit): a stopped
+        car in its lane, a person in its way (a braking law on the distance left to where it must stop), a
+        person waiting at the kerb ahead (PERSON_CAUTION_MPS near them)."""
+        cap: Optional[float] = None
+
+        def lower(v: float) -> None:
+            nonlocal cap
+            cap = v if cap is None else min(cap, v)
+
+        for car in self.cars:
+            if car.parked:
+                d = car.s_m - self._ego_s_on(car.route, ego)
+                if d > 0.0:
+                    lower(speed_to_stop(d - STOPPED_STOP_GAP_M, STOP_DECEL_CAR_MPS2))
+        lane = self.town.lane_width_m
+        for p in self.people:
+            d = p.s_cross_m - self._ego_s_on(p.route, ego)
+            if d - TRUCK_FRONT_M < -PERSON_RADIUS_M:
+                continue  # its front is past their path
+            if p.in_the_way(lane):
+                lower(speed_to_stop(d - TRUCK_FRONT_M - PERSON_RADIUS_M - PERSON_STOP_MARGIN_M,
+                                    STOP_DECEL_PERSON_MPS2))
+            elif p.state == "waiting" and d <= PERSON_CAUTION_M and abs(p.lateral_m()) <= PERSON_CAUTION_LATERAL_M:
+                lower(max(PERSON_CAUTION_MPS, speed_to_stop(d - 3.0, STOP_DECEL_CAR_MPS2)))
+        return cap
+
+    def collision(self, ego: Pose, car_m: float) -> str:
+        """What the truck at ``ego`` touches: "car" (a car's centre closer than ``car_m`` to its reference point,
+        sitl.bench's rule), "person" (a person within PERSON_RADIUS_M of its body) or ""."""
+        if self.nearest_m(ego[0], ego[1]) < car_m:
+            return "car"
+        for p in self.people:
+            x, y, _ = p.pose()
+            if truck_touches(ego, x, y, PERSON_RADIUS_M):
+                return "person"
+        return ""
+
+    def encounters(self) -> List[Dict[str, object]]:
+        """One record per stopped car and person: ``kind``, ``met`` (the truck came within STOPPED_WAKE_M of the
+        car; the person stepped out in front of it), ``truck_stopped`` (it stood still for them)."""
+        out: List[Dict[str, object]] = [{"kind": "stopped_car", "met": c.met, "truck_stopped": c.truck_stopped}
+                                        for c in self.cars if c.hold_s > 0.0]
+        out += [{"kind": "person", "met": p.met, "truck_stopped": p.truck_stopped} for p in self.people]
+        return out
 
     def _must_wait(self, i: int, me: Pose, poses: List[Pose], ego: Optional[Pose], ego_speed_mps: float) -> bool:
         """Would car ``i``, going on, come within CONFLICT_M of an agent crossing its way that has the right
@@ -226,11 +499,14 @@ class Traffic:
         return [c.pose() for c in self.cars]
 
     def prisms(self) -> list:
-        from sitl.render import car_prisms
+        from sitl.render import car_prisms, person_prisms
 
         out = []
         for x, y, yaw in self.poses():
             out += car_prisms(x, y, yaw)
+        for p in self.people:
+            x, y, yaw = p.pose()
+            out += person_prisms(x, y, yaw, p.height_m, p.bgr, p.walked_m if p.state == "walking" else 0.0)
         return out
 
     def nearest_m(self, x_m: float, y_m: float) -> float:
@@ -241,3 +517,26 @@ class Traffic:
         gaps = [g for g in (blocking_gap_m(ego, p) for p in self.poses()) if g is not None]
         return min(gaps) if gaps else None
 
+
+
+# sitl bench's road_users tasks: each is one road user on the truck's route and nothing else (a failure is the
+# truck's with that road user, never a random car's). The road user is this far along the route from its start
+# (drawn), so the truck is at cruise when it meets it, and the encounter ends well before the goal.
+ROAD_USER_AHEAD_M = (10.0, 20.0)
+ROAD_USER_TASKS = ("follow_car", "stopped_car", "person_crossing")
+
+
+def road_user_situation(town, task: str, route, rng: random.Random) -> "Traffic":
+    """The traffic of a road_users task on ``route`` (the truck's), drawn from ``rng``: ``follow_car`` a lead
+    car slower than the truck (LEAD_CAR_MPS), ``stopped_car`` a car stopped in its lane (``add_stopped_car``),
+    ``person_crossing`` a person crossing mid-block or just past the first junction (``add_crossing_person``)."""
+    if task not in ROAD_USER_TASKS:
+        raise UserError("road user task %r: use one of %s" % (task, ", ".join(ROAD_USER_TASKS)))
+    traffic = Traffic(town, 0, rng, route.pose_at(0.0)[:2])
+    if task == "follow_car":
+        add_lead_car(traffic, route, rng, ahead_m=ROAD_USER_AHEAD_M)
+    elif task == "stopped_car":
+        add_stopped_car(traffic, route, rng, ahead_m=ROAD_USER_AHEAD_M)
+    else:
+        add_crossing_person(traffic, route, rng, ahead_m=ROAD_USER_AHEAD_M)
+    return traffic
