@@ -10,10 +10,10 @@ import random
 import numpy as np
 import pytest
 
+from sitl.bench import make_tasks
 from sitl.collect import add_collect_args, main_collect
 from sitl.expert import Expert, ExpertConfig, drive_reference
 from sitl.render import Renderer, car_prisms, person_prisms
-from sitl.tasks import make_tasks
 from sitl.traffic import (
     PERSON_JACKETS_BGR,
     ROAD_USER_TASKS,
