@@ -20,6 +20,7 @@ help:
 	@echo "make demo   - set up .venv and drive the bundled model through the simulated town"
 	@echo "make test   - set up .venv and .venv38 and run all tests (+ the on-vehicle subset on Python 3.8)"
 	@echo "make bench  - run the benchmarks, writing bench/results/latest.{json,md}"
+	@echo "make results - rebuild docs/results.md from the stored benchmark reports (experiments/reports/)"
 	@echo "make browser - install Debian's chromium + chromium-driver for the browser tests (as root)"
 	@echo "make streams - install Debian's ffmpeg and GStreamer RTSP server for the camera stream tests (as root)"
 
@@ -96,6 +97,11 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/python -m bench.run
+
+# docs/results.md from the stored benchmark reports (experiments/reports/); experiments/bench_cil_sim.sh
+# reruns the run of record and then this.
+results: $(STAMP)
+	$(VENV)/bin/python -m experiments.results
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check firmware_bridge inference models finetune sitl deploy tests bench

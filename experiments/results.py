@@ -1,0 +1,196 @@
+"""Regenerate docs/results.md from the stored benchmark reports (``make results``).
+
+  .venv/bin/python -m experiments.results              # writes docs/results.md
+  .venv/bin/python -m experiments.results --check      # exit 1 when docs/results.md is not what it would write
+
+Every table on the page is computed here from ``sitl bench`` reports (bench.json) stored under
+``experiments/reports/``; the page is never edited by hand. Each section names the command that produced
+its reports. Success rates carry their 95 % Wilson interval (``sitl.stats.wilson``): 3 episodes a cell
+cannot rank two models, and the intervals say so. A section whose reports are absent says what to run.
+"""
+import argparse
+import glob
+import json
+import sys
+from collections import OrderedDict
+from pathlib import Path
+from typing import Dict, Iterable, List, Optional, Sequence, Tuple
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from sitl.stats import wilson  # noqa: E402
+from sitl.weather import TEST_WEATHERS  # noqa: E402
+
+REPORTS = ROOT / "experiments" / "reports"
+PAGE = ROOT / "docs" / "results.md"
+TASKS = ("straight", "one_turn", "navigation", "navigation_dynamic")
+
+
+def load(paths: Iterable[Path]) -> List[Dict]:
+    """The episodes of every report in ``paths``, each tagged with its file."""
+    out = []
+    for p in paths:
+        doc = json.loads(Path(p).read_text())
+        for e in doc["episodes"]:
+            out.append(dict(e, _file=str(Path(p).relative_to(ROOT))))
+    return out
+
+
+def rate(k: int, n: int) -> str:
+    if n == 0:
+        return "-"
+    lo, hi = wilson(k, n)
+    return "%d/%d (%.0f-%.0f %%)" % (k, n, 100 * lo, 100 * hi)
+
+
+def _pace(eps: Sequence[Dict]) -> str:
+    paces = [e["pace"] for e in eps if e.get("pace") is not None]
+    return "%.2f" % (sum(paces) / len(paces)) if paces else "-"
+
+
+def split_of(weather: str) -> str:
+    return "test weathers" if weather in TEST_WEATHERS else "training weathers"
+
+
+def town_group(town: str) -> str:
+    """The column a town's episodes go to: the generated held-out towns are one column, each hand-made town its own."""
+    return "held-out generated towns" if town.startswith("gen:") else town
+
+
+def cell_table(episodes: Sequence[Dict], rows: Sequence[str] = TASKS, row_key: str = "task") -> str:
+    """Rows = tasks, columns = (town, weather split): successes with the interval, then mean pace over the
+    successes, collisions; a last row over every task; the expert on the same episodes below."""
+    cols: OrderedDict[Tuple[str, str], List[Dict]] = OrderedDict()
+    order = lambda e: (e["town"].startswith("gen:"), town_group(e["town"]),  # noqa: E731
+                       split_of(e["weather"]) != "training weathers")
+    for e in sorted(episodes, key=order):
+        cols.setdefault((town_group(e["town"]), split_of(e["weather"])), []).append(e)
+    head = "| %s | %s |" % (row_key, " | ".join("%s, %s" % c for c in cols))
+    lines = [head, "|" + "---|" * (len(cols) + 1)]
+
+    def cell(eps: List[Dict]) -> str:
+        k = sum(1 for e in eps if e["outcome"] == "success")
+        coll = sum(1 for e in eps if e["outcome"] == "collision")
+        return "%s · pace %s%s" % (rate(k, len(eps)), _pace(eps), " · %d coll." % coll if coll else "")
+
+    for r in list(rows) + ["all"]:
+        cells = [cell([e for e in eps if r == "all" or e[row_key] == r]) for eps in cols.values()]
+        lines.append("| %s | %s |" % ("**all**" if r == "all" else r, " | ".join(cells)))
+    expert = []
+    for eps in cols.values():
+        k = sum(1 for e in eps if e.get("expert_outcome") == "success")
+        coll = sum(1 for e in eps if e.get("expert_outcome") == "collision")
+        expert.append("%s%s" % (rate(k, len(eps)), " · %d coll." % coll if coll else ""))
+    lines.append("| the expert | %s |" % " | ".join(expert))
+    return "\n".join(lines)
+
+
+def failures(episodes: Sequence[Dict]) -> str:
+    bad = [e for e in episodes if e["outcome"] != "success"]
+    if not bad:
+        return "No failed episode."
+    return "Failed: " + "; ".join("%s %s %s %s -> %s (%s at %.0f of %.0f m)" % (
+        e["town"], e["weather"], e["task"], e["start"], e["goal"], e["outcome"], e.get("progress_m", 0.0),
+        e.get("route_length_m", 0.0)) for e in bad) + "."
+
+
+def sources(paths: Sequence[Path]) -> str:
+    return ", ".join("`%s`" % Path(p).relative_to(ROOT) for p in paths)
+
+
+def section(title: str, paths: Sequence[Path], command: str, intro: str = "", rows: Sequence[str] = TASKS,
+            missing: str = "") -> str:
+    out = ["## " + title, ""]
+    if intro:
+        out += [intro, ""]
+    if not paths:
+        out += [missing or "No report stored yet. Run `%s`." % command, ""]
+        return "\n".join(out)
+    eps = load(paths)
+    out += ["Command: `%s`. Reports: %s (%d episodes)." % (command, sources(paths), len(eps)), "",
+            cell_table(eps, rows), "", failures(eps), ""]
+    return "\n".join(out)
+
+
+def files(*patterns: str) -> List[Path]:
+    got: List[Path] = []
+    for pat in patterns:
+        got += [Path(p) for p in sorted(glob.glob(str(REPORTS / pat)))]
+    return got
+
+
+def models_table(groups: "OrderedDict[str, List[Path]]", weathers: Sequence[str] = ()) -> str:
+    """Table 10-1's shape: a row per model, a column per (town, weather split), the success with its interval;
+    only ``weathers`` where given (the episodes every model ran)."""
+    per_model = OrderedDict((m, [e for e in load(ps) if not weathers or e["weather"] in weathers])
+                            for m, ps in groups.items() if ps)
+    if not per_model:
+        return ""
+    cols = sorted({(e["town"], split_of(e["weather"])) for eps in per_model.values() for e in eps},
+                  key=lambda c: (c[0], c[1] != "training weathers"))
+    lines = ["| model | %s |" % " | ".join("%s, %s" % c for c in cols), "|" + "---|" * (len(cols) + 1)]
+    for m, eps in per_model.items():
+        cells = []
+        for c in cols:
+            cell = [e for e in eps if (e["town"], split_of(e["weather"])) == c]
+            k = sum(1 for e in cell if e["outcome"] == "success")
+            cells.append("%s · pace %s" % (rate(k, len(cell)), _pace(cell)) if cell else "-")
+        lines.append("| %s | %s |" % (m, " | ".join(cells)))
+    return "\n".join(lines)
+
+
+def page() -> str:
+    parts = ["# Results", "",
+             "Generated by `make results` (`experiments/results.py`) from the `sitl bench` reports stored under",
+             "`experiments/reports/`: do not edit by hand. A cell reads `successes/episodes (95 % Wilson interval)`,",
+             "then the mean pace over the successes (the expert's time over the model's, same route, same traffic),",
+             "then collisions. What is held out, and which results are spent, is in [heldout.md](heldout.md).",
+             "Speed and memory are in `make bench`'s [bench/results/latest.md](../bench/results/latest.md).", ""]
+    ror = files("cil_sim/bench_corl2017.json", "cil_sim/bench_town3.json", "cil_sim/bench_heldout_gen.json")
+    parts.append(section(
+        "Run of record: the bundled model, CoRL 2017 tasks",
+        ror, "experiments/bench_cil_sim.sh",
+        "The bundled `models/zoo/cil_sim.onnx` with the shipped sim configuration (the speed governor on), all "
+        "six weathers (four training, two test). town1: the training town, 3 start/goal pairs per task. "
+        "town2 and town3: 3 pairs per task; both were held out, and both are spent, because decisions were made "
+        "on them (docs/heldout.md). Held-out generated towns: seeds 1000000-1000019, 2 pairs per task, never "
+        "used for training or for a decision."))
+    for town in ("town1", "town2"):
+        parts.append(section(
+            "The full protocol in %s: 25 pairs per task, 6 weathers" % town,
+            files("protocol/%s.json" % town),
+            "FULL=1 experiments/bench_cil_sim.sh (sitl bench --towns %s --weathers all --episodes-per-task 25 "
+            "--jobs 2 --batch 6)" % town,
+            "The thesis's protocol: 600 episodes in the town."))
+    table = models_table(OrderedDict([
+        ("cil_sim", files("cil_sim/bench_corl2017.json", "cil_sim/bench_town3.json")),
+        ("supercam_lstm_attn_sim", files("supercam/bench_sc_t*.json")),
+    ]), weathers=("clear_noon", "wet_cloudy_noon"))
+    parts += ["## Table 10-1: camera models on the same episodes", "",
+              "Command: `experiments/table_10_1.py` over `sitl bench` runs of each model (3 pairs per task, "
+              "clear_noon and wet_cloudy_noon). Which differences are real: `sitl bench compare A.json B.json`.", "",
+              table or "No report stored yet.", ""]
+    return "\n".join(parts).rstrip() + "\n"
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--check", action="store_true", help="exit 1 when docs/results.md is out of date")
+    ap.add_argument("--out", default=str(PAGE))
+    args = ap.parse_args(argv)
+    text = page()
+    out = Path(args.out)
+    if args.check:
+        if not out.is_file() or out.read_text() != text:
+            print("results: %s is out of date: run make results" % out, file=sys.stderr)
+            return 1
+        return 0
+    out.write_text(text)
+    print("wrote %s" % out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
