@@ -11,12 +11,17 @@
   torchrun --nproc_per_node 2 -m finetune --data ... --out ...      DistributedDataParallel (gloo)
   finetune label RUN_DIR --set LEFT 120:180 [--propose ROUTE] [--list-unlabelled] [--sheets]
   finetune label RUN_DIR --web 8090 [--propose ROUTE]                 label in the browser
+  finetune select RUNS... --frames 700 --out sel.json             which frames to label (docs/finetuning.md)
+  finetune label sel.json --web 8090                              label only those; then --data sel.json
   finetune import SRC --out runs/run_NNN [--csv F | --tlog F]  a Donkeycar tub, images + CSV, or a video
   finetune rehearsal-set --model M.onnx --data ORIGINAL... --out M/rehearsal   a compact rehearsal set
   finetune --resume OUT                                         continue a killed run from its last checkpoint
 
 The output folder gets model.onnx (exported and parity-checked, with provenance), ckpt.pt (best epoch by
 validation loss), report.md / report.json (before/after validation metrics per command) and curves.png.
+A fine-tune worse than its --init on held-out frames of the new data (any branch, or with --check-sim in
+closed loop) writes no model.onnx: the candidate and its report go to OUT/rejected/ and the command exits
+non-zero, unless --accept-worse.
 While the run trains it also holds resume.pt (written at each epoch's end and every --checkpoint-every
 steps, removed at the end): `finetune --resume OUT` takes the run's whole configuration from it and ends
 with the result an uninterrupted run would have had. Flags given with --resume must agree with the run's.
@@ -35,7 +40,16 @@ log = logging.getLogger(__name__)
 def build_parser() -> argparse.ArgumentParser:
     from finetune.augment import STRENGTHS
     from finetune.loss import LOSS_KINDS, PRESETS
-    from finetune.options import FINETUNE, FREEZE_MODES, PERTURBED_MODES, PRECISIONS, RECIPES, SCRATCH
+    from finetune.options import (
+        FINETUNE,
+        FREEZE_MODES,
+        INTERVENTION_WEIGHT,
+        PERTURBED_MODES,
+        PRECISIONS,
+        RECIPES,
+        SCRATCH,
+        TAKEOVER_WINDOW_S,
+    )
     from finetune.rehearse import DEFAULT_RATIO
     from finetune.sampling import BALANCE_MODES, BATCHINGS
 
@@ -85,6 +99,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "rehearsal set or the original training data; none")
     p.add_argument("--rehearse-ratio", type=float, default=DEFAULT_RATIO,
                    help="share of each batch taken from the rehearsal data; default %(default)s")
+    p.add_argument("--accept-worse", action="store_true",
+                   help="keep a fine-tune that is worse than its --init (any branch on held-out frames of the new "
+                        "data, or --check-sim's closed loop): without it such a result goes to OUT/rejected/, no "
+                        "model.onnx is written and the command exits non-zero")
+    p.add_argument("--intervention-weight", type=float, default=INTERVENTION_WEIGHT, metavar="W",
+                   help="loss weight of takeover frames (labels.csv intervention) and of the frames in the "
+                        "--takeover-window before each takeover; default %(default)s")
+    p.add_argument("--takeover-window", type=float, default=TAKEOVER_WINDOW_S, metavar="SECONDS",
+                   help="seconds before a takeover whose frames also weigh --intervention-weight (where the model "
+                        "went wrong); default %(default)s")
     p.add_argument("--check-sim", action="store_true",
                    help="sitl bench before and after, on the new data's vehicle config (and the original data's, "
                         "when it differs); success rates in the report")
@@ -182,12 +206,14 @@ def config_from_args(args: argparse.Namespace):
         max_frames=args.max_frames, max_frames_by=args.max_frames_by, max_memory_mb=args.max_memory_mb,
         loader=args.loader, on_bad=args.on_bad,
         crop=crop, include_policy=args.include_policy, progress=not args.no_progress, precision=args.precision,
-        checkpoint_every=args.checkpoint_every)
+        checkpoint_every=args.checkpoint_every, intervention_weight=args.intervention_weight,
+        takeover_window_s=args.takeover_window, accept_worse=args.accept_worse)
     return cfg
 
 
 # --resume: flags whose TrainConfig field has another name; verbosity is no setting of the run.
 FIELD_OF_FLAG = {"frame_spacing": "frame_spacing_s", "arch_set": "arch_overrides", "no_progress": "progress",
+                 "takeover_window": "takeover_window_s",
                  "crop_top": "crop", "crop_bottom": "crop", "resume": None, "verbose": None, "quiet": None}
 
 
@@ -280,6 +306,10 @@ def _main(argv: List[str]) -> int:
         from finetune.labelweb import main as label_main  # finetune.label's CLI, plus --web
 
         return label_main(argv[1:])
+    if argv and argv[0] == "select":
+        from finetune.selector import main as select_main
+
+        return select_main(argv[1:])
     if argv and argv[0] == "import":
         from finetune.importer import main as import_main
 

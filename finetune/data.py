@@ -18,7 +18,7 @@ import re
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -32,7 +32,7 @@ from inference.types import CommandCode
 log = logging.getLogger(__name__)
 
 ISSUE_KINDS = ("missing_image", "corrupt_image", "bad_row", "unknown_command", "bad_file")
-SKIP_KINDS = ("unlabelled", "reverse_speed", "policy_rows", "max_frames")
+SKIP_KINDS = ("unlabelled", "reverse_speed", "policy_rows", "max_frames", "not_selected")
 VALID_CODES = frozenset(int(c) for c in CommandCode)
 
 # CARLA CoRL2017 imitation-learning dataset (carla-simulator/imitation-learning README), 0-based columns of
@@ -103,9 +103,21 @@ class FrameSet:
     # (N,) float64 seconds on each group's own clock (recorded runs: labels.csv t_s; CARLA: game time), NaN
     # where unknown: sequence models take their history at the spacing in seconds from these.
     t_s: Optional[np.ndarray] = field(default=None, repr=False)
+    # (N,) bool: a human (or the simulator's expert) took over from the model in this frame (labels.csv
+    # ``intervention``); None = no frame is one.
+    intervention: Optional[np.ndarray] = field(default=None, repr=False)
+    # (N,) bool: the model was driving when this frame was taken, so its measured speed is the model's own
+    # (``policy_drove``); None = no frame is one.
+    policy_drove: Optional[np.ndarray] = field(default=None, repr=False)
 
     def times(self) -> np.ndarray:
         return self.t_s if self.t_s is not None else np.full(len(self), np.nan)
+
+    def interventions(self) -> np.ndarray:
+        return self.intervention if self.intervention is not None else np.zeros(len(self), bool)
+
+    def policy_driven(self) -> np.ndarray:
+        return self.policy_drove if self.policy_drove is not None else np.zeros(len(self), bool)
 
     def frame_interval_s(self) -> float:
         """The longest median frame interval of any group (s): the spacing every group's history can be
@@ -139,7 +151,11 @@ class FrameSet:
                         self.perturbed[index], remap[self.group[index]], groups, hashes,
                         summarize(self.command[index], self.perturbed[index], groups, self.summary.issues,
                                   self.summary.skipped, self.summary.sources, self.summary.examples),
-                        self.times()[index])
+                        self.times()[index], _flags(self.intervention, index), _flags(self.policy_drove, index))
+
+
+def _flags(values: Optional[np.ndarray], index: np.ndarray) -> Optional[np.ndarray]:
+    return None if values is None else values[index]
 
 
 def combine_hashes(group_hashes: Iterable[str]) -> str:
@@ -171,7 +187,8 @@ class _Collector:
         offset = np.array([float(m) / float(s) for m, s in zip(meta.mean, meta.std)], np.float32)
         self.gain, self.offset = gain.reshape(3, 1, 1), offset.reshape(3, 1, 1)
         self.images: List[np.ndarray] = []
-        self.labels: List[Tuple[float, float, float, float, int, bool, int]] = []
+        # steer, gas, brake, speed, command, perturbed, group, t_s, intervention, policy_drove
+        self.labels: List[Tuple[float, float, float, float, int, bool, int, float, bool, bool]] = []
         self.groups: List[str] = []
         self.issues: List[DataIssue] = []
         self.skipped: Counter = Counter()
@@ -200,7 +217,7 @@ class _Collector:
 
     def add(self, image_bgr: np.ndarray, crop_top: int, crop_bottom: int, raw: bytes,
             steer: float, gas: float, brake: float, speed_mps: float, command: int, perturbed: bool,
-            group: int, t_s: float = float("nan")) -> None:
+            group: int, t_s: float = float("nan"), flags: Tuple[bool, bool] = (False, False)) -> None:
         if (len(self.images) + 1) * self.frame_bytes > self.max_bytes:
             raise UserError("the data needs more than --max-memory-mb %.0f MB of preloaded frames: raise it, "
                             "pass --loader stream (frames read from disk) or --max-frames" % (self.max_bytes / 1e6))
@@ -214,9 +231,18 @@ class _Collector:
                                    "frame store would change what the model sees" % err)
             self.checked_roundtrip = True
         self.images.append(np.ascontiguousarray(u8.transpose(1, 2, 0)))  # (H, W, 3)
-        self.labels.append((steer, gas, brake, speed_mps, int(command), bool(perturbed), group, float(t_s)))
         self.hashes[group].update(raw)
+        self._label(steer, gas, brake, speed_mps, command, perturbed, group, t_s, flags)
+
+    def _label(self, steer: float, gas: float, brake: float, speed_mps: float, command: int, perturbed: bool,
+               group: int, t_s: float, flags: Tuple[bool, bool]) -> None:
+        """flags: (intervention, policy_drove). They enter the group's hash only where set, so data without
+        takeovers keeps the hash it had before they were read."""
+        self.labels.append((steer, gas, brake, speed_mps, int(command), bool(perturbed), group, float(t_s),
+                            bool(flags[0]), bool(flags[1])))
         self.hashes[group].update(np.array([steer, gas, brake, speed_mps, command, perturbed], np.float64).tobytes())
+        if flags[0] or flags[1]:
+            self.hashes[group].update(np.array(flags, np.uint8).tobytes())
 
     def count(self) -> int:
         return len(self.labels)
@@ -232,6 +258,8 @@ class _Collector:
         perturbed = np.array([r[5] for r in lab], bool)
         group = np.array([r[6] for r in lab], np.int32)
         t_s = np.array([r[7] for r in lab], np.float64)
+        intervention = np.array([r[8] for r in lab], bool)
+        policy_drove = np.array([r[9] for r in lab], bool)
         # Groups that contributed no frame (all rows skipped) are dropped.
         used = np.unique(group)
         remap = np.full(len(self.groups), -1, np.int32)
@@ -244,7 +272,8 @@ class _Collector:
                             tuple(str(i) for i in self.issues[:MAX_EXAMPLES]))
         hashes = tuple(self.hashes[g].hexdigest() for g in used)
         return FrameSet(self.image_store(), controls, speed, command, perturbed, remap[group], groups, hashes,
-                        summary, t_s)
+                        summary, t_s, intervention if intervention.any() else None,
+                        policy_drove if policy_drove.any() else None)
 
     def image_store(self):
         h, w = int(self.meta.input_height), int(self.meta.input_width)
@@ -272,15 +301,14 @@ class _StreamCollector(_Collector):
         self.refs: List[Tuple[int, int]] = []
 
     def add_ref(self, kind, file, key, crop, row, stamp, steer, gas, brake, speed_mps, command, perturbed,
-                group, t_s: float = float("nan")) -> None:
+                group, t_s: float = float("nan"), flags: Tuple[bool, bool] = (False, False)) -> None:
         f = self.files.get((file, key))
         if f is None:
             f = self.files[(file, key)] = len(self.file_info)
             self.file_info.append((file, int(kind), key, (int(crop[0]), int(crop[1]))))
         self.refs.append((f, int(row)))
-        self.labels.append((steer, gas, brake, speed_mps, int(command), bool(perturbed), group, float(t_s)))
         self.hashes[group].update(stamp)
-        self.hashes[group].update(np.array([steer, gas, brake, speed_mps, command, perturbed], np.float64).tobytes())
+        self._label(steer, gas, brake, speed_mps, command, perturbed, group, t_s, flags)
 
     def image_store(self):
         from finetune.stream import LazyImages
@@ -345,27 +373,16 @@ def _load_run(ref: "GroupRef", col: _Collector, crop: Optional[Tuple[int, int]],
     camera = reader.meta.get("camera") or {}
     crop_top, crop_bottom = crop if crop is not None else (int(camera.get("crop_top", 0) or 0),
                                                            int(camera.get("crop_bottom", 0) or 0))
+    model_drove = model_drove_run(reader.meta)
     group = col.new_group(str(path))
     csv_path = reader.path / "labels.csv"
     for line, row in _read_rows(reader, col):
-        if col.full or (col.keep is not None and line not in col.keep.get(str(path), ())):
-            col.skipped["max_frames"] += 1
+        row = _trainable_row(ref, col, csv_path, line, row, include_policy)
+        if row is None:
             continue
-        if isinstance(row, str):
-            col.issue("bad_row", csv_path, line, row)
-            continue
-        problem = _row_problem(row)
-        if problem:
-            col.issue(problem[0], csv_path, line, problem[1])
-            continue
-        if row.command is None:
-            col.skipped["unlabelled"] += 1
-            continue
-        # A row the policy drove without a human taking over labels the policy's own output: training on it
-        # teaches the model nothing and reinforces its mistakes.
-        if row.source == "policy" and not row.intervention and not include_policy:
-            col.skipped["policy_rows"] += 1
-            continue
+        # (intervention, policy_drove): the model drove the rows it labelled (source policy) and, in a run a
+        # model drove (sitl collect --policy), every row where nobody took over.
+        flags = (row.intervention, not row.intervention and (row.source == "policy" or model_drove))
         frame_path = reader.frame_path(row.frame)
         if col.lazy:
             try:
@@ -377,26 +394,67 @@ def _load_run(ref: "GroupRef", col: _Collector, crop: Optional[Tuple[int, int]],
                 continue
             col.add_ref(0, str(reader.path), "", (crop_top, crop_bottom), row.frame, np.int64(size).tobytes(),
                         row.steer, row.throttle, row.brake, row.speed_mps, int(row.command), row.perturbed, group,
-                        t_s=float(row.t_s))
+                        t_s=float(row.t_s), flags=flags)
             continue
-        try:
-            raw = read_image_bytes(frame_path)
-        except ImageTooLarge as exc:
-            col.issue("corrupt_image", csv_path, line, str(exc))
-            continue
-        except ImageRefused as exc:
-            col.issue("missing_image", csv_path, line, "%s not found or unreadable (%s)" % (frame_path, exc.detail))
-            continue
-        try:
-            image = decode_image(raw, str(frame_path))  # the header's size is checked before decoding
-        except ImageRefused as exc:
-            col.issue("corrupt_image", csv_path, line, str(exc))
-            continue
-        if image.ndim != 3 or image.shape[2] != 3:
-            col.issue("corrupt_image", csv_path, line, "%s does not decode as a colour image" % frame_path)
-            continue
-        col.add(image, crop_top, crop_bottom, raw, row.steer, row.throttle, row.brake, row.speed_mps,
-                int(row.command), row.perturbed, group, t_s=float(row.t_s))
+        image, raw = _run_image(col, csv_path, line, frame_path)
+        if image is not None:
+            col.add(image, crop_top, crop_bottom, raw, row.steer, row.throttle, row.brake, row.speed_mps,
+                    int(row.command), row.perturbed, group, t_s=float(row.t_s), flags=flags)
+
+
+def model_drove_run(meta: Dict) -> bool:
+    """True for a run a model drove with the simulator's expert labelling it (``sitl collect --policy``
+    writes meta.json ``driver.policy``): there the rows nobody took over show the model's own driving."""
+    driver = meta.get("driver")
+    return isinstance(driver, dict) and bool(driver.get("policy"))
+
+
+def _trainable_row(ref: "GroupRef", col: _Collector, csv_path: Path, line: int, row,
+                   include_policy: bool) -> Optional[LabelRow]:
+    """The row when it is to be trained on; else None, counted as skipped or reported as bad data."""
+    if ref.frames is not None and not isinstance(row, str) and row.frame not in ref.frames:
+        col.skipped["not_selected"] += 1  # a selection (finetune select) reads only its frames
+        return None
+    if col.full or (col.keep is not None and line not in col.keep.get(str(Path(ref.files[0])), ())):
+        col.skipped["max_frames"] += 1
+        return None
+    if isinstance(row, str):
+        col.issue("bad_row", csv_path, line, row)
+        return None
+    problem = _row_problem(row)
+    if problem:
+        col.issue(problem[0], csv_path, line, problem[1])
+        return None
+    if row.command is None:
+        col.skipped["unlabelled"] += 1
+        return None
+    # A row the policy drove without a human taking over labels the policy's own output: training on it
+    # teaches the model nothing and reinforces its mistakes.
+    if row.source == "policy" and not row.intervention and not include_policy:
+        col.skipped["policy_rows"] += 1
+        return None
+    return row
+
+
+def _run_image(col: _Collector, csv_path: Path, line: int, frame_path: Path):
+    """(BGR image, its file's bytes), or (None, None) after reporting why the frame cannot be used."""
+    try:
+        raw = read_image_bytes(frame_path)
+    except ImageTooLarge as exc:
+        col.issue("corrupt_image", csv_path, line, str(exc))
+        return None, None
+    except ImageRefused as exc:
+        col.issue("missing_image", csv_path, line, "%s not found or unreadable (%s)" % (frame_path, exc.detail))
+        return None, None
+    try:
+        image = decode_image(raw, str(frame_path))  # the header's size is checked before decoding
+    except ImageRefused as exc:
+        col.issue("corrupt_image", csv_path, line, str(exc))
+        return None, None
+    if image.ndim != 3 or image.shape[2] != 3:
+        col.issue("corrupt_image", csv_path, line, "%s does not decode as a colour image" % frame_path)
+        return None, None
+    return image, raw
 
 
 # -- CARLA CoRL2017 HDF5 -------------------------------------------------------------------------------------
@@ -559,6 +617,7 @@ class GroupRef:
     files: Tuple[str, ...]  # the run folder, or the episode's .h5 files in order
     rows: int  # rows on file: an upper bound of the frames it yields (for splitting and sharding)
     source: str  # the --data item it was found under
+    frames: Optional[frozenset] = None  # a selection's frame numbers (finetune select); None = every row
 
 
 def _count_run_rows(run: Path) -> int:
@@ -581,7 +640,9 @@ def scan_groups(paths: Iterable, on_bad: str = "skip") -> List[GroupRef]:
         p = Path(item).expanduser()
         if not p.exists():
             raise UserError("%s: no such file or folder: give recorded runs or CARLA .h5 files" % p)
-        if _is_carla(p):
+        if is_selection_file(p):
+            out.extend(_scan_selection(p))
+        elif _is_carla(p):
             out.extend(_scan_carla(_carla_files(p), str(p), issues))
         else:
             out.extend(GroupRef("run", str(r), (str(r),), _count_run_rows(r), str(p)) for r in find_runs([p]))
@@ -590,6 +651,19 @@ def scan_groups(paths: Iterable, on_bad: str = "skip") -> List[GroupRef]:
         more = " (and %d more unusable files)" % (len(issues.items) - 1) if len(issues.items) > 1 else ""
         raise UserError("%s: %s%s" % (first.path, first.detail, more))
     return out
+
+
+def is_selection_file(path: Path) -> bool:
+    """A ``finetune select`` output: a .json file (a run is a folder, CARLA data .h5)."""
+    return path.is_file() and path.suffix.lower() == ".json"
+
+
+def _scan_selection(path: Path) -> List[GroupRef]:
+    from finetune.selection import read_selection
+
+    sel = read_selection(path)
+    return [GroupRef("run", str(run), (str(run),), len(frames), str(path), frozenset(frames))
+            for run, frames in sel.runs]
 
 
 class _NoIssues:
@@ -613,17 +687,8 @@ def pick_by_command(refs: Sequence[GroupRef], n: int, include_policy: bool = Fal
                         "order for them")
     rows: Dict[int, List[Tuple[str, int]]] = {int(c): [] for c in CommandCode}
     for ref in refs:
-        path = Path(ref.files[0])
-        try:
-            reader = RunReader(path)
-        except UserError:
-            continue  # the real read reports it
-        for line, row in _read_rows(reader, _NoIssues()):
-            if isinstance(row, str) or _row_problem(row) or row.command is None:
-                continue
-            if row.source == "policy" and not row.intervention and not include_policy:
-                continue
-            rows[int(row.command)].append((str(path), line))
+        for line, row in trainable_rows(ref, include_policy):
+            rows[int(row.command)].append((str(Path(ref.files[0])), line))
     quota = {c: 0 for c in rows}
     left, open_ = int(n), [c for c in rows if rows[c]]
     while left > 0 and open_:
@@ -643,6 +708,57 @@ def pick_by_command(refs: Sequence[GroupRef], n: int, include_policy: bool = Fal
             run, line = have[(2 * i + 1) * len(have) // (2 * q)]
             keep.setdefault(run, set()).add(line)
     return {run: frozenset(lines) for run, lines in keep.items()}
+
+
+def trainable_rows(ref: GroupRef, include_policy: bool = False) -> Iterator[Tuple[int, LabelRow]]:
+    """(labels.csv line, row) of each row of a recorded run that would be trained on (valid, labelled, not a
+    policy row, in the selection), from labels.csv alone: a frame whose image turns out missing at load is
+    counted here. Nothing is reported: the real read reports bad data."""
+    try:
+        reader = RunReader(Path(ref.files[0]))
+    except UserError:
+        return
+    for line, row in _read_rows(reader, _NoIssues()):
+        if isinstance(row, str) or _row_problem(row) or row.command is None:
+            continue
+        if ref.frames is not None and row.frame not in ref.frames:
+            continue
+        if row.source == "policy" and not row.intervention and not include_policy:
+            continue
+        yield line, row
+
+
+def labelable_rows(reader: RunReader, include_policy: bool = False) -> List[LabelRow]:
+    """The rows of a run that could be trained on once labelled (``finetune select``'s candidates): valid,
+    labelled or not, not rows the policy drove without a takeover (their labels are its own output)."""
+    out = []
+    for _, row in _read_rows(reader, _NoIssues()):
+        if isinstance(row, str) or _row_problem(row):
+            continue
+        if row.source == "policy" and not row.intervention and not include_policy:
+            continue
+        out.append(row)
+    return out
+
+
+def command_counts(ref: GroupRef, include_policy: bool = False) -> Optional[Dict[int, int]]:
+    """{command code: trainable rows} of a recorded run (from labels.csv); None for a CARLA episode."""
+    if ref.kind != "run":
+        return None
+    counts = Counter(int(row.command) for _, row in trainable_rows(ref, include_policy))
+    return {int(c): counts.get(int(c), 0) for c in CommandCode}
+
+
+def split_refs(refs: Sequence[GroupRef], val_fraction: float, seed: int,
+               include_policy: bool = False) -> Tuple[List[GroupRef], List[GroupRef]]:
+    """(training, held-out) whole runs/episodes: finetune's own split (``sampling.split_units``, keyed on the
+    run names, every command kept on the training side), which the rehearsal-set packer repeats so that its
+    held-out runs are the ones the model never trained on."""
+    from finetune.sampling import split_units
+
+    held = set(split_units([r.rows for r in refs], val_fraction, seed, [r.name for r in refs],
+                           [command_counts(r, include_policy) for r in refs]))
+    return [r for i, r in enumerate(refs) if i not in held], [r for i, r in enumerate(refs) if i in held]
 
 
 def load_groups(refs: Sequence[GroupRef], meta: ModelMetadata, *, on_bad: str = "skip",

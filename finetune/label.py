@@ -129,6 +129,12 @@ class LabelFile:
             raise UserError("%s has no rows: nothing to label" % self.path)
         return min(frames), max(frames)
 
+    def saved_to(self) -> str:
+        return str(self.path)
+
+    def propose_from(self, route: str, vehicle: Optional[str], overwrite: bool) -> Dict[str, int]:
+        return propose(self, route, vehicle, overwrite)
+
     def save(self) -> None:
         """Replace labels.csv atomically: a temporary file in the same folder, fsynced, then renamed over it.
         Any failure leaves the old file as it was and no temporary behind. A cut last row is not written."""
@@ -280,7 +286,8 @@ def write_sheets(lf: LabelFile, out_dir: Path) -> List[Path]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="finetune label", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("run", help="recorded run folder (frames/, labels.csv, meta.json)")
+    p.add_argument("run", help="recorded run folder (frames/, labels.csv, meta.json), or a selection file of "
+                               "finetune select (its frames only, numbered 0..N-1)")
     p.add_argument("--set", nargs=2, action="append", default=[], metavar=("COMMAND", "RANGE"),
                    help="set COMMAND (FOLLOW/LEFT/RIGHT/STRAIGHT or 2..5) on frames RANGE, e.g. LEFT 120:180")
     p.add_argument("--clear", action="append", default=[], metavar="RANGE", help="unlabel frames RANGE")
@@ -295,12 +302,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: List[str]) -> int:
+def main(argv: List[str], open_labels=None) -> int:
+    """``open_labels(path)``: what to edit (default LabelFile; ``finetune label`` passes
+    finetune.selection.open_labels, which also opens a selection's frames of several runs)."""
     from inference.cliutil import setup_logging
 
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
-    lf = LabelFile(Path(args.run))
+    lf = (open_labels or LabelFile)(Path(args.run))
     first, last = lf.frame_range()
     rows = lf.rows()
     for code_text, rng in args.set:
@@ -316,12 +325,12 @@ def main(argv: List[str]) -> int:
         n = sum(lf.set_command(ln, None) for ln in rows if lo <= ln.frame <= hi)
         print("%s: frames %d-%d unlabelled (%d rows changed)" % (lf.path.parent.name, lo, hi, n))
     if args.propose:
-        counts = propose(lf, args.propose, args.vehicle, args.overwrite)
+        counts = lf.propose_from(args.propose, args.vehicle, args.overwrite)
         print("proposed from %s: %d rows labelled, %d already labelled kept, %d without fix/route" % (
             args.propose, counts["proposed"], counts["kept"], counts["no_fix"]))
     if lf.changed and not args.dry_run:
         lf.save()
-        print("wrote %s (%d rows changed)" % (lf.path, lf.changed))
+        print("wrote %s (%d rows changed)" % (lf.saved_to(), lf.changed))
     elif lf.changed:
         print("dry run: %d rows would change; nothing written" % lf.changed)
     entries = [(ln.frame, lf.command_of(ln)) for ln in rows]

@@ -2,6 +2,7 @@
 
   finetune label runs/run_000 --web 8090                                 http://127.0.0.1:8090/
   finetune label runs/run_000 --web 8090 --propose mission.waypoints     the route's proposals as a lane
+  finetune label sel.json --web 8090                                     a finetune select selection's frames
 
 The page scrubs the frames (slider, arrow keys), shows the GPS track on a map coloured by command, the
 proposals of ``--propose ROUTE`` (the same replay through ``inference.route`` as the CLI's) as a separate
@@ -224,7 +225,12 @@ class LabelSession:
 
     def handler(self) -> type:
         """The request handler class of this session's server."""
-        return type("Handler", (LabelHandler,), {"session": self})
+        return handler_for(self)
+
+
+def handler_for(session: Any) -> type:
+    """A LabelHandler class serving ``session`` (a LabelSession or a selection's SelectionSession)."""
+    return type("Handler", (LabelHandler,), {"session": session})
 
 
 class LabelHandler(StaticHandler):
@@ -302,16 +308,18 @@ class LabelHandler(StaticHandler):
         return n
 
 
-def serve(session: LabelSession, host: str, port: int):
-    server = make_server(host, port, session.handler())
+def serve(session: Any, host: str, port: int):
+    server = make_server(host, port, handler_for(session))
     return server, url_of(server)
 
 
 def main(argv: List[str]) -> int:
     p = build_parser()
     args = p.parse_args(argv)
+    from finetune.selection import open_labels, open_session  # a run, or a finetune select selection's frames
+
     if not args.web:
-        return label.main(argv)
+        return label.main(argv, open_labels)
     from inference.cliutil import setup_logging
 
     setup_logging(args.verbose)
@@ -319,7 +327,8 @@ def main(argv: List[str]) -> int:
         raise UserError("--web labels in the page: drop --set/--clear/--sheets/--list-unlabelled/--dry-run/"
                         "--overwrite (or run them without --web)")
     host, port = parse_address(args.web)
-    session = LabelSession(Path(args.run), args.propose, args.vehicle)
+    session = open_session(Path(args.run), args.propose, args.vehicle) or \
+        LabelSession(Path(args.run), args.propose, args.vehicle)
     server, url = serve(session, host, port)
     print("labelling %s (%d frames) at %s  (Ctrl+C to stop; save in the page)"
           % (session.run, len(session.frames), url), flush=True)

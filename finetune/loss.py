@@ -6,10 +6,12 @@ sample. Per sample:
     loss = w_branch * (w_steer |steer - steer*| + w_gas |gas - gas*| + w_brake |brake - brake*|)
          + w_speed * |speed_pred - speed*| / speed_norm_mps
 
-An optional per-sample term mask (columns steer, gas, brake, speed; 1 = train that term) drops terms for
-some samples: the steer term of perturbed rows (``--perturbed drop-steer``), or everything but steer for
-steer-only data (``--steer-only``: junction geometry recorded under other traffic, whose gas, brake and speed
-labels would shift the speed behaviour).
+An optional per-sample term mask (columns steer, gas, brake, speed; 1 = train that term, 0 = drop it, more
+than 1 = weigh it more) drops terms for some samples: the steer term of perturbed rows (``--perturbed
+drop-steer``), everything but steer for steer-only data (``--steer-only``: junction geometry recorded under
+other traffic, whose gas, brake and speed labels would shift the speed behaviour), the speed term of frames
+the model drove (their measured speed is its own); takeovers and the frames before them weigh
+``--intervention-weight`` (finetune/train.py ``training_term_mask``).
 
 Speed is compared in the model's normalised units (m/s / ``speed_norm_mps``, as coiltraine does with its
 SPEED_FACTOR) so that a 1 m/s error does not outweigh the controls, which live in [-1, 1] / [0, 1].
@@ -85,8 +87,8 @@ def branch_masked_loss(branches: torch.Tensor, speed_pred: torch.Tensor, control
     """Per-sample and mean loss terms.
 
     branches (B,4,3), speed_pred (B,1) m/s, controls (B,3) targets steer/gas/brake, speed_mps (B,),
-    command (B,) codes, term_mask (B,4) per sample and term (steer, gas, brake, speed) 1 = train it, 0 = drop
-    it (None = all 1), kind l1 | mse. Returns {"loss": scalar, "per_sample": (B,),
+    command (B,) codes, term_mask (B,4) per sample and term (steer, gas, brake, speed) its weight: 1 = train
+    it, 0 = drop it (None = all 1), kind l1 | mse. Returns {"loss": scalar, "per_sample": (B,),
     "branch": scalar, "speed": scalar}.
     """
     if kind not in LOSS_KINDS:

@@ -16,6 +16,17 @@ SCRATCH = {"lr": 2e-4, "batch_size": 120, "epochs": 30}
 FINETUNE = {"lr": 5e-5, "batch_size": 32, "epochs": 10}
 RECIPES = ("coiltraine", "thesis")
 
+# On-policy data (docs/finetuning.md): frames where a human (in the simulator, the expert) took over from the
+# model, and the TAKEOVER_WINDOW_S seconds before each takeover, weigh INTERVENTION_WEIGHT in the loss.
+# 3: in a simulator round measured here (sitl collect --policy with the bundled model on sim_highcam, 4
+# episodes, 4,146 frames, 6 takeovers) those frames are 11% of the data, and 3 gives them about a quarter of
+# the loss: more pull than the driving around them, without letting a few seconds of driving set the model
+# (IWR, Mandlekar et al. 2020, balances the two halves; HG-DAgger, Kelly et al. 2019, trains on them alone).
+INTERVENTION_WEIGHT = 3.0
+# 2 s: the drift a takeover corrects builds up before it, and a person needs about a second to react (a
+# judgement, not tuned; that round's takeovers themselves lasted 1.5-2 s, 30-40 frames at 20 fps).
+TAKEOVER_WINDOW_S = 2.0
+
 # The modules of the train extra (pyproject.toml [project.optional-dependencies] train, plus torch, which the
 # Makefile installs first): a command that needs one of them says how to install them instead of a traceback.
 TRAIN_MODULES = ("torch", "onnx", "onnxscript", "h5py", "albumentations", "matplotlib", "tqdm")

@@ -39,8 +39,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from finetune.data import FrameSet, GroupRef, load_groups, scan_groups, summarize
-from finetune.sampling import split_units
+from finetune.data import FrameSet, GroupRef, load_groups, scan_groups, split_refs, summarize
 from inference.errors import UserError
 from inference.metadata import ModelMetadata
 from inference.types import CommandCode
@@ -251,7 +250,14 @@ def concat(parts: Sequence[FrameSet]) -> FrameSet:
                     np.concatenate([p.speed_mps for p in parts]), command, perturbed,
                     np.concatenate([p.group + o for p, o in zip(parts, offsets)]).astype(np.int32), groups, hashes,
                     summarize(command, perturbed, groups, dict(issues), dict(skipped), sources, examples),
-                    np.concatenate([p.times() for p in parts]))
+                    np.concatenate([p.times() for p in parts]),
+                    _flags([p.intervention for p in parts], [p.interventions() for p in parts]),
+                    _flags([p.policy_drove for p in parts], [p.policy_driven() for p in parts]))
+
+
+def _flags(given: Sequence[Optional[np.ndarray]], full: Sequence[np.ndarray]) -> Optional[np.ndarray]:
+    """The parts' per-frame flags one after the other; None when no part has any."""
+    return None if all(g is None for g in given) else np.concatenate(full)
 
 
 def split_raw(path: Path, val_fraction: float, seed: int) -> Tuple[List[GroupRef], List[GroupRef]]:
@@ -262,8 +268,7 @@ def split_raw(path: Path, val_fraction: float, seed: int) -> Tuple[List[GroupRef
                         "training data" % path)
     if len(refs) < 2:
         return refs, []
-    held = set(split_units([r.rows for r in refs], val_fraction, seed))
-    return [r for i, r in enumerate(refs) if i not in held], [r for i, r in enumerate(refs) if i in held]
+    return split_refs(refs, val_fraction, seed)
 
 
 # -- loading for training ------------------------------------------------------------------------------------
@@ -464,9 +469,7 @@ def main(argv: List[str]) -> int:
     refs = scan_groups(args.data)
     if len(refs) < 2:
         raise UserError("--data: %d runs/episodes; a rehearsal set needs training and held-out runs" % len(refs))
-    held = set(split_units([r.rows for r in refs], args.val_fraction, args.seed))
-    train_refs = [r for i, r in enumerate(refs) if i not in held]
-    val_refs = [r for i, r in enumerate(refs) if i in held]
+    train_refs, val_refs = split_refs(refs, args.val_fraction, args.seed)
     train = sample_balanced(train_refs, meta, args.frames, args.seed)
     val = sample_balanced(val_refs, meta, args.val_frames, args.seed + 1)
     manifest = {"model": model.name, "source": list(args.data), "vehicle": majority_vehicle(train_refs),

@@ -153,11 +153,17 @@ def report_lines(sim: Dict[str, Any]) -> List[str]:
 
 
 def warnings(sim: Optional[Dict[str, Any]]) -> List[str]:
-    """One line per vehicle where the fine-tuned model succeeded in fewer episodes than the initial one."""
+    """The failed benches, then one line per vehicle where the fine-tuned model succeeded in fewer episodes
+    than the initial one."""
+    return errors(sim) + worse(sim)
+
+
+def worse(sim: Optional[Dict[str, Any]]) -> List[str]:
+    """One line per vehicle where the fine-tuned model succeeded in fewer episodes than the initial one
+    (the closed-loop half of finetune's gate)."""
     out = []
     for row in (sim or {}).get("runs", []):
         b, a = row["before"], row["after"]
-        out += [r["error"] for r in (b, a) if r is not None and "error" in r]
         if b is not None and a is not None and "error" not in b and "error" not in a and a["success"] < b["success"]:
             out.append("closed loop got worse on %s: %d/%d -> %d/%d episodes" % (
                 row["vehicle"], b["success"], b["episodes"], a["success"], a["episodes"]))

@@ -29,6 +29,7 @@ import logging
 import math
 import os
 import random
+import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -41,18 +42,28 @@ from torch import nn
 from finetune import rehearse as rehearsal
 from finetune import simcheck
 from finetune.augment import augment, build_augmenter
-from finetune.data import DataSummary, FrameSet, combine_hashes, load_groups, scan_groups
+from finetune.data import DataSummary, FrameSet, combine_hashes, load_groups, scan_groups, split_refs
 from finetune.loss import LOSS_KINDS, LossWeights, branch_masked_loss, select_branch, weights_named
-from finetune.options import FINETUNE, FREEZE_MODES, PERTURBED_MODES, PRECISIONS, RECIPES, SCRATCH
+from finetune.options import (
+    FINETUNE,
+    FREEZE_MODES,
+    INTERVENTION_WEIGHT,
+    PERTURBED_MODES,
+    PRECISIONS,
+    RECIPES,
+    SCRATCH,
+    TAKEOVER_WINDOW_S,
+)
 from finetune.progress import Progress
 from finetune.sampling import (
     BATCHINGS,
     assign_shards,
+    check_split,
     epoch_order,
     make_batches,
     shard,
     split_by_group,
-    split_units,
+    takeover_lead_in,
 )
 from finetune.stream import is_streamed, stream_order
 from inference.errors import UserError
@@ -130,6 +141,14 @@ class TrainConfig:
     # the resume checkpoint (OUT/resume.pt) is written at every epoch's end, and also every this many training
     # steps when > 0 (a long epoch killed midway then loses at most that many steps)
     checkpoint_every: int = 0
+    # On-policy data: takeover frames and the takeover_window_s before each weigh intervention_weight in the
+    # loss (the reasons for both defaults are in finetune/options.py).
+    intervention_weight: float = INTERVENTION_WEIGHT
+    takeover_window_s: float = TAKEOVER_WINDOW_S
+    # A fine-tune worse than its init on held-out frames of the new data (a branch's or the overall loss up by
+    # more than rehearse.WORSE_FRACTION, or --check-sim's closed loop down) is refused: the
+    # candidate goes to OUT/rejected/ and the run exits non-zero. accept_worse keeps it anyway.
+    accept_worse: bool = False
 
     @property
     def finetuning(self) -> bool:
@@ -470,8 +489,11 @@ def _is_under(path: Path, root: Path) -> bool:
 
 
 def training_term_mask(frames: FrameSet, cfg: "TrainConfig", steer_only: frozenset = frozenset()) -> np.ndarray:
-    """(N, 4) loss-term mask (steer, gas, brake, speed) of the training frames: perturbed rows lose their steer
-    term under ``--perturbed drop-steer``; frames of ``steer_only`` runs keep only the steer term."""
+    """(N, 4) loss-term weights (steer, gas, brake, speed) of the training frames: perturbed rows lose their
+    steer term under ``--perturbed drop-steer``; frames of ``steer_only`` runs keep only the steer term;
+    frames the model drove lose the speed term (their measured speed is the model's own: the speed head
+    would learn it back, as the first DAgger round's did); takeovers and the frames just before them weigh
+    ``cfg.intervention_weight`` (``on_policy_frames``)."""
     mask = np.ones((len(frames), 4), np.float32)
     if cfg.perturbed == "drop-steer":
         mask[frames.perturbed, 0] = 0.0
@@ -479,7 +501,16 @@ def training_term_mask(frames: FrameSet, cfg: "TrainConfig", steer_only: frozens
         flagged = np.array([g in steer_only for g in frames.groups], bool)
         if flagged.size:
             mask[flagged[frames.group], 1:] = 0.0
+    mask[frames.policy_driven(), 3] = 0.0
+    takeover, lead_in = on_policy_frames(frames, cfg.takeover_window_s)
+    mask[takeover | lead_in] *= np.float32(cfg.intervention_weight)
     return mask
+
+
+def on_policy_frames(frames: FrameSet, window_s: float) -> Tuple[np.ndarray, np.ndarray]:
+    """((N,) takeover frames, (N,) the frames in the ``window_s`` before each takeover)."""
+    takeover = frames.interventions()
+    return takeover, takeover_lead_in(frames.times(), takeover, frames.group, window_s, frames.policy_driven())
 
 
 class Samples(torch.utils.data.Dataset):
@@ -761,7 +792,8 @@ def write_report(out: Path, report: Dict[str, Any]) -> None:
                  r["timing_s"]["step_s"], r["timing_s"]["batch_wait_s"], r["timing_s"]["eval_s"],
                  r["timing_s"]["export_s"], ", ".join("%s for %d steps" % kv for kv in
                                                        r["threads"]["steps_per_threads"].items() if kv[1])),
-             ] + _recipe_lines(r) + [""] + ["**Warning:** %s" % w for w in r.get("warnings", [])] + [
+             ] + _recipe_lines(r) + _on_policy_lines(r) + [""] + _gate_lines(r) + \
+        ["**Warning:** %s" % w for w in r.get("warnings", [])] + [
              "", "## Validation before / after%s (commanded branch, MAE)" % (
                  " on the new data" if r.get("rehearsal") else ""), ""]
     lines += _metrics_table(r["before"], r["after"])
@@ -777,6 +809,28 @@ def write_report(out: Path, report: Dict[str, Any]) -> None:
     lines += ["", "## Outputs", ""] + ["- `%s`" % k for k in r["outputs"]]
     lines += ["", "![training curves](curves.png)", ""]
     (out / "report.md").write_text("\n".join(lines))
+
+
+def _gate_lines(r: Dict[str, Any]) -> List[str]:
+    gate = r.get("gate")
+    if not gate or not r["config"].get("init"):
+        return []
+    if not gate["reasons"]:
+        return ["**Gate: passed** (no branch worse on held-out frames of the new data%s): model.onnx written." % (
+            ", closed loop not worse" if r.get("sim_check") else ""), ""]
+    head = ("**Gate: refused, kept by --accept-worse**" if gate["accepted"] else
+            "**Gate: refused**: this candidate is in `rejected/`; OUT has no model.onnx (pass --accept-worse to "
+            "keep a worse model)")
+    return [head, ""] + ["- %s" % x for x in gate["reasons"]] + [""]
+
+
+def _on_policy_lines(r: Dict[str, Any]) -> List[str]:
+    op = r.get("on_policy") or {}
+    if not op.get("takeover_frames") and not op.get("policy_drove_frames"):
+        return []
+    return ["- on-policy data: %d takeover frames and %d in the %g s before them, weight %g; %d frames the model "
+            "drove train no speed" % (op["takeover_frames"], op["lead_in_frames"], op["window_s"], op["weight"],
+                                      op["policy_drove_frames"])]
 
 
 def _recipe_lines(r: Dict[str, Any]) -> List[str]:
@@ -846,7 +900,7 @@ RESUME_KEYS = ("config", "resolved_config", "cwd", "world", "data_hash", "split"
                "trained_frames", "train_time", "timing", "per_rank", "before", "old_before", "init_state",
                "bias_init", "resumes")
 # Settings a resumed run may change: they do not touch the numbers it computes.
-RESUME_MAY_CHANGE = ("out", "progress", "checkpoint_every")
+RESUME_MAY_CHANGE = ("out", "progress", "checkpoint_every", "accept_worse")
 # Config fields that hold paths: compared resolved, and re-based onto the original working directory.
 PATH_FIELDS = ("data", "val_data", "steer_only", "init", "init_weights")
 
@@ -1035,6 +1089,7 @@ def train(cfg: TrainConfig, resume: Optional[Dict[str, Any]] = None,
     loop.run()
     report = finish(job, model, data, base, loop)
     job.dist.barrier()
+    raise_verdict(report, job.out)
     return report
 
 
@@ -1086,6 +1141,9 @@ def check_settings(cfg: TrainConfig) -> None:
             raise UserError("unknown %s %r: use one of %s" % (name, value, ", ".join(allowed)))
     if not cfg.epochs >= 1 or not cfg.batch_size >= 1 or not cfg.lr > 0:
         raise UserError("--epochs, --batch-size and --lr must be positive")
+    if not 0 < cfg.intervention_weight <= 100 or not 0 <= cfg.takeover_window_s <= 60:
+        raise UserError("--intervention-weight %g / --takeover-window %g: give a weight in (0, 100] (1 = like any "
+                        "frame) and seconds in [0, 60]" % (cfg.intervention_weight, cfg.takeover_window_s))
 
 
 def check_resumable(cfg_in: TrainConfig, cfg: TrainConfig, resume: Dict[str, Any], dist_: Dist) -> None:
@@ -1168,6 +1226,10 @@ def prepare_data(job: Job, model: ModelPart, resume: Optional[Dict[str, Any]]) -
     if not refs:
         raise UserError("no runs or CARLA files in %s: check --data" % ", ".join(cfg.data))
     steer_only = steer_only_runs(refs, cfg.steer_only) if cfg.steer_only else frozenset()
+    if meta.sequence_length > 1 and any(r.frames is not None for r in refs):
+        raise UserError("%s: a selection holds single frames and %s needs each frame's history: train it on the "
+                        "runs themselves (the labels set through the selection are in their labels.csv)"
+                        % (next(r.source for r in refs if r.frames is not None), meta.architecture))
     sharded = dist_.world > 1 and not cfg.split_block
     train_set, val_set, split_desc = load_split(cfg, refs, meta, dist_, sharded)
     data_hash = combine_hashes(dist_.gather_hashes(train_set.group_hashes + val_set.group_hashes, sharded))
@@ -1178,6 +1240,7 @@ def prepare_data(job: Job, model: ModelPart, resume: Optional[Dict[str, Any]]) -
     job.timing["load_s"] = time.perf_counter() - t_data
     train_summary = global_summary(train_set.summary, dist_, sharded)
     val_summary = global_summary(val_set.summary, dist_, sharded)
+    check_split(train_summary.per_command, val_summary.per_command, split_desc, bool(cfg.val_data))
     if cfg.perturbed == "drop":
         train_set = train_set.subset(np.flatnonzero(~train_set.perturbed))
     n_new = len(train_set)
@@ -1196,6 +1259,7 @@ def prepare_data(job: Job, model: ModelPart, resume: Optional[Dict[str, Any]]) -
         bias_init = init_output_biases(model.module, train_set, meta.speed_norm_mps)
         log.info("output biases initialised to the training means %s", bias_init)
     term_mask = training_term_mask(train_set, cfg, steer_only)
+    log_on_policy(train_set, cfg)
     if steer_only:
         log.info("steer-only: %d runs, %d of %d training frames train the steer term alone (--steer-only %s)",
                  len(steer_only), int((term_mask[:, 1] == 0).sum()), len(term_mask), " ".join(cfg.steer_only))
@@ -1207,6 +1271,15 @@ def prepare_data(job: Job, model: ModelPart, resume: Optional[Dict[str, Any]]) -
         log.info("validation: %d frames (%s)", val_summary.frames, split_desc)
     return DataPart(train_set, val_set, train_summary, val_summary, split_desc, data_hash, sharded, n_new,
                     new_runs, reh, mixer, spacing, bias_init, steer_only, augmenter, samples, Scaler(meta))
+
+
+def log_on_policy(frames: FrameSet, cfg: TrainConfig) -> None:
+    takeover, lead_in = on_policy_frames(frames, cfg.takeover_window_s)
+    driven = frames.policy_driven()
+    if takeover.any() or driven.any():
+        log.info("on-policy data: %d takeover frames and %d in the %g s before them weigh %g; %d frames the model "
+                 "drove train no speed", int(takeover.sum()), int(lead_in.sum()), cfg.takeover_window_s,
+                 cfg.intervention_weight, int(driven.sum()))
 
 
 def load_split(cfg: TrainConfig, refs: Sequence[Any], meta: ModelMetadata, dist_: Dist,
@@ -1222,7 +1295,7 @@ def load_split(cfg: TrainConfig, refs: Sequence[Any], meta: ModelMetadata, dist_
     if cfg.split_block and not cfg.val_data:
         frames = load_groups(refs, meta, max_frames=max_frames, max_frames_by=cfg.max_frames_by, **common)
         split = split_by_group(frames.group, frames.groups, cfg.val_fraction, cfg.seed,
-                               block_frames=cfg.split_block)
+                               block_frames=cfg.split_block, command=frames.command)
         split_desc = "held out %s%s" % (", ".join(split.val_units),
                                         "; %d guard frames unused" % split.dropped if split.dropped else "")
         return frames.subset(split.train), frames.subset(split.val), split_desc
@@ -1238,9 +1311,7 @@ def split_runs(cfg: TrainConfig, refs: Sequence[Any]) -> Tuple[List[Any], List[A
     """(training runs, validation runs, description): --val-data, or whole runs of --data held out."""
     if cfg.val_data:
         return list(refs), scan_groups(cfg.val_data, on_bad=cfg.on_bad), "--val-data %s" % ", ".join(cfg.val_data)
-    held = set(split_units([r.rows for r in refs], cfg.val_fraction, cfg.seed))
-    train_refs = [r for i, r in enumerate(refs) if i not in held]
-    val_refs = [r for i, r in enumerate(refs) if i in held]
+    train_refs, val_refs = split_refs(refs, cfg.val_fraction, cfg.seed, cfg.include_policy)
     return train_refs, val_refs, "held out %s" % ", ".join(r.name for r in val_refs)
 
 
@@ -1513,7 +1584,13 @@ class TrainingLoop:
 # ---- after: the best epoch's weights, exported and reported
 
 def finish(job: Job, model: ModelPart, data: DataPart, base: Baseline, loop: TrainingLoop) -> Dict[str, Any]:
-    """Evaluate the best epoch's weights; on rank 0 export them, bench them (--check-sim) and write the report."""
+    """Evaluate the best epoch's weights; on rank 0 export them, bench them (--check-sim), judge them against
+    the initial model (``gate_reasons``) and write the report.
+
+    Everything is written into OUT/.pending first. A result that passes the gate (or any result with
+    --accept-worse, or from scratch) then moves into OUT, model.onnx last; a refused one moves, with
+    ckpt.pt, to OUT/rejected/ and OUT gets no model.onnx. A run killed meanwhile leaves no model.onnx that
+    the gate has not passed (its resume.pt is removed only after the move: --resume redoes this stage)."""
     module = model.module
     module.load_state_dict(loop.best["state"])
     after, old_after = evaluate_on(job, model, data, base.old_before is not None)
@@ -1521,24 +1598,103 @@ def finish(job: Job, model: ModelPart, data: DataPart, base: Baseline, loop: Tra
     warnings = result_warnings(job.cfg, base, after, old_after)
     if not job.dist.main:
         return {}
+    pending = fresh_folder(job.out / PENDING_DIR)
     outputs = ["ckpt.pt"]
     if job.cfg.export:
-        export_model(job, model, data, loop, after)
+        export_model(job, model, data, loop, after, pending)
         outputs.append("model.onnx")
     sim = None
     if job.cfg.check_sim and job.cfg.export:
-        sim = check_sim(job.cfg, module, base.init_state, loop.best["state"], data.new_runs, data.reh, job.out)
+        sim = check_sim(job.cfg, module, base.init_state, loop.best["state"], data.new_runs, data.reh, pending)
         warnings += simcheck.warnings(sim)
-        outputs += sorted(p.name for p in job.out.glob("sim_*"))
-    plot_curves(loop.history, base.before, job.out / "curves.png")
+        outputs += sorted(p.name for p in pending.glob("sim_*"))
+    plot_curves(loop.history, base.before, pending / "curves.png")
     outputs += ["curves.png", "report.md", "report.json"]
+    reasons = gate_reasons(job.cfg, base, after, sim)
+    gate = {"accepted": not reasons or job.cfg.accept_worse, "reasons": reasons, "accept_worse": job.cfg.accept_worse,
+            "folder": "." if not reasons or job.cfg.accept_worse else REJECTED_DIR}
+    for r in reasons:
+        log.warning("gate: %s", r)
+    where = job.out if gate["accepted"] else job.out / REJECTED_DIR
+    if sim is not None:  # the benches ran on the staged files: the report names where they end up
+        sim = json.loads(json.dumps(sim).replace(json.dumps(str(pending))[1:-1], json.dumps(str(where))[1:-1]))
     report = build_report(job, model, data, base, loop, after, old_after, outputs, warnings, sim)
-    write_report(job.out, report)
-    log.info("wrote %s", ", ".join(str(job.out / o) for o in outputs))
+    report["gate"] = gate
+    write_report(pending, report)
+    place_outputs(job.out, pending, accepted=gate["accepted"])
+    log.info("wrote %s", ", ".join(str(where / o) for o in outputs))
     (job.out / RESUME_FILE).unlink(missing_ok=True)  # finished: nothing left to resume
-    if sim is not None and simcheck.errors(sim):  # the model and the report are written; the check itself failed
-        raise UserError(simcheck.errors(sim)[0])
     return report
+
+
+# Where finish() writes the outputs before the gate's verdict, and where a refused candidate goes.
+PENDING_DIR = ".pending"
+REJECTED_DIR = "rejected"
+
+
+class Rejected(UserError):
+    """The fine-tuned model is worse than its init: nothing was written as OUT/model.onnx."""
+
+    def __init__(self, message: str, report: Dict[str, Any]) -> None:
+        super().__init__(message)
+        self.report = report
+
+
+def raise_verdict(report: Dict[str, Any], out: Path) -> None:
+    """After finish(): a refused candidate, or a closed-loop check that failed, ends the run non-zero."""
+    gate = report.get("gate") or {}
+    if not gate.get("accepted", True):
+        reasons = gate["reasons"]
+        raise Rejected("fine-tune rejected, worse than its init: %s%s: the candidate and its report are in %s; "
+                       "pass --accept-worse to keep it anyway" % (
+                           reasons[0], " (and %d more, in the report)" % (len(reasons) - 1) if len(reasons) > 1
+                           else "", out / REJECTED_DIR), report)
+    errors = simcheck.errors(report.get("sim_check"))
+    if errors:  # the model and the report are written; the check itself failed
+        raise UserError(errors[0])
+
+
+def gate_reasons(cfg: TrainConfig, base: Baseline, after: Dict[str, Any], sim: Optional[Dict[str, Any]]) -> List[str]:
+    """Why a fine-tune is worse than its init ([] when it is not, and always from scratch): a branch whose
+    loss on held-out frames of the new data rose by more than rehearse.WORSE_FRACTION (the seed-to-seed
+    noise of those losses), the overall loss there likewise, or (--check-sim) fewer closed-loop successes
+    on a vehicle."""
+    if not cfg.finetuning:
+        return []
+    reasons = rehearsal.worse_branches(base.before, after, "held-out frames of the new data")
+    if after["loss"] > base.before["loss"] * (1.0 + rehearsal.WORSE_FRACTION):
+        reasons.append("validation loss on held-out frames of the new data rose by more than %.0f%% (%.4f -> %.4f)"
+                       % (100 * rehearsal.WORSE_FRACTION, base.before["loss"], after["loss"]))
+    return reasons + simcheck.worse(sim)
+
+
+def fresh_folder(path: Path) -> Path:
+    """An empty folder at ``path`` (what a killed earlier attempt left there is removed)."""
+    if path.exists():
+        shutil.rmtree(str(path))
+    path.mkdir(parents=True)
+    return path
+
+
+def place_outputs(out: Path, pending: Path, accepted: bool) -> None:
+    """Accepted: every file of ``pending`` into ``out`` (model.onnx last), ``pending`` removed. Refused:
+    ``pending`` becomes ``out/rejected`` and takes ckpt.pt along."""
+    rejected = out / REJECTED_DIR
+    if not (out / "ckpt.pt").exists() and (rejected / "ckpt.pt").exists():  # a resumed run killed after the move
+        os.replace(str(rejected / "ckpt.pt"), str(out / "ckpt.pt"))
+    if rejected.exists():
+        shutil.rmtree(str(rejected))
+    if not accepted:
+        if (out / "ckpt.pt").exists():
+            os.replace(str(out / "ckpt.pt"), str(pending / "ckpt.pt"))
+        os.replace(str(pending), str(rejected))
+        return
+    for item in sorted(pending.iterdir(), key=lambda p: p.name == "model.onnx"):
+        target = out / item.name
+        if target.is_dir():
+            shutil.rmtree(str(target))
+        os.replace(str(item), str(target))
+    pending.rmdir()
 
 
 def result_warnings(cfg: TrainConfig, base: Baseline, after: Dict[str, Any],
@@ -1559,8 +1715,9 @@ def result_warnings(cfg: TrainConfig, base: Baseline, after: Dict[str, Any],
     return warnings
 
 
-def export_model(job: Job, model: ModelPart, data: DataPart, loop: TrainingLoop, after: Dict[str, Any]) -> None:
-    """OUT/model.onnx with its provenance, parity-checked against the PyTorch model."""
+def export_model(job: Job, model: ModelPart, data: DataPart, loop: TrainingLoop, after: Dict[str, Any],
+                 folder: Path) -> None:
+    """FOLDER/model.onnx with its provenance, parity-checked against the PyTorch model."""
     from models.export import export_onnx  # onnx and onnxscript: only when exporting
 
     cfg = job.cfg
@@ -1573,7 +1730,7 @@ def export_model(job: Job, model: ModelPart, data: DataPart, loop: TrainingLoop,
     t_export = time.perf_counter()
     # The camera the new runs were recorded with (their meta.json; unknown for CARLA data or mixed cameras)
     camera = trained_camera_of_runs(data.new_runs, cfg.crop)
-    export_onnx(model.module.eval(), job.out / "model.onnx", provenance=provenance, check_parity=True, camera=camera)
+    export_onnx(model.module.eval(), folder / "model.onnx", provenance=provenance, check_parity=True, camera=camera)
     job.timing["export_s"] = time.perf_counter() - t_export
 
 
@@ -1598,8 +1755,15 @@ def build_report(job: Job, model: ModelPart, data: DataPart, base: Baseline, loo
         "recipe": {"name": cfg.recipe, "loss": cfg.loss, "batching": cfg.batching, "augment": cfg.augment,
                    "loss_weights": cfg.loss_weights},
         "rehearsal": rehearsal_report(cfg, data, base, old_after),
-        "sim_check": sim, "resumes": loop.resumes,
+        "sim_check": sim, "resumes": loop.resumes, "on_policy": on_policy_report(data.train_set, cfg),
     }
+
+
+def on_policy_report(frames: FrameSet, cfg: TrainConfig) -> Dict[str, Any]:
+    takeover, lead_in = on_policy_frames(frames, cfg.takeover_window_s)
+    return {"takeover_frames": int(takeover.sum()), "lead_in_frames": int(lead_in.sum()),
+            "policy_drove_frames": int(frames.policy_driven().sum()), "weight": cfg.intervention_weight,
+            "window_s": cfg.takeover_window_s}
 
 
 def rehearsal_report(cfg: TrainConfig, data: DataPart, base: Baseline,

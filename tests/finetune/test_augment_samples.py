@@ -69,8 +69,9 @@ def test_sequence_model_trains_and_exports(two_runs, tmp_path):
     root, _, _ = two_runs
     tiny = (("width", 0.125), ("image_fc", (16, 16)), ("speed_fc", (8, 8)), ("join_fc", 16),
             ("branch_fc", (8, 8)), ("speed_head_fc", (8, 8)), ("sequence_length", 2))
+    # blocks of 10 frames: each of the two runs holds a command the other lacks, so no whole-run split trains all
     r = train(TrainConfig(data=(str(root),), out=str(tmp_path / "o"), arch="supercam3d", arch_overrides=tiny,
-                          epochs=1, batch_size=8, progress=False, val_fraction=0.4, threads=1))
+                          epochs=1, batch_size=8, progress=False, val_fraction=0.4, threads=1, split_block=10))
     assert r["epochs_run"] == 1 and (tmp_path / "o" / "model.onnx").is_file()
     # The history spacing is the training data's frame interval (20 fps), exported for the drive loop.
     from models.onnx_load import load_from_onnx
@@ -78,7 +79,8 @@ def test_sequence_model_trains_and_exports(two_runs, tmp_path):
     _, meta = load_from_onnx(tmp_path / "o" / "model.onnx")
     assert r["frame_spacing_s"] == pytest.approx(0.05) and meta.frame_spacing_s == pytest.approx(0.05)
     r = train(TrainConfig(data=(str(root),), out=str(tmp_path / "o2"), init=str(tmp_path / "o" / "ckpt.pt"),
-                          frame_spacing_s=0.1, epochs=1, batch_size=8, progress=False, val_fraction=0.4, threads=1))
+                          frame_spacing_s=0.1, epochs=1, batch_size=8, progress=False, val_fraction=0.4, threads=1,
+                          split_block=10, accept_worse=True))  # one epoch: judged on the spacing, not its loss
     assert load_from_onnx(tmp_path / "o2" / "model.onnx")[1].frame_spacing_s == pytest.approx(0.1)
 
 

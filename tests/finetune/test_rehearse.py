@@ -163,7 +163,8 @@ def test_worse_branches_names_the_command_and_the_data():
 def test_plain_finetune_flags_exactly_the_branches_whose_validation_loss_rose(zoo, tmp_path):
     report = train(TrainConfig(data=(str(zoo / "new"),), out=str(tmp_path / "ft"), init=str(zoo / "zoo" / "m.onnx"),
                                epochs=3, batch_size=16, lr=3e-3, progress=False, threads=1, augment="none",
-                               split_block=10, rehearse="none", val_data=(str(zoo / "old" / "r1"),)))
+                               split_block=10, rehearse="none", val_data=(str(zoo / "old" / "r1"),),
+                               accept_worse=True))  # worse branches are the point: kept, so the report is read
     assert report["rehearsal"] is None
     before, after = report["before"]["per_command"], report["after"]["per_command"]
     flagged = [w.split()[0] for w in report["warnings"] if "branch got worse" in w]
@@ -226,7 +227,9 @@ def test_check_benches_both_models_on_both_vehicles_and_reports_a_closed_loop_lo
 def test_check_sim_benches_the_init_file_and_the_new_model_and_puts_both_rates_in_the_report(rehearsed, zoo):
     out, report, calls = rehearsed
     models = [c[c.index("--model") + 1] for c in calls]
-    assert models == [str(zoo / "zoo" / "m.onnx"), str(out / "model.onnx")]
+    # the candidate is benched where it waits for the gate's verdict (OUT/.pending), then moves to OUT
+    assert models == [str(zoo / "zoo" / "m.onnx"), str(out / ".pending" / "model.onnx")]
+    assert report["sim_check"]["runs"][0]["after"]["command"].split("--model ")[1].startswith(str(out / "model.onnx"))
     assert [c[c.index("--vehicle") + 1] for c in calls] == ["test", "test"]  # the new runs' meta.json vehicle
     run = report["sim_check"]["runs"][0]
     assert (run["before"]["success"], run["after"]["success"]) == (6, 8)

@@ -113,7 +113,9 @@ TINY_CLI = ["--arch", "cil", "--width", "0.125", "--arch-set", "image_fc=32,32",
 def test_training_streamed_matches_preloaded_counts_and_learns(mixed, tmp_path):
     from finetune.train import TrainConfig, train
 
-    kw = dict(data=(str(mixed / "runs"), str(mixed / "carla")), arch="cil", arch_overrides=TINY, epochs=1,
+    # 2 epochs: the split keyed on run names holds out r0 and the last CARLA episode, which one epoch of the
+    # tiny model does not yet beat its random init on (0.1716 -> 0.1722)
+    kw = dict(data=(str(mixed / "runs"), str(mixed / "carla")), arch="cil", arch_overrides=TINY, epochs=2,
               batch_size=16, lr=3e-3, progress=False, val_fraction=0.3, threads=1, export=False)
     pre = train(TrainConfig(out=str(tmp_path / "pre"), loader="preload", **kw))
     st = train(TrainConfig(out=str(tmp_path / "st"), loader="stream", workers=1, **kw))
