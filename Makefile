@@ -89,7 +89,7 @@ test-slow: $(STAMP) $(STAMP38)
 test38: $(STAMP38)
 	$(VENV38)/bin/python -m pytest -p no:cacheprovider tests/firmware_bridge tests/inference tests/deploy \
 	  tests/faults/test_round2_drive.py tests/faults/test_model_metadata.py tests/faults/test_fuzz_metadata.py \
-	  tests/finetune/test_cli_without_torch.py tests/finetune/test_progress.py \
+	  tests/finetune/test_cli_without_torch.py tests/finetune/test_progress.py tests/finetune/test_select.py \
 	  -m "not needs_torch and not slow" $(PYTEST_ARGS)
 
 test-fast: $(STAMP)
