@@ -16,7 +16,7 @@ from typing import List
 
 import numpy as np
 
-from finetune.selector import _thumb
+from finetune.selector import thumbnail
 from inference.recording import RunReader, find_runs
 
 LAGS_S = (0.1, 0.3, 0.5, 1.0, 3.0)
@@ -34,7 +34,7 @@ def main(argv: List[str] = None) -> int:
         cam = r.meta.get("camera") or {}
         crop = (int(cam.get("crop_top", 0) or 0), int(cam.get("crop_bottom", 0) or 0))
         rows = r.rows
-        th = np.stack([_thumb(r.frame_path(x.frame), crop) for x in rows]).astype(np.int16)  # (N, 72)
+        th = np.stack([thumbnail(r.frame_path(x.frame), crop) for x in rows]).astype(np.int16)  # (N, 72)
         runs.append((run, rows, th, float(cam.get("fps") or 10.0), r.meta.get("weather")))
     def mad(a, b):  # the thumbnail difference, and the 64-bit dHash distance of the same pair
         ga, gb = a.reshape(8, 9), b.reshape(8, 9)

@@ -90,7 +90,9 @@ class Candidates:
     unusable: int = 0  # frames whose image is missing or does not decode
 
 
-def _thumb(path: Path, crop: Tuple[int, int]) -> Optional[np.ndarray]:
+def thumbnail(path: Path, crop: Tuple[int, int]) -> Optional[np.ndarray]:
+    """(THUMB_H * THUMB_W,) uint8: the frame's grey 9x8 thumbnail of its camera crop (what the model sees),
+    or None when the image does not read."""
     try:
         grey = read_image(path, cv2.IMREAD_GRAYSCALE)
     except ImageRefused:
@@ -140,7 +142,7 @@ def scan(paths: Sequence[str], include_policy: bool = False, window_s: float = T
         k = len(kept_runs)
         got_any = False
         for i, row in enumerate(rows):
-            th = _thumb(reader.frame_path(row.frame), crop)
+            th = thumbnail(reader.frame_path(row.frame), crop)
             if th is None:
                 unusable += 1
                 continue
