@@ -4,7 +4,9 @@ Role: measure a policy the way Codevilla et al. (2017) / the source thesis (sect
 episodes from a start to a goal, given turn commands by a topological planner; tasks ``straight``,
 ``one_turn``, ``navigation`` and ``navigation_dynamic`` (with other cars driving their lanes, which stop behind the truck and
 yield to it: ``sitl.traffic``), and in the ``follow`` suite ``navigation_follow`` (navigation_dynamic's traffic plus a
-slower lead car on the truck's own route 10-20 m ahead of its start: catch up, then follow it); success =
+slower lead car on the truck's own route 10-20 m ahead of its start: catch up, then follow it), and in the
+``road_users`` suite (``corl2017_road_users`` = corl2017's four tasks, then these) ``follow_car``, ``stopped_car``
+and ``person_crossing`` (one road user on the route, ``sitl.traffic.road_user_situation``); success =
 the goal reached within the time limit without leaving the road (or hitting a car: without contact
 physics a collision ends the episode). Per task / town / weather success table (markdown and JSON) with off-road and timeout counts,
 and the real-time factor (simulated seconds per wall second).
@@ -52,8 +54,8 @@ from sitl.params import default_parm_file
 from sitl.stats import fmt_rate, wilson
 
 # The tasks live in sitl.tasks (below sitl.world and sitl.towngen); their names stay importable from here.
-from sitl.tasks import _PAIR_ATTEMPTS, SUITES, TASK_LENGTH_M, Task, _turns, make_tasks  # noqa: F401
-from sitl.traffic import Traffic, add_lead_car
+from sitl.tasks import _PAIR_ATTEMPTS, ROAD_USER_TASKS, SUITES, TASK_LENGTH_M, Task, _turns, make_tasks  # noqa: F401
+from sitl.traffic import Traffic, add_lead_car, road_user_situation
 from sitl.vehicle import BicycleModel, VehicleParams
 
 log = logging.getLogger(__name__)
@@ -134,6 +136,10 @@ class EpisodeResult:
     expert_mean_speed_mps: Optional[float] = None  # expert's route progress / time
     mean_speed_mps: float = 0.0  # the policy's route progress / sim_s
     pace: Optional[float] = None  # expert_time_s / sim_s, for a successful episode the expert also finished
+    # The road_users tasks' stopped car or person (sitl.traffic.Traffic.encounters): "stopped" (the truck met
+    # it and stood still for it, no collision), "passed" (met, no collision, never stood still: the person was
+    # across before it got there), "collision", "not met" (the episode ended before); "" = no such road user.
+    encounter: str = ""
 
 
 def time_limit_for(route_length_m: float, reference: Optional[ReferenceRun]) -> float:
@@ -157,7 +163,11 @@ def episode_traffic(town, task: Task, route, seed: int, cars: int = TRAFFIC_CARS
     copy of exactly the policy's traffic. In navigation_follow the cars also wait for the truck coming the
     other way across their path (``Traffic(yield_oncoming=True)``: without it the expert, the reference,
     collides where a car goes on through a junction the truck turns left across); navigation_dynamic's
-    cars behave as they did for its runs of record."""
+    cars behave as they did for its runs of record. The road_users tasks get their one road user
+    (``sitl.traffic.road_user_situation``)."""
+    if task.name in ROAD_USER_TASKS:  # one road user on the route and nothing else (sitl.traffic)
+        return road_user_situation(town, task.name, route,
+                                   random.Random("road_users/%s/%s/%s/%d" % (task.name, task.start, task.goal, seed)))
     if task.name not in ("navigation_dynamic", "navigation_follow"):
         return None
     rng = random.Random("traffic/%s/%s/%d" % (task.start, task.goal, seed))
@@ -166,6 +176,18 @@ def episode_traffic(town, task: Task, route, seed: int, cars: int = TRAFFIC_CARS
     if follow:
         add_lead_car(traffic, route, rng, ahead_m=FOLLOW_LEAD_AHEAD_M)
     return traffic
+
+
+def encounter_outcome(traffic: Optional[Traffic], outcome: str) -> str:
+    """EpisodeResult.encounter: what became of the episode's stopped car or person ("" if it has none)."""
+    users = traffic.encounters() if traffic is not None else []
+    if not users:
+        return ""
+    if outcome == "collision":
+        return "collision"
+    if not all(u["met"] for u in users):
+        return "not met"
+    return "stopped" if all(u["truck_stopped"] for u in users) else "passed"
 
 
 def expert_reference(town, task: Task, route, cfg: VehicleConfig, seed: int,
@@ -369,7 +391,7 @@ class LockstepEpisode:
             if abs(lateral) > self.town.lane_width_m / 2.0 and not self.town.on_road(st.x_m, st.y_m):
                 outcome = "offroad"
                 break
-            if self.traffic is not None and self.traffic.nearest_m(st.x_m, st.y_m) < COLLISION_M:
+            if self.traffic is not None and self.traffic.collision((st.x_m, st.y_m, st.yaw_rad), COLLISION_M):
                 outcome = "collision"  # no contact physics here: a collision ends the episode as a failure
                 break
             if self.loop.stop_reason:
@@ -393,7 +415,7 @@ class LockstepEpisode:
                              expert_mean_speed_mps=ref.mean_speed_mps if ref else None,
                              mean_speed_mps=round(s_hint / sim_s, 3) if sim_s > 0 else 0.0,
                              pace=round(ref.time_s / sim_s, 3) if ref_ok and outcome == "success" and sim_s > 0
-                             else None)
+                             else None, encounter=encounter_outcome(self.traffic, outcome))
 
     def _trace(self, r, st) -> None:
         tr = self.trace
@@ -464,6 +486,10 @@ class BenchReport:
                          "expert_mean_speed_mps": _mean([e.expert_mean_speed_mps for e in eps]),
                          "expert_success": sum(e.expert_outcome == "success" for e in eps),
                          "expert_collision": sum(e.expert_outcome == "collision" for e in eps)})
+            if any(e.encounter for e in eps):  # a stopped car or a person: was it met, and stopped for?
+                rows[-1].update({"road_user_met": sum(e.encounter not in ("", "not met") for e in eps),
+                                 "road_user_stopped_for": sum(e.encounter == "stopped" for e in eps),
+                                 "road_user_collision": sum(e.encounter == "collision" for e in eps)})
         return rows
 
     def realtime_factor(self) -> float:
@@ -555,6 +581,17 @@ class BenchReport:
                 r["task"], r["town"], r["weather"], r["episodes"], r["success"], fmt_rate(r["success"], r["episodes"]),
                 _fmt(r["pace"], "%.2f"), _fmt(r["mean_speed_mps"], "%.2f"), _fmt(r["expert_mean_speed_mps"], "%.2f"),
                 r["offroad"], r["collision"], r["timeout"], r["stopped"], r["expert_collision"]))
+        users = [r for r in self.table() if "road_user_met" in r]
+        if users:
+            lines += ["", "Road users (stopped car, person crossing): met = the truck came within 3 m of the stopped "
+                      "car / the person stepped out in front of it; stopped for = it then stood still and touched "
+                      "nothing; a success needs the goal too, within the time limit", "",
+                      "| task | town | weather | episodes | met | stopped for | collision | success |",
+                      "|---|---|---|---|---|---|---|---|"]
+            for r in users:
+                lines.append("| %s | %s | %s | %d | %d | %d | %d | %d |" % (
+                    r["task"], r["town"], r["weather"], r["episodes"], r["road_user_met"], r["road_user_stopped_for"],
+                    r["road_user_collision"], r["success"]))
         return "\n".join(lines) + "\n"
 
     def write(self, out_dir: Path) -> Tuple[Path, Path]:

@@ -119,8 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="closed-loop CoRL 2017 benchmark of a model (lockstep, simulated clock)")
     b.add_argument("--model", required=True, help="exported ONNX policy")
     b.add_argument("--suite", default="corl2017",
-                   help="corl2017 (straight, one_turn, navigation, navigation_dynamic) or follow (navigation_follow: "
-                        "behind a slower lead car); default %(default)s")
+                   help="corl2017 (straight, one_turn, navigation, navigation_dynamic), follow (navigation_follow: "
+                        "behind a slower lead car), road_users (follow_car, stopped_car, person_crossing: one road "
+                        "user on the route) or corl2017_road_users (corl2017's episodes, then road_users'); "
+                        "default %(default)s")
     b.add_argument("--towns", default="town1", help="comma list of towns (names, gen:SEED, .json); default %(default)s")
     b.add_argument("--weathers", default="train", help="comma list, or train / test / all; default %(default)s")
     b.add_argument("--tasks", default="", help="comma list of the suite's tasks to run; default all")

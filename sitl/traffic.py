@@ -42,6 +42,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 from firmware_bridge.errors import UserError
+from sitl.tasks import ROAD_USER_TASKS
 from sitl.world import LANE_WIDTH_M
 
 # Cruise speeds: a light town at the ego's pace (the expert cruises 1.2-2.5 m/s).
@@ -523,7 +524,6 @@ class Traffic:
 # truck's with that road user, never a random car's). The road user is this far along the route from its start
 # (drawn), so the truck is at cruise when it meets it, and the encounter ends well before the goal.
 ROAD_USER_AHEAD_M = (10.0, 20.0)
-ROAD_USER_TASKS = ("follow_car", "stopped_car", "person_crossing")
 
 
 def road_user_situation(town, task: str, route, rng: random.Random) -> "Traffic":

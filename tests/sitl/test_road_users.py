@@ -253,3 +253,61 @@ def test_heading_of_a_crossing_is_across_the_route(towns):
         _, _, h = route.pose_at(p.s_cross_m)
         assert abs(math.cos(p.heading_rad - h)) < 1e-6
         assert 6.0 <= p.s_cross_m <= route.length_m - 6.0 or p.s_cross_m == pytest.approx(0.5 * route.length_m)
+
+
+# --------------------------------------------------------------------------- the benchmark's tasks
+
+
+def test_corl2017_road_users_is_corl2017_then_the_road_users(towns):
+    from sitl.bench import SUITES, TASK_LENGTH_M, plan_episodes
+
+    for name in ("town1", "gen:7"):
+        town = towns[name]
+        plain = make_tasks(town, "corl2017", 3, 0)
+        both = make_tasks(town, "corl2017_road_users", 3, 0)
+        assert both[:len(plain)] == plain  # the plain suite's episodes, unchanged
+        assert both[len(plain):] == make_tasks(town, "road_users", 3, 0)
+        users = both[len(plain):]
+        assert [t.name for t in users] == [n for n in SUITES["road_users"] for _ in range(3)]
+        for t in users:
+            lo, hi = TASK_LENGTH_M[t.name]
+            assert lo <= t.length_m <= hi and any(c in ("LEFT", "RIGHT") for c in t.commands)
+    plan = plan_episodes(["town1"], ["clear_noon"], "corl2017_road_users", 2, 0)
+    assert [e.seed for e in plan[:8]] == [e.seed for e in plan_episodes(["town1"], ["clear_noon"], "corl2017", 2, 0)]
+
+
+def test_bench_episodes_of_the_road_users_tasks(towns):
+    from inference.config import load_vehicle_config
+    from sitl.bench import encounter_outcome, episode_traffic, expert_reference
+
+    cfg = load_vehicle_config("sim", ['policy.providers=["CPUExecutionProvider"]'])
+    town = towns["town1"]
+    for task in make_tasks(town, "road_users", 1, 0):
+        route = town.route(task.start, task.goal, cfg.route)
+        a, b = episode_traffic(town, task, route, 3), episode_traffic(town, task, route, 3)
+        assert a is not None and [c.pose() for c in a.cars] == [c.pose() for c in b.cars]
+        assert [p.pose() for p in a.people] == [p.pose() for p in b.people]
+        assert len(a.cars) + len(a.people) == 1  # the one road user and nothing else
+        ref = expert_reference(town, task, route, cfg, 3)
+        assert ref.outcome == "success", (task, ref)
+        assert encounter_outcome(a, "timeout") == ("" if task.name == "follow_car" else "not met")
+    assert encounter_outcome(None, "success") == ""
+
+
+def test_bench_report_has_a_road_users_table():
+    from sitl.bench import BenchReport, EpisodeResult
+
+    def ep(task, outcome, encounter):
+        return EpisodeResult(task=task, town="town1", weather="clear_noon", start="A", goal="B", outcome=outcome,
+                             success=outcome == "success", sim_s=10.0, wall_s=1.0, time_limit_s=30.0,
+                             route_length_m=20.0, progress_m=20.0, steps=200, engaged_steps=200, encounter=encounter)
+
+    rep = BenchReport(model="m.onnx", suite="road_users",
+                      episodes=[ep("stopped_car", "success", "stopped"), ep("stopped_car", "collision", "collision"),
+                                ep("stopped_car", "timeout", "not met"), ep("follow_car", "success", "")])
+    rows = {r["task"]: r for r in rep.table()}
+    assert (rows["stopped_car"]["road_user_met"], rows["stopped_car"]["road_user_stopped_for"],
+            rows["stopped_car"]["road_user_collision"]) == (2, 1, 1)
+    assert "road_user_met" not in rows["follow_car"]
+    md = rep.to_markdown()
+    assert "| stopped_car | town1 | clear_noon | 3 | 2 | 1 | 1 | 1 |" in md
