@@ -20,7 +20,6 @@ from firmware_bridge.link import VehicleLink
 from firmware_bridge.signing import enable_signing
 from firmware_bridge.transport import memory_pair
 
-
 # What VehicleLink.connect reads from an ArduPilot autopilot, at ArduPilot Rover's defaults.
 ARDUPILOT_CONNECT_PARAMS = {"SYSID_MYGCS": 255.0, "RC7_MIN": 1100.0, "RC7_MAX": 1900.0, "RC1_REVERSED": 0.0,
                             "RC3_REVERSED": 0.0}
@@ -247,13 +246,17 @@ class FakeAutopilot:
 
 
 class Rig:
-    def __init__(self, link_kw=None, peer_kw=None, channels=None, link_key=None):
+    """The link and a FakeAutopilot in lockstep on a fake clock; ``realtime``: both on the monotonic clock, the
+    autopilot in its own thread (``ap.start``), the link waiting without stepping it."""
+
+    def __init__(self, link_kw=None, peer_kw=None, channels=None, link_key=None, realtime=False):
         self.clock = FakeClock()
         self.a, self.b = memory_pair()
-        self.ap = FakeAutopilot(self.b, clock=self.clock, **(peer_kw or {}))
+        clock = time.monotonic_ns if realtime else self.clock
+        self.ap = FakeAutopilot(self.b, clock=clock, **(peer_kw or {}))
         cfg = LinkConfig(connection="memory", **(link_kw or {}))
-        self.link = VehicleLink(cfg, channels or ChannelConfig(), transport=self.a, clock=self.clock,
-                                on_wait=self._on_wait)
+        self.link = VehicleLink(cfg, channels or ChannelConfig(), transport=self.a, clock=clock,
+                                on_wait=None if realtime else self._on_wait)
 
     def _on_wait(self):
         self.clock.advance(0.002)

@@ -136,10 +136,7 @@ def test_truncated_and_corrupted_stream_keeps_telemetry_flowing():
 
 
 def test_receive_thread_survives_garbage_in_real_time():
-    r = Rig()
-    r.link._clock = time.monotonic_ns  # real time: the thread runs on its own
-    r.ap.clock = time.monotonic_ns
-    r.link._on_wait = None
+    r = Rig(realtime=True)  # real time: the thread runs on its own
     r.ap.start(max_s=10)
     try:
         r.link.start()
@@ -157,8 +154,12 @@ def test_receive_thread_survives_garbage_in_real_time():
         t.start()
         t.join(2.0)
         stop.set()
-        time.sleep(0.2)
-        assert r.link._thread.is_alive()
+        # The thread still receives: nobody else reads, and new heartbeats keep arriving (1 Hz).
+        hb0 = r.link.telemetry().heartbeat_t_ns
+        deadline = time.monotonic() + 3.0
+        while r.link.telemetry().heartbeat_t_ns == hb0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert r.link.telemetry().heartbeat_t_ns > hb0
         assert r.link.telemetry().link_alive
         assert r.link.stats().bad_frames > 0
     finally:
@@ -236,9 +237,7 @@ def test_udp_end_to_end(side):
 
 
 def test_poll_is_a_noop_while_the_thread_reads():
-    r = Rig()
-    r.link._clock = r.ap.clock = time.monotonic_ns
-    r.link._on_wait = None
+    r = Rig(realtime=True)
     r.ap.start(max_s=5)
     try:
         r.link.start()
