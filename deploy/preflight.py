@@ -440,7 +440,9 @@ def check_realtime(cfg: VehicleConfig, enter: Optional[Callable[[int], Any]] = N
     if prio <= 0:
         return CheckResult("realtime", SKIP, "loop.realtime_priority = 0: normal scheduling")
     if enter is None:
-        from inference.realtime import enter_realtime as enter
+        from inference.realtime import enter_realtime
+
+        enter = enter_realtime
     sched = enter(prio)
     try:
         if sched.active:

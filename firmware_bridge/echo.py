@@ -22,7 +22,7 @@ MOT_THR_MAX clamps it.
 import math
 from collections import deque
 from dataclasses import dataclass, replace
-from typing import Callable, Deque, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Deque, Dict, List, Optional, Sequence, Tuple
 
 from firmware_bridge.config import ServoChannel
 from firmware_bridge.pwm import value_to_pwm
@@ -98,10 +98,16 @@ def read_chain(read_param: Callable[[str], Optional[float]], axis: str,
             values[fld] = float(v)
     if missing:
         return None, missing
-    for fld in ("rc_reversed", "servo_reversed"):
-        values[fld] = bool(int(round(values[fld])))
-    values["servo_function"] = int(round(values["servo_function"]))
-    return AxisChain(axis=axis, rc_channel=channel, **values), []
+    default = AxisChain(axis=axis, rc_channel=channel)  # the throttle-only fields of a steering chain
+    return AxisChain(
+        axis=axis, rc_channel=channel, rc_min=values["rc_min"], rc_trim=values["rc_trim"], rc_max=values["rc_max"],
+        rc_dz=values["rc_dz"], rc_reversed=bool(int(round(values["rc_reversed"]))),
+        servo_function=int(round(values["servo_function"])), servo_min=values["servo_min"],
+        servo_trim=values["servo_trim"], servo_max=values["servo_max"],
+        servo_reversed=bool(int(round(values["servo_reversed"]))),
+        thr_min_pct=values.get("thr_min_pct", default.thr_min_pct),
+        thr_max_pct=values.get("thr_max_pct", default.thr_max_pct),
+        slew_pct_per_s=values.get("slew_pct_per_s", default.slew_pct_per_s)), []
 
 
 def ideal_chain(axis: str, sent: ServoChannel) -> AxisChain:
@@ -262,7 +268,8 @@ def _explain(c: AxisChain, ideal: AxisChain, sent: ServoChannel, values: Sequenc
     for f in fields:
         if getattr(c, f) == getattr(ideal, f) or (f == "thr_max_pct" and c.thr_max_pct >= 100.0):
             continue
-        fixed = replace(c, **{f: getattr(ideal, f) if f != "thr_max_pct" else 100.0})
+        change: Dict[str, Any] = {f: getattr(ideal, f) if f != "thr_max_pct" else 100.0}  # f names a field
+        fixed = replace(c, **change)
         shown = "%s=%s" % (names[f], _fmt(float(getattr(c, f))))
         if not bad(fixed):
             fixes.append(shown)

@@ -63,14 +63,14 @@ def read_qgc_wpl_lines(path: Union[str, Path]) -> List[Tuple[int, MissionItem]]:
             if i in _INT_FIELDS:
                 if v != int(v) or v < 0:
                     raise UserError(f"{p}:{lineno}: {_FIELDS[i]} {raw!r} must be a non-negative integer")
-                v = int(v)
             vals.append(v)
         lat, lon = vals[8], vals[9]
         if not -90.0 <= lat <= 90.0 or not -180.0 <= lon <= 180.0:
             raise UserError(f"{p}:{lineno}: latitude/longitude {lat}, {lon} out of range (degrees expected)")
         rows.append((lineno, MissionItem(
-            seq=vals[0], current=vals[1], frame=vals[2], command=vals[3], param1=vals[4], param2=vals[5],
-            param3=vals[6], param4=vals[7], lat_deg=lat, lon_deg=lon, alt_m=vals[10], autocontinue=vals[11],
+            seq=int(vals[0]), current=int(vals[1]), frame=int(vals[2]), command=int(vals[3]), param1=vals[4],
+            param2=vals[5], param3=vals[6], param4=vals[7], lat_deg=lat, lon_deg=lon, alt_m=vals[10],
+            autocontinue=int(vals[11]),
         )))
     for expected, (_, it) in enumerate(rows):
         if it.seq != expected:

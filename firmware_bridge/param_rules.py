@@ -37,11 +37,17 @@ class CheckResult:
 
 
 class BridgeConfig(Protocol):
-    """The parts of a vehicle config the rules read (``inference.config.VehicleConfig`` has them)."""
+    """The parts of a vehicle config the rules read (``inference.config.VehicleConfig`` has them), read-only
+    (a frozen dataclass satisfies it)."""
 
-    link: LinkConfig
-    channels: ChannelConfig
-    limits: LimitsConfig
+    @property
+    def link(self) -> LinkConfig: ...
+
+    @property
+    def channels(self) -> ChannelConfig: ...
+
+    @property
+    def limits(self) -> LimitsConfig: ...
 
 
 @dataclass(frozen=True)

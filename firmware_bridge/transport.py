@@ -220,13 +220,13 @@ class TcpTransport(Transport):
                     ready, _, _ = select.select([self._server], [], [], max(0.0, timeout_s))
                     if not ready:
                         return b""
-                    conn, addr = self._server.accept()
+                    accepted, addr = self._server.accept()
                 except (BlockingIOError, InterruptedError, OSError):
                     return b""
-                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                conn.setblocking(False)
+                accepted.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                accepted.setblocking(False)
                 with self._lock:
-                    self._conn = conn
+                    self._conn = accepted
                 log.info("%s: client %s:%d connected", self.name, addr[0], addr[1])
             elif time.monotonic() < self._next_retry or not self._connect():
                 time.sleep(max(0.0, min(deadline - time.monotonic(), 0.05)))

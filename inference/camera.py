@@ -32,7 +32,7 @@ import urllib.error
 import urllib.parse
 import urllib.request
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Protocol, Tuple
 
 import cv2
 import numpy as np
@@ -50,6 +50,17 @@ Captured = Tuple[np.ndarray, int, Optional[bytes]]
 log = logging.getLogger(__name__)
 
 Clock = Callable[[], int]
+MjpegPart = Tuple[Dict[str, str], bytes]  # (part headers, lower-cased names; the part's bytes)
+
+
+class _Body(Protocol):
+    """What MjpegSource reads an HTTP response through (urllib's response, a test's stand-in)."""
+
+    def readline(self, limit: int = -1) -> bytes: ...
+
+    def read(self, amt: int = -1) -> bytes: ...
+
+    def close(self) -> None: ...
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".mjpg", ".mjpeg", ".webm", ".m4v", ".mpg", ".mpeg")
 # Reopen backoff: quick first retry (a USB camera re-enumerates in ~0.5 s), then every 0.5 s: one open
@@ -263,7 +274,7 @@ class _Pacer:
 
     def __init__(self, rate_hz: float, stop: threading.Event) -> None:
         self.period_s = 1.0 / rate_hz
-        self._next = None
+        self._next: Optional[float] = None
         self._stop = stop
 
     def wait(self) -> None:
@@ -273,7 +284,7 @@ class _Pacer:
         delay = self._next - now
         if delay > 0:
             self._stop.wait(delay)
-        self._next += self.period_s
+        self._next = self._next + self.period_s
 
 
 class OpenCVSource(CameraSource):
@@ -487,10 +498,10 @@ class MjpegSource(CameraSource):
     def __init__(self, uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns,
                  prepare: Optional[PrepareHook] = None) -> None:
         super().__init__(uri, cfg, clock, prepare)
-        self._resp = None
+        self._resp: Optional[_Body] = None
         self._marker = b""
         self._at_part = False  # the boundary line of the next part was already consumed
-        self._pending: Optional[Tuple[Dict[str, str], bytes]] = None  # a part read by _open's sniffing
+        self._pending: Optional[MjpegPart] = None  # a part read by _open's sniffing
         self.bad_parts = 0
         self._warned_refused = False
 
@@ -513,16 +524,16 @@ class MjpegSource(CameraSource):
         # Declared otherwise (ffmpeg's mpjpeg muxer over its own HTTP server says application/octet-stream,
         # with no boundary): the body decides. A boundary line followed by a JPEG part is an MJPEG stream.
         try:
-            self._sniff(ctype)
+            self._sniff(resp, ctype)
         except BaseException:
             self._resp = None
             resp.close()
             raise
 
-    def _sniff(self, ctype: str) -> None:
+    def _sniff(self, resp: _Body, ctype: str) -> None:
         first = b""
         for _ in range(8):  # blank lines before the first boundary
-            first = self._resp.readline(256)
+            first = resp.readline(256)
             if not first or first.strip():
                 break
         token = first.strip()
@@ -570,31 +581,17 @@ class MjpegSource(CameraSource):
         t = self._clock() - int((time.time() - wall_s) * 1e9)
         return t if t > 0 else 0
 
-    def _read_part(self) -> Optional[Tuple[Dict[str, str], bytes]]:
+    def _read_part(self) -> Optional[MjpegPart]:
+        """The next part, or None at the end of the stream; OSError on a stream that breaks the format."""
         resp = self._resp
         if resp is None:
             return None
-        if not self._at_part:
-            for _ in range(1000):  # preamble / blank lines before the boundary
-                line = resp.readline(65536)
-                if not line:
-                    return None
-                if line.strip().startswith(self._marker):
-                    break
-            else:
-                raise OSError(f"no multipart boundary {self._marker!r} in the stream")
+        if not self._at_part and not self._skip_to_boundary(resp):
+            return None
         self._at_part = False
-        headers: Dict[str, str] = {}
-        for _ in range(100):
-            line = resp.readline(65536)
-            if not line:
-                return None
-            text = line.decode("latin-1").strip()
-            if not text:
-                break
-            if ":" in text:
-                k, v = text.split(":", 1)
-                headers[k.strip().lower()] = v.strip()
+        headers = _part_headers(resp)
+        if headers is None:
+            return None
         length = headers.get("content-length")
         if length is not None and length.isdigit():
             if int(length) > MAX_FILE_BYTES:
@@ -602,7 +599,22 @@ class MjpegSource(CameraSource):
                               "any image this reads may have")
             data = _read_exact(resp, int(length))
             return (headers, data) if data is not None else None
-        # No length: everything up to the next boundary line is the JPEG.
+        data = self._read_to_boundary(resp)
+        return (headers, data) if data is not None else None
+
+    def _skip_to_boundary(self, resp: _Body) -> bool:
+        """Past the next boundary line (preamble and blank lines before it); False at the end of the stream."""
+        for _ in range(1000):
+            line = resp.readline(65536)
+            if not line:
+                return False
+            if line.strip().startswith(self._marker):
+                return True
+        raise OSError(f"no multipart boundary {self._marker!r} in the stream")
+
+    def _read_to_boundary(self, resp: _Body) -> Optional[bytes]:
+        """A part without a Content-Length: everything up to the next boundary line is the JPEG (None at the
+        end of the stream)."""
         chunks = []
         size = 0
         while True:
@@ -621,7 +633,7 @@ class MjpegSource(CameraSource):
             data = data[:-2]
         elif data.endswith(b"\n"):
             data = data[:-1]
-        return headers, data
+        return data
 
     def _release(self) -> None:
         resp, self._resp = self._resp, None
@@ -643,7 +655,23 @@ def _what_is(head: bytes) -> str:
     return f"data starting {head[:12]!r}"
 
 
-def _read_exact(resp, n: int) -> Optional[bytes]:
+def _part_headers(resp: _Body) -> Optional[Dict[str, str]]:
+    """A part's header lines up to the blank line, names lower-cased; None at the end of the stream."""
+    headers: Dict[str, str] = {}
+    for _ in range(100):
+        line = resp.readline(65536)
+        if not line:
+            return None
+        text = line.decode("latin-1").strip()
+        if not text:
+            break
+        if ":" in text:
+            k, v = text.split(":", 1)
+            headers[k.strip().lower()] = v.strip()
+    return headers
+
+
+def _read_exact(resp: _Body, n: int) -> Optional[bytes]:
     buf = bytearray()
     while len(buf) < n:
         chunk = resp.read(n - len(buf))
@@ -669,27 +697,40 @@ def open_camera(uri: str, cfg: CameraConfig, clock: Clock = time.monotonic_ns,
         raise UserError("camera source is empty: give --camera (0, /dev/video0, file.mp4, DIR, gst:..., http://..., "
                         "rtsp://...)")
     if text.startswith("gst:"):
-        pipeline = text[4:].strip()
-        if not has_gstreamer():
-            raise UserError(f"camera {text[:60]}: this OpenCV build has no GStreamer support: install JetPack's "
-                            "python3-opencv (built with GStreamer) or use a V4L2 camera (--camera 0)")
-        if "appsink" not in pipeline:
-            # Newest frame only: the appsink drops instead of queueing behind a slow consumer.
-            pipeline += " ! videoconvert ! video/x-raw,format=BGR ! appsink drop=true max-buffers=1 sync=false"
-        return OpenCVSource(text, pipeline, cv2.CAP_GSTREAMER, cfg, clock, prepare=prepare)
+        return _gstreamer_source(text, cfg, clock, prepare)
     if text.startswith(("http://", "https://")):
         return MjpegSource(text, cfg, clock, prepare)
     if text.lower().startswith("rtsp://"):
-        shown = _redacted(text)
-        if not has_ffmpeg():
-            raise UserError(f"camera {shown}: this OpenCV build has no FFmpeg backend for RTSP: install "
-                            "opencv-python-headless (deploy/jetson/requirements.txt) or give gst:rtspsrc location=...")
-        if not hasattr(cv2, "CAP_PROP_READ_TIMEOUT_MSEC"):
-            raise UserError(f"camera {shown}: OpenCV {cv2.__version__} cannot time out a stalled RTSP read "
-                            "(4.5.2 and later can): install opencv-python-headless (deploy/jetson/requirements.txt)")
-        return RtspSource(text, cfg, clock, prepare)
+        return _rtsp_source(text, cfg, clock, prepare)
     if text.isdigit():
         return OpenCVSource(text, int(text), cv2.CAP_V4L2, cfg, clock, prepare=prepare)
+    return _local_source(text, cfg, clock, prepare)
+
+
+def _gstreamer_source(text: str, cfg: CameraConfig, clock: Clock, prepare: Optional[PrepareHook]) -> CameraSource:
+    pipeline = text[4:].strip()
+    if not has_gstreamer():
+        raise UserError(f"camera {text[:60]}: this OpenCV build has no GStreamer support: install JetPack's "
+                        "python3-opencv (built with GStreamer) or use a V4L2 camera (--camera 0)")
+    if "appsink" not in pipeline:
+        # Newest frame only: the appsink drops instead of queueing behind a slow consumer.
+        pipeline += " ! videoconvert ! video/x-raw,format=BGR ! appsink drop=true max-buffers=1 sync=false"
+    return OpenCVSource(text, pipeline, cv2.CAP_GSTREAMER, cfg, clock, prepare=prepare)
+
+
+def _rtsp_source(text: str, cfg: CameraConfig, clock: Clock, prepare: Optional[PrepareHook]) -> CameraSource:
+    shown = _redacted(text)
+    if not has_ffmpeg():
+        raise UserError(f"camera {shown}: this OpenCV build has no FFmpeg backend for RTSP: install "
+                        "opencv-python-headless (deploy/jetson/requirements.txt) or give gst:rtspsrc location=...")
+    if not hasattr(cv2, "CAP_PROP_READ_TIMEOUT_MSEC"):  # the OpenCV build's version, not a part's abilities
+        raise UserError(f"camera {shown}: OpenCV {cv2.__version__} cannot time out a stalled RTSP read "
+                        "(4.5.2 and later can): install opencv-python-headless (deploy/jetson/requirements.txt)")
+    return RtspSource(text, cfg, clock, prepare)
+
+
+def _local_source(text: str, cfg: CameraConfig, clock: Clock, prepare: Optional[PrepareHook]) -> CameraSource:
+    """A device node, a folder of images or a video file."""
     p = Path(text).expanduser()
     if text.startswith("/dev/"):
         if not p.exists():

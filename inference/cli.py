@@ -16,11 +16,19 @@ import logging
 import signal
 import sys
 from pathlib import Path
-from typing import Any, List, Optional
+from typing import TYPE_CHECKING, Any, Dict, List, Optional
 
 from inference.cliutil import add_config_args, run_cli, setup_logging
 from inference.config import VehicleConfig, load_vehicle_config, to_dict
 from inference.errors import UserError
+
+if TYPE_CHECKING:
+    from firmware_bridge.link import VehicleLink
+    from inference.camera import CameraSource
+    from inference.drive import DriveLoop, RunSummary
+    from inference.interfaces import CommandSource, ControlLink, DrivePolicy, MissionSource
+    from inference.recording import RunWriter
+    from inference.web import LiveView
 
 log = logging.getLogger("drive")
 
@@ -82,7 +90,8 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
     return dataclasses.replace(cfg, camera=cam, link=link, loop=loop)
 
 
-def _route_source(args: argparse.Namespace, cfg: VehicleConfig, link: Any, policy: Any):
+def _route_source(args: argparse.Namespace, cfg: VehicleConfig, link: Optional["MissionSource"],
+                  policy: Optional["DrivePolicy"]) -> Optional["CommandSource"]:
     if args.route and args.command:
         raise UserError("give --route or --command, not both")
     if args.command:
@@ -98,7 +107,7 @@ def _route_source(args: argparse.Namespace, cfg: VehicleConfig, link: Any, polic
         if spec.strip().lower() == "autopilot" and args.dry_run:
             raise UserError("route.source = autopilot needs the vehicle link, not --dry-run: give --route FILE "
                             "or --command FOLLOW")
-        return load_route_source(spec, None if args.dry_run else link, cfg.route)
+        return load_route_source(spec, link, cfg.route)  # link: None with --dry-run
     if policy is not None:
         raise UserError("the policy needs a high-level command: give --route autopilot|FILE or --command FOLLOW "
                         "(or set route.source in the vehicle config)")
@@ -156,64 +165,86 @@ def drive(args: argparse.Namespace, cfg: VehicleConfig) -> int:
         sched.restore()
 
 
+@dataclasses.dataclass
+class _Opened:
+    """What a drive opened, closed by ``close`` whatever happened (the loop, once made, closes its observers
+    and the recording)."""
+
+    camera: "CameraSource"
+    vehicle: Optional["VehicleLink"]  # None with --dry-run
+    observers: List[Any] = dataclasses.field(default_factory=list)
+    recorder: Optional["RunWriter"] = None
+    loop: Optional["DriveLoop"] = None
+    view: Optional["LiveView"] = None
+    old_handlers: Dict[int, Any] = dataclasses.field(default_factory=dict)
+
+    def stop_on_signals(self) -> None:
+        """SIGINT/SIGTERM end the loop after its step (the channels are released by ``close``)."""
+        loop = self.loop
+        assert loop is not None
+
+        def on_signal(signum: int, _frame: Any) -> None:
+            loop.stop(f"signal {signal.Signals(signum).name}")
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.old_handlers[sig] = signal.signal(sig, on_signal)
+
+    def close(self, disarm: bool) -> None:
+        for sig, h in self.old_handlers.items():
+            signal.signal(sig, h)
+        if self.view is not None:
+            self.view.close()
+        if self.loop is not None:
+            self.loop.finish()
+        else:
+            for obs in self.observers:
+                obs.close()
+            if self.recorder is not None:
+                self.recorder.close()
+        self.camera.close()
+        if self.vehicle is not None:
+            if disarm:
+                try:
+                    self.vehicle.arm(False)
+                except UserError as exc:
+                    log.warning("disarm on exit failed: %s", exc)
+            self.vehicle.close()
+
+
 def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int:
     from inference.camera import open_camera
     from inference.drive import DriveLoop, DryRunLink, capture_preprocessor
     from inference.policy import Policy
     from inference.realtime import report as report_scheduling
-    from inference.recording import RunWriter
 
     policy = None
     if args.model:
         policy = Policy(args.model, cfg.policy)
         policy.warmup()  # before anything moves: a broken model never reaches the loop
     camera = open_camera(cfg.camera.source, cfg.camera, prepare=capture_preprocessor(policy, cfg))
-
-    link: Any
-    if args.dry_run:
-        link = DryRunLink(cfg, out=sys.stdout)
-    else:
+    vehicle = None
+    if not args.dry_run:
         from firmware_bridge.link import VehicleLink
 
-        link = VehicleLink(cfg.link, cfg.channels, read_only=args.shadow)
-    recorder = None
-    observers: List[Any] = []
-    loop = None
-    view = None
-    old_handlers = {}
+        vehicle = VehicleLink(cfg.link, cfg.channels, read_only=args.shadow)
+    link: ControlLink = vehicle if vehicle is not None else DryRunLink(cfg, out=sys.stdout)
+    opened = _Opened(camera, vehicle)
     try:
-        if not args.dry_run:
-            link.connect(cfg.link.connect_timeout_s)
-            link.start()
-        route = _route_source(args, cfg, link, policy)
+        if vehicle is not None:
+            vehicle.connect(cfg.link.connect_timeout_s)
+            vehicle.start()
+        route = _route_source(args, cfg, vehicle, policy)
         camera.start()
         if args.record:
-            extra = {"model": args.model or "", "route": args.route or args.command or ""}
-            recorder = RunWriter(args.record, camera=to_dict(cfg.camera), vehicle=cfg.name, extra_meta=extra)
-            if not cfg.loop.run_log:
-                # The step log (raw prediction, applied and sent controls) belongs with the frames it explains.
-                step_log = str(recorder.path / "drive.jsonl")
-                cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, run_log=step_log))
-            from inference.replay import ReplayLog
-
-            model_path = str(Path(args.model).expanduser().resolve()) if args.model else ""
-            observers.append(ReplayLog(recorder.path, cfg, model=model_path, route=extra["route"]))
-            if args.shadow:
-                from inference.shadow import ShadowReport
-
-                observers.append(ShadowReport(recorder.path / "shadow", cfg, model=model_path))
+            cfg = _start_recording(args, cfg, opened)
         from inference.web import start_live_view
 
-        view = start_live_view(args.web, cfg, route)
-        loop = DriveLoop(camera, policy, route, link, config=cfg, recorder=recorder,
-                         status=lambda line: print("drive: " + line, file=sys.stderr, flush=True),
-                         observers=observers + ([view] if view is not None else []), shadow=args.shadow)
-
-        def on_signal(signum, _frame):
-            loop.stop(f"signal {signal.Signals(signum).name}")
-
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old_handlers[sig] = signal.signal(sig, on_signal)
+        opened.view = view = start_live_view(args.web, cfg, route)
+        opened.loop = loop = DriveLoop(
+            camera, policy, route, link, config=cfg, recorder=opened.recorder,
+            status=lambda line: print("drive: " + line, file=sys.stderr, flush=True),
+            observers=opened.observers + ([view] if view is not None else []), shadow=args.shadow)
+        opened.stop_on_signals()
         report_scheduling(sched)  # now that everything opened: a failure above is its own one line
         try:
             summary = loop.run(duration_s=args.duration)
@@ -222,34 +253,44 @@ def _drive_loop(args: argparse.Namespace, cfg: VehicleConfig, sched: Any) -> int
         except Exception:  # noqa: BLE001 - step() already sent neutral, released and logged it
             log.critical("drive loop failed (neutral sent, channels released); exiting non-zero")
             return 1
-        report = {"reason": summary.reason, "steps": summary.steps, "overruns": summary.overruns,
-                  "duration_s": round(summary.duration_s, 2), "camera": summary.camera,
-                  "ms": {k: {q: round(v, 3) for q, v in d.items() if q != "n"} for k, d in summary.timings_ms.items()
-                         if d["n"]}}
-        if recorder is not None:
-            report["recorded"] = str(recorder.path)
-        print(json.dumps(report, sort_keys=True), flush=True)
+        print(json.dumps(_summary_report(summary, opened.recorder), sort_keys=True), flush=True)
         return 0
     finally:
-        for sig, h in old_handlers.items():
-            signal.signal(sig, h)
-        if view is not None:
-            view.close()
-        if loop is not None:
-            loop.finish()
-        else:
-            for obs in observers:
-                obs.close()
-            if recorder is not None:
-                recorder.close()
-        camera.close()
-        if not args.dry_run:
-            if cfg.loop.disarm_on_exit:
-                try:
-                    link.arm(False)
-                except UserError as exc:
-                    log.warning("disarm on exit failed: %s", exc)
-            link.close()
+        opened.close(cfg.loop.disarm_on_exit)
+
+
+def _start_recording(args: argparse.Namespace, cfg: VehicleConfig, opened: _Opened) -> VehicleConfig:
+    """``--record DIR``: the run writer, the replay log beside it (and the shadow report with --shadow); the
+    config with the step log in the run when none is configured."""
+    from inference.recording import RunWriter
+    from inference.replay import ReplayLog
+
+    extra = {"model": args.model or "", "route": args.route or args.command or ""}
+    recorder = opened.recorder = RunWriter(args.record, camera=to_dict(cfg.camera), vehicle=cfg.name,
+                                           extra_meta=extra)
+    if not cfg.loop.run_log:
+        # The step log (raw prediction, applied and sent controls) belongs with the frames it explains.
+        step_log = str(recorder.path / "drive.jsonl")
+        cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, run_log=step_log))
+    model_path = str(Path(args.model).expanduser().resolve()) if args.model else ""
+    opened.observers.append(ReplayLog(recorder.path, cfg, model=model_path, route=extra["route"]))
+    if args.shadow:
+        from inference.shadow import ShadowReport
+
+        opened.observers.append(ShadowReport(recorder.path / "shadow", cfg, model=model_path))
+    return cfg
+
+
+def _summary_report(summary: "RunSummary", recorder: Optional["RunWriter"]) -> Dict[str, Any]:
+    """The one JSON line ``drive`` prints at the end."""
+    report: Dict[str, Any] = {
+        "reason": summary.reason, "steps": summary.steps, "overruns": summary.overruns,
+        "duration_s": round(summary.duration_s, 2), "camera": summary.camera,
+        "ms": {k: {q: round(v, 3) for q, v in d.items() if q != "n"} for k, d in summary.timings_ms.items()
+               if d["n"]}}
+    if recorder is not None:
+        report["recorded"] = str(recorder.path)
+    return report
 
 
 def run_on_vehicle(argv: Optional[List[str]] = None) -> int:

@@ -183,7 +183,7 @@ def _describe(tp: Any) -> str:
         args = typing.get_args(tp)
         inner = args[0] if args else Any
         return "a list of %s" % _describe(inner).replace("an ", "").replace("a ", "")
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return "a table [%s]" % tp.__name__
     return str(tp)
 

@@ -254,7 +254,7 @@ class DriveLoop:
         cmd = self.route.command(tel, now) if self.route is not None else None
         stop = bool(cmd is not None and (cmd.stop or cmd.goal_reached))
         ran = False
-        if stop:
+        if stop and cmd is not None:
             pred, requested, reason = self._brake(cmd, reason, now)
         elif self.policy is None:
             pred, requested, reason = None, NEUTRAL, reason or "no model (record only)"
@@ -351,10 +351,10 @@ class DriveLoop:
             self.stop(why)
         return pred, requested, reason or why
 
-    def _drive(self, frame: Frame, new_frame: bool, cmd: Command,
+    def _drive(self, frame: Optional[Frame], new_frame: bool, cmd: Command,
                timings: Dict[str, float]) -> Tuple[Prediction, Controls, str]:
         """Model input, one policy run, post-processing; the reason is "" unless the output is a fault."""
-        assert self.policy is not None
+        assert self.policy is not None and frame is not None  # no frame is a stale one: _hold_reason held
         t = time.perf_counter()
         x, prepare_s = self._model_input(frame, new_frame)
         # Where the capture thread prepared the input, its cost counts here too (it is on the latency path).

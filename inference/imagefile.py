@@ -12,7 +12,7 @@ import os
 import stat
 import struct
 from pathlib import Path
-from typing import Optional, Tuple, Union
+from typing import List, Optional, Tuple, Union
 
 import cv2
 import numpy as np
@@ -103,7 +103,7 @@ def _bmp_size(b: bytes) -> Optional[Tuple[int, int]]:
 
 def _pnm_size(b: bytes) -> Optional[Tuple[int, int]]:
     """P1-P6: magic, then width and height as decimal text, with '#' comments to the end of a line."""
-    values = []
+    values: List[int] = []
     i, n = 2, len(b)
     while len(values) < 2:
         while i < n and (b[i:i + 1].isspace() or b[i] == 0x23):

@@ -106,6 +106,14 @@ class TrainedCamera:
                    crop_top=int(cam.crop_top), crop_bottom=int(cam.crop_bottom))
 
     @classmethod
+    def from_values(cls, values: Mapping[str, Any]) -> "TrainedCamera":
+        """From a mapping with every one of CAMERA_KEYS (checked before), each made its field's type."""
+        v = values
+        return cls(width=int(v["width"]), height=int(v["height"]), hfov_deg=float(v["hfov_deg"]),
+                   mount_height_m=float(v["mount_height_m"]), pitch_deg=float(v["pitch_deg"]),
+                   crop_top=int(v["crop_top"]), crop_bottom=int(v["crop_bottom"]))
+
+    @classmethod
     def from_recorded(cls, camera: Any, crop: Optional[Tuple[int, int]] = None) -> Optional["TrainedCamera"]:
         """From a recorded run's ``meta.json`` camera section (``crop`` = the rows training used instead, as
         ``finetune --crop-top/--crop-bottom``); None when it lacks one of the fields or one is out of range."""
@@ -126,7 +134,7 @@ class TrainedCamera:
                     data[key] = int(data[key])
         if _camera_problem(data):
             return None
-        return cls(**{k: (int(v) if CAMERA_KEYS[k][0] == "int" else float(v)) for k, v in data.items()})
+        return cls.from_values(data)
 
     def describe(self) -> str:
         return ("%dx%d, hfov %.1f deg, %.2f m high, pitch %+.1f deg, rows %d..%d"
@@ -266,8 +274,7 @@ class ModelMetadata:
                                        for k in OUTPUT_RANGE_KEYS}
         if kwargs.get("camera") is not None:
             cam = kwargs["camera"]
-            kwargs["camera"] = TrainedCamera(**{k: (int(cam[k]) if CAMERA_KEYS[k][0] == "int" else float(cam[k]))
-                                                for k in CAMERA_KEYS})
+            kwargs["camera"] = TrainedCamera.from_values(cam)
         meta = cls(**kwargs)
         meta.validate(where)
         return meta
@@ -415,6 +422,14 @@ def _scaling(value_scale: Any, mean: Any, std: Any) -> str:
 
 def _problem(d: Mapping[str, Any]) -> Tuple[str, str]:
     """(what is wrong with the metadata ``d``, the fix), checking the keys it has; ("", "") when nothing is."""
+    version = _version_problem(d)
+    if version[0]:
+        return version
+    why = _value_problem(d) or _combination_problem(d)
+    return (why, FIX) if why else ("", "")
+
+
+def _version_problem(d: Mapping[str, Any]) -> Tuple[str, str]:
     if "schema_version" in d:
         v = d["schema_version"]
         if not _is_int(v) or v < 1:
@@ -422,34 +437,40 @@ def _problem(d: Mapping[str, Any]) -> Tuple[str, str]:
         if v > SCHEMA_VERSION:
             return ("schema_version %s is newer than this runtime understands (%d)" % (_show(v), SCHEMA_VERSION),
                     "update branchpilot")
+    return "", ""
+
+
+def _value_problem(d: Mapping[str, Any]) -> str:
+    """The first key whose value alone breaks the contract, "" when none."""
     for name, check in _CHECKS:
         if name in d:
             why = check(d[name])
             if why:
-                return why, FIX
+                return why
     if "output_ranges" in d:
         why = _ranges(d["output_ranges"])
         if why:
-            return why, FIX
+            return why
     if d.get("camera") is not None:
-        why = _camera_problem(d["camera"])
-        if why:
-            return why, FIX
+        return _camera_problem(d["camera"])
+    return ""
+
+
+def _combination_problem(d: Mapping[str, Any]) -> str:
+    """Keys that are each fine but not together: the layout and the sequence, the input size, the scaling."""
     layout, t = d.get("layout"), d.get("sequence_length", 1)
     if layout == "NCHW" and t != 1:
-        return "sequence_length %d with single-frame layout NCHW" % t, FIX
+        return "sequence_length %d with single-frame layout NCHW" % t
     if layout == "NCHW" and _as_float(d.get("frame_spacing_s", 0.0)) != 0:
-        return "frame_spacing_s %g with single-frame layout NCHW" % _as_float(d["frame_spacing_s"]), FIX
+        return "frame_spacing_s %g with single-frame layout NCHW" % _as_float(d["frame_spacing_s"])
     if "input_height" in d and "input_width" in d:
         n = (t if layout == "NTCHW" else 1) * 3 * d["input_height"] * d["input_width"]
         if n > MAX_IMAGE_ELEMENTS:
             return "input %d x 3 x %d x %d is %d values, more than %d" % (
-                t if layout == "NTCHW" else 1, d["input_height"], d["input_width"], n, MAX_IMAGE_ELEMENTS), FIX
+                t if layout == "NTCHW" else 1, d["input_height"], d["input_width"], n, MAX_IMAGE_ELEMENTS)
     if all(k in d for k in ("value_scale", "mean", "std")):
-        why = _scaling(d["value_scale"], d["mean"], d["std"])
-        if why:
-            return why, FIX
-    return "", ""
+        return _scaling(d["value_scale"], d["mean"], d["std"])
+    return ""
 
 
 # (key, check of its value alone), in the order they are reported.

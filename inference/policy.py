@@ -9,7 +9,7 @@ import logging
 import math
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Tuple, Type, Union
 
 import numpy as np
 import onnxruntime as ort
@@ -25,7 +25,7 @@ TRT = "TensorrtExecutionProvider"
 CUDA = "CUDAExecutionProvider"
 CPU = "CPUExecutionProvider"
 
-_ORT_ERRORS: Tuple[type, ...] = (RuntimeError, ValueError)
+_ORT_ERRORS: Tuple[Type[BaseException], ...] = (RuntimeError, ValueError)
 try:  # the exception classes live in a private module whose path has moved between releases
     from onnxruntime.capi import onnxruntime_pybind11_state as _state
 

@@ -18,7 +18,7 @@ resample, so the bundled model sees exactly the input it was trained on.
 """
 import math
 from collections import deque
-from typing import Deque, List, Optional, Tuple
+from typing import Deque, Dict, List, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -39,7 +39,7 @@ def crop_rows(image: np.ndarray, crop_top: int = 0, crop_bottom: int = 0) -> np.
 # Halve first (exact 2x2 mean) while the remaining shrink is at least this in both directions.
 PREDECIMATE_MIN_SCALE = 3.0
 
-_AFFINE_CACHE = {}
+_AFFINE_CACHE: Dict[Tuple[float, Tuple[float, ...], Tuple[float, ...]], Tuple[np.ndarray, np.ndarray]] = {}
 
 
 def _affine(meta: ModelMetadata) -> Tuple[np.ndarray, np.ndarray]:

@@ -37,7 +37,7 @@ class Scheduling:
         self.priority = priority
         self.active = False
         self.refused = ""
-        self._old: Optional[Tuple[int, object]] = None
+        self._old: Optional[Tuple[int, os.sched_param]] = None  # (policy, param) to restore
 
     def restore(self) -> None:
         if self._old is None:

@@ -223,6 +223,12 @@ def partial_run_pid(path: Path) -> Optional[int]:
     return int(m.group(2)) if m else None
 
 
+def partial_run_final(path: Path) -> Optional[Path]:
+    """The run a partial run's folder becomes once complete (``partial_run_path``'s ``out``), else None."""
+    m = _PARTIAL_DIR.match(path.name)
+    return path.parent / m.group(1) if m else None
+
+
 class RunReader:
     """Read one recorded run. A last row cut short by a crash is dropped with a warning."""
 
@@ -307,7 +313,7 @@ def find_runs(paths: Iterable[Union[str, Path]]) -> List[Path]:
             if part is not None:
                 log.warning("%s: skipped, the partial run of a `finetune import` that has not finished (pid %d, "
                             "running or killed): if none is running, delete it or import to %s again", q,
-                            partial_run_pid(part), part.parent / _PARTIAL_DIR.match(part.name).group(1))
+                            partial_run_pid(part), partial_run_final(part))
                 continue
             inner.append(q)
         if not inner:

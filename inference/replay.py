@@ -65,8 +65,8 @@ def _telemetry(t: Telemetry) -> Dict[str, Any]:
 
 
 def _telemetry_of(d: Dict[str, Any]) -> Telemetry:
-    kw = {f.name: (tuple(d[f.name]) if isinstance(d[f.name], list) else d[f.name])
-          for f in dataclasses.fields(Telemetry) if f.name in d}
+    kw: Dict[str, Any] = {f.name: (tuple(d[f.name]) if isinstance(d[f.name], list) else d[f.name])
+                          for f in dataclasses.fields(Telemetry) if f.name in d}
     return Telemetry(**kw)
 
 
@@ -175,7 +175,7 @@ class ReplayCamera:
         self._frames = Path(run_dir) / REPLAY_FRAMES
         self._frame: Optional[Frame] = None
         self._stalled = False
-        self._cache: Tuple[str, Optional[np.ndarray]] = ("", None)
+        self._cache: Optional[Tuple[str, np.ndarray]] = None  # (file, its image): the frame repeats
 
     def set_step(self, row: Dict[str, Any]) -> None:
         self._stalled = bool(row["stalled"])
@@ -183,7 +183,7 @@ class ReplayCamera:
         if ref is None:
             self._frame = None
             return
-        if self._cache[0] != ref["file"]:
+        if self._cache is None or self._cache[0] != ref["file"]:
             self._cache = (ref["file"], read_image(self._frames / ref["file"]))
         self._frame = Frame(image=self._cache[1], t_mono_ns=int(ref["t_mono_ns"]), frame_id=int(ref["id"]),
                             t_source_ns=int(ref["t_source_ns"]))
@@ -235,7 +235,7 @@ class ReplayLink:
 
 
 class ReplayRoute:
-    """The recorded commands (a CommandSource)."""
+    """The recorded commands (a CommandSource), for a run recorded with a route: every step has one."""
 
     def __init__(self) -> None:
         self._cmd: Optional[Command] = None
@@ -243,7 +243,10 @@ class ReplayRoute:
     def set_step(self, step: _Step) -> None:
         self._cmd = step.command
 
-    def command(self, telemetry: Telemetry, now_ns: int) -> Optional[Command]:
+    def command(self, telemetry: Telemetry, now_ns: int) -> Command:
+        if self._cmd is None:
+            raise UserError("a step of the replay log has no command, though the run had a route: the log is "
+                            "damaged; record the run again")
         return self._cmd
 
 
@@ -271,7 +274,7 @@ def read_run(run_dir: Path) -> RecordedRun:
         if header.get("schema") != SCHEMA:
             raise ValueError(f"schema {header.get('schema')!r}, this replay reads {SCHEMA}")
         config = config_from_dict(header["config"], str(path))
-        steps = []
+        steps: List[_Step] = []
         for n, line in enumerate(lines[1:], start=2):
             if not line.strip():
                 continue
@@ -375,7 +378,10 @@ def replay_run(run_dir: Path, model: Optional[str] = None, policy_factory: Any =
     cfg = dataclasses.replace(run.config, loop=dataclasses.replace(run.config.loop, run_log=""))
     policy = policy_factory(model_path, cfg.policy)
     clock, camera, link, route = ReplayClock(), ReplayCamera(run.dir), ReplayLink(), ReplayRoute()
-    loop = DriveLoop(camera, policy, route, link, clock=clock, config=cfg, status=lambda line: None)
+    # A run recorded without a route (no command on any step) replays without one, as it ran.
+    had_route = any(s.command is not None for s in run.steps)
+    loop = DriveLoop(camera, policy, route if had_route else None, link, clock=clock, config=cfg,
+                     status=lambda line: None)
     t0 = run.steps[0].row["now"]
     identical = engaged_rec = engaged_rep = 0
     max_steer = max_thr = 0.0

@@ -53,8 +53,9 @@ table.kv td a { text-decoration: none; }
 """
 
 
-def map_jpeg(map_dir: Path) -> Optional[Tuple[bytes, Dict[str, float]]]:
-    """The town map of a report folder (``sitl map``'s map.png + map.json) as a small JPEG and its extent."""
+def map_jpeg(map_dir: Path) -> Optional[Tuple[bytes, Dict[str, float], Dict[str, Any]]]:
+    """The town map of a report folder (``sitl map``'s map.png + map.json) as a small JPEG, its extent and
+    map.json itself."""
     import cv2
 
     png, meta = map_dir / "map.png", map_dir / "map.json"
@@ -188,15 +189,15 @@ def _cmd_cell(code: Optional[int]) -> str:
     return '<span class="cmd-%s">%s</span>' % (_name(code).upper() if code in (2, 3, 4, 5) else "NONE", _name(code))
 
 
-def per_command_rows(codes: Sequence[Optional[int]], engaged: Sequence[bool], speeds: Sequence[float],
-                     steers: Sequence[float], period_s: float) -> List[List[str]]:
+def per_command_rows(codes: Sequence[Optional[int]], engaged: Sequence[bool], speeds: Sequence[Optional[float]],
+                     steers: Sequence[Optional[float]], period_s: float) -> List[List[str]]:
     rows = []
     for code in [2, 3, 4, 5, None]:
         idx = [i for i, c in enumerate(codes) if c == code]
         if not idx:
             continue
-        sp = [speeds[i] for i in idx if speeds[i] is not None and math.isfinite(speeds[i])]
-        st = [abs(steers[i]) for i in idx if steers[i] is not None and math.isfinite(steers[i])]
+        sp = [v for v in (speeds[i] for i in idx) if v is not None and math.isfinite(v)]
+        st = [abs(v) for v in (steers[i] for i in idx) if v is not None and math.isfinite(v)]
         rows.append([_cmd_cell(code), str(len(idx)), str(sum(1 for i in idx if engaged[i])),
                      "%.1f" % (len(idx) * period_s), "%.2f" % (sum(sp) / len(sp)) if sp else "–",
                      "%.3f" % (sum(st) / len(st)) if st else "–"])
@@ -228,7 +229,7 @@ def write_drive_report(out: Path, steps: List[Dict[str, Any]], route_latlon: Lis
     path = [frame.to_enu(s["lat_deg"], s["lon_deg"]) for s in located]
     codes = [s.get("command") if s.get("command") in (2, 3, 4, 5) else None for s in located]
     lat = [s["ms"]["latency"] for s in steps if s.get("ms", {}).get("latency") is not None]
-    times = [s.get("t_s") for s in steps if s.get("t_s") is not None]
+    times = [s["t_s"] for s in steps if s.get("t_s") is not None]
     period = (times[-1] - times[0]) / max(1, len(times) - 1) if len(times) > 1 else 0.05
     all_codes = [s.get("command") if s.get("command") in (2, 3, 4, 5) else None for s in steps]
     rows = per_command_rows(all_codes, [bool(s.get("sent", {}).get("engaged")) for s in steps],

@@ -323,6 +323,13 @@ def anchor_route(route: Route, lat_deg: float, lon_deg: float, where: str, merge
     return dataclasses.replace(route, waypoints=(start,) + tuple(route.waypoints), starts_at_home=False)
 
 
+def _mission_home(route: Route) -> Tuple[float, float, float]:
+    """The home (lat_deg, lon_deg, alt_m) a mission's first leg starts from; UserError when it has none."""
+    if route.home is None:
+        raise UserError(f"{route.source or 'route'}: a mission needs a home position (item 0)")
+    return route.home
+
+
 class MissionFollower(CommandSource):
     """A mission (a route with a home) followed as ArduPilot drives one, and kept equal to the autopilot's.
 
@@ -339,8 +346,7 @@ class MissionFollower(CommandSource):
 
     def __init__(self, route: Route, cfg: RouteConfig, engaged: Optional[Callable[[], bool]] = None,
                  mission: Optional[MissionSource] = None) -> None:
-        if route.home is None:
-            raise UserError(f"{route.source or 'route'}: a mission needs a home position (item 0)")
+        _mission_home(route)
         self.cfg = cfg
         self._engaged = engaged
         self._mission = mission
@@ -351,7 +357,7 @@ class MissionFollower(CommandSource):
     def _plan_from(self, route: Route) -> None:
         self._source_route = route
         self._anchored = not route.starts_at_home
-        lat, lon, _ = route.home
+        lat, lon, _ = _mission_home(route)
         self._follower = RouteFollower(anchor_route(route, lat, lon, "home (mission item 0)",
                                                     self.cfg.acceptance_radius_m) if route.starts_at_home else route,
                                        self.cfg)
@@ -388,7 +394,7 @@ class MissionFollower(CommandSource):
     def _anchor(self, tel: Telemetry) -> None:
         self._anchored = True
         route = self._source_route
-        lat, lon, _ = route.home
+        lat, lon, _ = _mission_home(route)
         e, n = LocalFrame(lat, lon, 0.0).to_enu(tel.lat_deg, tel.lon_deg)
         d = math.hypot(e, n)
         w1 = route.waypoints[0]

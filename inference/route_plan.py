@@ -117,18 +117,18 @@ class RoutePlan:
                     c.append(k)
                     continue
             clusters.append([k])
-        found = []
+        found: List[Tuple[int, int, float, CommandCode, bool]] = []  # (first, last, angle, code, explicit)
         for c in clusters:
             angle = sum(self.turn_deg[j] for j in c)
             c = self._extent(c, angle)
-            explicit = [wps[j].command for j in c if wps[j].command is not None]
+            explicit = [cmd for cmd in (wps[j].command for j in c) if cmd is not None]
             if explicit:
                 code = explicit[0]
             elif abs(angle) > cfg.turn_angle_deg:
                 code = CommandCode.RIGHT if angle > 0 else CommandCode.LEFT
             else:
                 continue
-            found.append([c[0], c[-1], angle, code, bool(explicit)])
+            found.append((c[0], c[-1], angle, code, bool(explicit)))
         out: List[Manoeuvre] = []
         starts = [self.s_at[f[0]] - cfg.turn_lead_m for f in found]
         ends = [self.s_at[f[1]] + cfg.turn_exit_m for f in found]
@@ -139,8 +139,8 @@ class RoutePlan:
                 boundary = min(max(self.s_at[found[j][1]], starts[j + 1]), self.s_at[found[j + 1][0]])
                 ends[j] = boundary
                 starts[j + 1] = boundary
-        for j, (first, last, angle, code, explicit) in enumerate(found):
-            out.append(Manoeuvre(first, last, self.s_at[first], self.s_at[last], angle, code, explicit,
+        for j, (first, last, angle, code, is_explicit) in enumerate(found):
+            out.append(Manoeuvre(first, last, self.s_at[first], self.s_at[last], angle, code, is_explicit,
                                  starts[j], ends[j]))
         return [m for m in out if m.code != CommandCode.FOLLOW]
 

@@ -415,10 +415,26 @@ def _lonlat(pos: Any, where: str, fail: _Fail) -> Tuple[float, float, float]:
     return lat, lon, alt
 
 
+_GeoLine = Tuple[int, Dict[str, Any], List[Any]]  # (feature index, its properties, its coordinates)
+
+
 def read_geojson(path: Path) -> Route:
     source = str(path)
     fail = _Fail(source)
-    doc = _read_json(path)
+    lines, points = _geojson_geometries(_geojson_features(_read_json(path), fail), source, fail)
+    if len(lines) > 1:
+        raise fail(f"feature {lines[1][0]}", "more than one LineString: a route file holds one route")
+    if not lines:
+        if not points:
+            raise fail("", "no LineString and no Points: nothing to drive")
+        return _finish(points, None, source)
+    verts = _line_vertices(lines[0], fail)
+    _mark_vertices(verts, points, fail)
+    return _finish(verts, None, source)
+
+
+def _geojson_features(doc: Any, fail: _Fail) -> List[Any]:
+    """The features of a GeoJSON document (a bare geometry or feature is one)."""
     if not isinstance(doc, dict):
         raise fail("", "expected a GeoJSON object")
     kind = doc.get("type")
@@ -426,13 +442,17 @@ def read_geojson(path: Path) -> Route:
         features = doc.get("features")
         if not isinstance(features, list):
             raise fail("", "FeatureCollection without a 'features' list")
-    elif kind == "Feature":
-        features = [doc]
-    elif kind in ("LineString", "Point"):
-        features = [{"type": "Feature", "geometry": doc, "properties": {}}]
-    else:
-        raise fail("", f"GeoJSON type {kind!r}: expected FeatureCollection, Feature, LineString or Point")
-    lines: List[Tuple[int, Dict[str, Any], List[Any]]] = []
+        return features
+    if kind == "Feature":
+        return [doc]
+    if kind in ("LineString", "Point"):
+        return [{"type": "Feature", "geometry": doc, "properties": {}}]
+    raise fail("", f"GeoJSON type {kind!r}: expected FeatureCollection, Feature, LineString or Point")
+
+
+def _geojson_geometries(features: List[Any], source: str, fail: _Fail) -> Tuple[List[_GeoLine], List[Waypoint]]:
+    """The LineStrings and the Points of ``features`` (polygons ignored, anything else refused)."""
+    lines: List[_GeoLine] = []
     points: List[Waypoint] = []
     for i, feat in enumerate(features):
         where = f"feature {i}"
@@ -455,13 +475,12 @@ def read_geojson(path: Path) -> Route:
             log.debug("%s: %s: %s ignored (not a route)", source, where, gtype)
         else:
             raise fail(where, f"geometry {gtype!r} is not a route: use one LineString or Points")
-    if len(lines) > 1:
-        raise fail(f"feature {lines[1][0]}", "more than one LineString: a route file holds one route")
-    if not lines:
-        if not points:
-            raise fail("", "no LineString and no Points: nothing to drive")
-        return _finish(points, None, source)
-    index, props, coords = lines[0]
+    return lines, points
+
+
+def _line_vertices(line: _GeoLine, fail: _Fail) -> List[Waypoint]:
+    """The LineString's vertices, each with its entry of the feature's ``commands`` list if it has one."""
+    index, props, coords = line
     commands = props.get("commands")
     if commands is not None and (not isinstance(commands, list) or len(commands) != len(coords)):
         raise fail(f"feature {index}", f"'commands' must be a list with one entry per vertex ({len(coords)})")
@@ -471,7 +490,11 @@ def read_geojson(path: Path) -> Route:
         lat, lon, alt = _lonlat(pos, where, fail)
         cmd = _command(commands[k], where + " command", fail) if commands is not None else None
         verts.append(Waypoint(lat, lon, alt, cmd, where))
-    # Points carrying a command mark the nearest vertex (drawn on top of the line in geojson.io etc.).
+    return verts
+
+
+def _mark_vertices(verts: List[Waypoint], points: List[Waypoint], fail: _Fail) -> None:
+    """Points carrying a command mark the nearest vertex (drawn on top of the line in geojson.io etc.)."""
     from inference.geodesy import distance_m  # local: keeps this module's import light
 
     for p in points:
@@ -486,7 +509,6 @@ def read_geojson(path: Path) -> Route:
         if v.command is not None and v.command != p.command:
             raise fail(p.where, f"conflicts with the command of {v.where}: keep one")
         verts[k] = Waypoint(v.lat_deg, v.lon_deg, v.alt_m, p.command, v.where)
-    return _finish(verts, None, source)
 
 
 # --------------------------------------------------------------------------- CSV

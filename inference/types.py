@@ -60,7 +60,8 @@ class PreparedFrame(Frame):
     """A frame whose model input was made in the camera's capture thread (the camera's ``prepare`` hook,
     inference/interfaces.py): everything a ``Frame`` is, plus that input and what making it cost."""
 
-    model_input: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment] - always given
+    # Always given: the default is there only because Frame's last fields have one (no kw_only on Python 3.8).
+    model_input: np.ndarray = field(default=None, repr=False)  # type: ignore[arg-type]
     prepare_s: float = 0.0
 
 

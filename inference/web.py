@@ -40,7 +40,7 @@ import time
 from collections import deque
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import Any, Callable, Deque, Dict, FrozenSet, List, Optional, Tuple
+from typing import TYPE_CHECKING, Any, Callable, Deque, Dict, FrozenSet, List, Optional, Tuple
 from urllib.parse import urlsplit
 
 from firmware_bridge.errors import UserError
@@ -48,6 +48,9 @@ from inference.config import VehicleConfig
 from inference.interfaces import CommandSource
 from inference.route import planned_route
 from inference.types import CommandCode
+
+if TYPE_CHECKING:
+    from inference.geodesy import LocalFrame
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +115,7 @@ def _num(x: Any, nd: int = 4) -> Optional[float]:
     return round(f, nd) if math.isfinite(f) else None
 
 
-def _pcts(values: List[float]) -> Dict[str, Optional[float]]:
+def _pcts(values: List[Optional[float]]) -> Dict[str, Optional[float]]:
     vals = sorted([v for v in values if v is not None])
     if not vals:
         return {"p50": None, "p99": None}
@@ -256,7 +259,7 @@ def make_server(host: str, port: int, handler: type, what: str = "--web",
 
 
 def url_of(server: ThreadingHTTPServer) -> str:
-    host, port = server.server_address[:2]
+    host, port = server.socket.getsockname()[:2]  # = server.server_address, typed as the socket's
     shown = "127.0.0.1" if host in ("0.0.0.0", "") else host
     return "http://%s:%d/" % (shown, port)
 
@@ -294,6 +297,7 @@ class StaticHandler(BaseHTTPRequestHandler):
     default_request_version = "HTTP/1.0"  # no HTTP/0.9: every answer, an error too, has a status line
     timeout = WRITE_TIMEOUT_S  # the socket's timeout outside reads (StreamRequestHandler sets it)
     deadline = 0.0
+    server: _Server  # make_server's, which gives each handler its HostRule
 
     def setup(self) -> None:
         super().setup()
@@ -501,7 +505,7 @@ class LiveView:
         self.encode_s = 0.0  # of which resizing + JPEG encoding, done with the interpreter lock released
         self.chunks_s: Deque[float] = deque(maxlen=4096)
         self.states_built = 0
-        self._frame = None  # LocalFrame for the map
+        self._frame: Optional[LocalFrame] = None  # for the map
         self._route_doc = self._route_json(route, map_dir)
         self._map_jpg: Optional[bytes] = None
         if map_dir is not None:
@@ -669,7 +673,7 @@ class LiveView:
 
     def _timing(self, spark: bool = True) -> Dict[str, Any]:
         lat_hist, step_hist, rate_hist = list(self._lat_ms), list(self._step_ms), list(self._rate_hz)
-        doc = {"latency_ms": _pcts(lat_hist), "step_ms": _pcts(step_hist),
+        doc: Dict[str, Dict[str, Any]] = {"latency_ms": _pcts(lat_hist), "step_ms": _pcts(step_hist),
                "rate_hz": dict(_pcts(rate_hist), target=_num(self.config.loop_rate_hz, 1))}
         if spark:
             for key, hist in (("latency_ms", lat_hist), ("step_ms", step_hist), ("rate_hz", rate_hist)):
@@ -709,7 +713,7 @@ class LiveView:
         doc["raw"] = None if pred is None else {"steer": _num(pred.steer), "gas": _num(pred.gas),
                                                "brake": _num(pred.brake), "branch": int(pred.branch)}
         branches = pred.branches if pred is not None else None
-        doc["branches"] = None if branches is None else [
+        doc["branches"] = None if pred is None or branches is None else [
             {"name": c.name, "steer": _num(branches[c.branch][0]), "gas": _num(branches[c.branch][1]),
              "brake": _num(branches[c.branch][2]), "active": pred.branch == c.branch} for c in CommandCode]
         doc["speed"] = {"measured_mps": _num(tel.ground_speed_mps, 2),
