@@ -21,6 +21,7 @@ help:
 	@echo "make test   - set up .venv and .venv38 and run all tests (+ the on-vehicle subset on Python 3.8)"
 	@echo "make bench  - run the benchmarks, writing bench/results/latest.{json,md}"
 	@echo "make results - rebuild docs/results.md from the stored benchmark reports (experiments/reports/)"
+	@echo "make lint   - ruff over the code, mypy over the on-vehicle packages (CI runs it before make test)"
 	@echo "make browser - install Debian's chromium + chromium-driver for the browser tests (as root)"
 	@echo "make streams - install Debian's ffmpeg and GStreamer RTSP server for the camera stream tests (as root)"
 
@@ -103,8 +104,11 @@ bench: $(STAMP)
 results: $(STAMP)
 	$(VENV)/bin/python -m experiments.results
 
+# ruff over everything (function complexity at most 15 in inference/ and finetune/: pyproject's mccabe), and
+# mypy over the on-vehicle packages (firmware_bridge, inference, deploy: pyproject's [tool.mypy]).
 lint: $(STAMP)
 	$(VENV)/bin/ruff check firmware_bridge inference models finetune sitl deploy tests bench
+	$(VENV)/bin/mypy
 
 clean:
-	rm -rf $(VENV) $(VENV38) .pytest_cache .ruff_cache *.egg-info
+	rm -rf $(VENV) $(VENV38) .pytest_cache .ruff_cache .mypy_cache *.egg-info
