@@ -55,7 +55,17 @@ def test_drive_without_route_drives_the_first_leg_and_says_right_before_wp1(tmp_
     wp1 = _offset(lat0, lon0, 40.0, 0.0)
     wp2 = _offset(lat0, lon0, 40.0, 30.0)
     camera = _frames(tmp_path / "cam", int(FPS * (DURATION_S + 10)))
-    with Firmware(BIN) as fw:
+    # The truck's radio calibration (docs/hardware.md section 4) = maxx.toml's, which drive runs with here;
+    # ArduPilot's SITL defaults calibrate 1000..2000 instead, which the actuation echo rightly refuses (+0.40
+    # sent arrives as +0.32).
+    from inference.config import load_vehicle_config
+
+    ch = load_vehicle_config("maxx").channels
+    cal = tmp_path / "radio-calibration.parm"
+    cal.write_text("".join("RC%d_MIN,%d\nRC%d_TRIM,%d\nRC%d_MAX,%d\n" % (c.channel, c.pwm_min, c.channel, c.pwm_trim,
+                                                                       c.channel, c.pwm_max)
+                           for c in (ch.steering, ch.throttle)))
+    with Firmware(BIN, extra_defaults=[cal]) as fw:
         assert fw.wait_gps(60.0), "no GPS fix from the firmware"
         assert fw.upload_mission([(m.MAV_CMD_NAV_WAYPOINT, lat0, lon0), (m.MAV_CMD_NAV_WAYPOINT, *wp1),
                                   (m.MAV_CMD_NAV_WAYPOINT, *wp2)]) == m.MAV_MISSION_ACCEPTED
