@@ -1,17 +1,24 @@
-"""Definitions the SimAutopilot modules share: mode tables, protocol constants, stream defaults, the
-simulated RC transmitter, the clock and the per-link state."""
+"""Definitions the SimAutopilot parts share: mode tables, protocol constants, stream defaults, the
+simulated RC transmitter, the clock, one MAVLink port (``_Link``) and ``Core``, the state that every part
+reads (clock, parameters, links, vehicle, frame, armed, mode, home) with the STATUSTEXT every part may send."""
+import logging
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable, Deque, Dict, List, Tuple
+from typing import Any, Callable, Deque, Dict, Hashable, List, Optional, Set, Tuple, TypeVar
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from firmware_bridge.errors import UserError
 from firmware_bridge.mavlink_helpers import ROVER_MODES
 from firmware_bridge.signing import load_key
-from firmware_bridge.types import MissionItem
+from inference.geodesy import LocalFrame
+from sitl.params import ParamStore
+from sitl.vehicle import BicycleModel
+
+log = logging.getLogger("sitl.autopilot")
 
 Clock = Callable[[], int]
+T = TypeVar("T")
 
 # Rover custom modes, the bridge's table (ArduPilot Rover/mode.h); LEARNING (2) is gone from Rover 4.x.
 MODES: Dict[int, str] = {k: v for k, v in ROVER_MODES.items() if k != 2}
@@ -139,36 +146,85 @@ class _Writer:
         self.transport.write(bytes(data))
 
 
-class _Upload:
-    def __init__(self, mission_type: int, count: int, sysid: int, compid: int, now_ns: int) -> None:
-        self.mission_type = mission_type
-        self.count = count
-        self.sysid = sysid
-        self.compid = compid
-        self.items: List[MissionItem] = []
-        self.started_ns = now_ns
-        self.last_progress_ns = now_ns
-        self.last_request_ns = 0
-
-
 class _Link:
-    """One MAVLink port: codec, per-message stream intervals, parameter queue, mission upload state."""
+    """One MAVLink port: its transport and codec, what it received, and the systems heard on it. What a
+    part keeps per link (stream rates, the parameter queue, mission uploads) the part owns, keyed by link."""
 
     def __init__(self, transport, sysid: int, compid: int, name: str) -> None:
         self.transport = transport
         self.name = name
         self.mav = mavlink.MAVLink(_Writer(transport), srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
-        self.intervals_s: Dict[int, float] = {}
-        self.next_due_ns: Dict[int, int] = {}
-        self.param_queue: Deque[int] = deque()
-        # One upload per mission type, as ArduPilot keeps a MissionItemProtocol per type: a ground station
-        # may send the fence and the rally points at once (MAVProxy's `fence load; rally load`).
-        self.uploads: Dict[int, _Upload] = {}
         self.rx_messages = 0
         self.rx_rejected = 0
-        self.seen_sysids: set = set()
+        self.seen_sysids: Set[int] = set()
+
+
+# A message handler (link it came on, the decoded message, now in ns) and a stream sender (link, now) ->
+# whether it sent (False: nothing to send yet, e.g. HOME_POSITION before home is set).
+Handler = Callable[[_Link, Any, int], None]
+Sender = Callable[[_Link, int], bool]
 
 
 def _msg_id(name: str) -> int:
     return getattr(mavlink, "MAVLINK_MSG_ID_" + name)
+
+
+class Core:
+    """What the parts of the autopilot share: the clock and boot time, the parameters, the links, the
+    vehicle and its ENU frame, armed and mode, HOME, and STATUSTEXT to every link. Each part owns the rest
+    of its state; the one who changes armed, mode and home is ``SimAutopilot`` (arming, mode changes, HOME)."""
+
+    def __init__(self, vehicle: BicycleModel, frame: LocalFrame, origin_alt_m: float, params: ParamStore,
+                 clock: Clock, boot_ns: int, unix_at_boot_s: float) -> None:
+        self.vehicle = vehicle
+        self.frame = frame
+        self.origin_alt_m = origin_alt_m
+        self.params = params
+        self.clock = clock
+        self.boot_ns = boot_ns
+        self.unix_at_boot_s = unix_at_boot_s
+        self.sysid = params.int("SYSID_THISMAV", 1)
+        self.compid = 1  # MAV_COMP_ID_AUTOPILOT1
+        self.links: List[_Link] = []
+        self.statustexts: Deque[Tuple[int, str]] = deque(maxlen=100)
+        self.armed = False
+        self.mode_number = params.int("INITIAL_MODE", 0)
+        if self.mode_number not in MODES:
+            self.mode_number = 0
+        self.home: Optional[Tuple[float, float, float]] = None  # lat, lon, alt
+
+    @property
+    def mode(self) -> str:
+        return MODES.get(self.mode_number, str(self.mode_number))
+
+    def unix_time_s(self, now: int) -> float:
+        return self.unix_at_boot_s + (now - self.boot_ns) / 1e9
+
+    def time_boot_ms(self, now: int) -> int:
+        return max(0, (now - self.boot_ns) // 1_000_000) & 0xFFFFFFFF
+
+    def statustext(self, text: str, severity: int = 6) -> None:
+        """STATUSTEXT to every link (50 characters, as the message holds)."""
+        self.statustexts.append((severity, text))
+        log.info("STATUSTEXT %d: %s", severity, text)
+        for link in self.links:
+            link.mav.statustext_send(severity, text.encode("ascii", "replace")[:50])
+
+
+class DerivedParams:
+    """Values derived from parameters, recomputed only after a parameter changed (the 100 Hz loop would
+    otherwise format and look up dozens of names every step)."""
+
+    def __init__(self, params: ParamStore) -> None:
+        self._params = params
+        self._values: Dict[Hashable, Any] = {}
+        self._version = -1
+
+    def get(self, key: Hashable, make: Callable[[], T]) -> T:
+        if self._version != self._params.version:
+            self._values.clear()
+            self._version = self._params.version
+        if key not in self._values:
+            self._values[key] = make()
+        return self._values[key]

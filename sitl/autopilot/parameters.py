@@ -1,31 +1,41 @@
-"""SimAutopilot, The parameter protocol: list, read by name or index, set (the values live in sitl/params.py).
+"""SimAutopilot, the parameter protocol: list, read by name or index, set (the values live in sitl/params.py).
 
-A mixin of ``SimAutopilot`` (sitl/autopilot/core.py): its methods use the state that ``SimAutopilot.__init__`` sets up.
+Owns each link's queue of parameters still to stream after PARAM_REQUEST_LIST (trickled a few per step,
+as ArduPilot does); reads and sets the core's parameters and answers on the core's links.
 """
 import logging
 import math
 from collections import deque
+from typing import Deque, Dict
 
-from sitl.autopilot.base import _PARAMS_PER_STEP, _Link
+from sitl.autopilot.base import _PARAMS_PER_STEP, Core, _Link
 
 log = logging.getLogger("sitl.autopilot")
 
 
-class ParametersSide:
+class Parameters:
     """See the module docstring."""
 
-    # ------------------------------------------------------------------ parameters
+    def __init__(self, core: Core) -> None:
+        self._core = core
+        self._queues: Dict[_Link, Deque[int]] = {}
+
+    def attach(self, link: _Link) -> None:
+        self._queues[link] = deque()
 
     def _param_value(self, link: _Link, name: str) -> None:
-        link.mav.param_value_send(name.encode("ascii"), self.params[name], self.params.type_of(name),
-                                  len(self.params), self.params.index_of(name))
+        params = self._core.params
+        link.mav.param_value_send(name.encode("ascii"), params[name], params.type_of(name),
+                                  len(params), params.index_of(name))
 
-    def _on_param_request_list(self, link: _Link, msg, now: int) -> None:
-        link.param_queue = deque(range(len(self.params)))
+    def on_request_list(self, link: _Link, msg, now: int) -> None:
+        self._queues[link] = deque(range(len(self._core.params)))
 
-    def _param_trickle(self, link: _Link) -> None:
-        for _ in range(min(_PARAMS_PER_STEP, len(link.param_queue))):
-            name = self.params.name_at(link.param_queue.popleft())
+    def trickle(self, link: _Link) -> None:
+        """Send the next few parameters of a list request (called once per step and link)."""
+        queue = self._queues[link]
+        for _ in range(min(_PARAMS_PER_STEP, len(queue))):
+            name = self._core.params.name_at(queue.popleft())
             if name is not None:
                 self._param_value(link, name)
 
@@ -35,19 +45,21 @@ class ParametersSide:
             raw = raw.decode("ascii", "replace")
         return raw.split("\x00", 1)[0].strip()
 
-    def _on_param_request_read(self, link: _Link, msg, now: int) -> None:
+    def on_request_read(self, link: _Link, msg, now: int) -> None:
+        params = self._core.params
         if msg.param_index >= 0:
-            name = self.params.name_at(msg.param_index)
+            name = params.name_at(msg.param_index)
         else:
             name = self._param_name(msg.param_id)
-        if name is not None and name in self.params:
+        if name is not None and name in params:
             self._param_value(link, name)
 
-    def _on_param_set(self, link: _Link, msg, now: int) -> None:
+    def on_set(self, link: _Link, msg, now: int) -> None:
+        params = self._core.params
         name = self._param_name(msg.param_id)
-        if name not in self.params or not math.isfinite(msg.param_value):
+        if name not in params or not math.isfinite(msg.param_value):
             return  # ArduPilot ignores an unknown parameter (the sender times out)
-        self.params.set(name, msg.param_value)
-        log.info("param %s = %s (from %d)", name, self.params[name], msg.get_srcSystem())
-        for other in self.links:  # ArduPilot tells every link
+        params.set(name, msg.param_value)
+        log.info("param %s = %s (from %d)", name, params[name], msg.get_srcSystem())
+        for other in self._core.links:  # ArduPilot tells every link
             self._param_value(other, name)

@@ -170,7 +170,7 @@ def test_gps_lag_and_rate_and_ekf_position_has_no_lag():
         samples.add(ap.gps.t_ns)
     assert len(samples) in (5, 6)  # 5 Hz over 1 s
     s = ap.vehicle.state
-    lagged = ap._truth_at(ap.gps.measured_t_ns)
+    lagged = ap.sensors.truth_at(ap.gps.measured_t_ns)
     assert ap.gps.east_m == pytest.approx(lagged[1])
     assert (clock() - ap.gps.measured_t_ns) >= 200e6
     est = ap.estimate_enu(clock())
