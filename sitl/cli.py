@@ -35,7 +35,7 @@ from inference.errors import UserError
 
 log = logging.getLogger("sitl")
 
-SUBCOMMANDS = ("run", "collect", "bench", "route", "map")
+SUBCOMMANDS = ("run", "collect", "bench", "route", "map", "shadow")
 # ArduPilot Rover's default main loop rate (SCHED_LOOP_RATE 50 Hz); VehicleParams sub-steps at 100 Hz.
 LOOP_DT_S = 0.02
 # A stalled wall clock (laptop suspend, debugger) must not turn into one huge physics step.
@@ -67,6 +67,9 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
                         "and MAVProxy; MAVSDK is 245 (docs/ground_stations.md)")
     p.add_argument("--gps-noise", type=float, help="GPS horizontal noise standard deviation in m (SIM_GPS_NOISE)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ready", action="store_true",
+                   help="what a driver does before drive can drive: the route as the autopilot's mission (as a ground "
+                        "station uploads it), the autonomy switch on, armed in MANUAL once the GPS has a fix")
     _add_ardupilot_arg(p)
     add_config_args(p, default_vehicle="sim")
 
@@ -148,6 +151,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--vehicle", default="sim", help="vehicle config for --expert-json's limits; default %(default)s")
     r.add_argument("-v", "--verbose", action="count", default=0)
 
+    sh = sub.add_parser("shadow", help="shadow mode in the simulator: the expert drives by radio, a model shadows; "
+                                       "the report drive --shadow gives on the truck (sitl/shadow_sim.py)")
+    sh.add_argument("--model", required=True, help="exported ONNX policy that shadows")
+    sh.add_argument("--town", default="town1", help="town name, gen:SEED or a town .json")
+    sh.add_argument("--weather", default="clear_noon")
+    sh.add_argument("--task", default="navigation", help="CoRL 2017 task whose route the expert drives")
+    sh.add_argument("--index", type=int, default=0, help="which of the task's start/goal pairs (0 = the first)")
+    sh.add_argument("--out", required=True, help="folder for summary.json, report.html and the frames")
+    add_config_args(sh, default_vehicle="sim")
+
     m = sub.add_parser("map", help="top-down town image + its georeference (map.png, map.json)")
     m.add_argument("--town", default="town1", help="town name, gen:SEED or a town .json")
     m.add_argument("--weather", default="clear_noon")
@@ -225,6 +238,37 @@ def endpoint_lines(links, server) -> list:
     else:
         out.append("sitl: camera off (--camera-port 0)")
     return out
+
+
+def drive_command_lines(links, server, vehicle: str, ready: bool, switch_channel: int) -> list:
+    """The ``drive`` command that connects to this ``sitl``, ready to paste (the design card's command with the
+    simulator's link and camera), and what still stands between it and driving when ``--ready`` was not given."""
+    peer = None
+    for conn in links:
+        peer = next((conn.replace(k, v, 1) for k, v in _DRIVE_SIDE.items() if conn.startswith(k)), None)
+        if peer:
+            break
+    if peer is None or server is None:
+        return []
+    cam = "http://%s:%d/stream.mjpg" % (server.host, server.port)
+    out = ["sitl: drive with: drive --vehicle %s --model models/zoo/cil_sim.onnx --mavlink %s --camera %s "
+           "--route autopilot" % (vehicle, peer, cam)]
+    if not ready:
+        out.append("sitl: before it drives: a mission on the autopilot (QGroundControl, or sitl --ready), armed, "
+                   "MANUAL, and the autonomy switch on (--rc %d=1900); or start sitl with --ready" % switch_channel)
+    return out
+
+
+def _make_ready(ap, town, route, cfg) -> None:
+    """--ready's first half: the route as the autopilot's mission (what an upload from a ground station leaves:
+    item 0 home, then the waypoints and command marks) and the autonomy switch on. Arming waits for the GPS."""
+    from firmware_bridge.types import MissionItem
+    from inference.routefile import route_to_mission
+    from sitl.world import to_inference_route
+
+    home = MissionItem(seq=0, command=16, lat_deg=town.home_lat_deg, lon_deg=town.home_lon_deg, alt_m=0.0, frame=0)
+    ap.missions[0] = [home] + route_to_mission(to_inference_route(route))
+    ap.rc.set(cfg.channels.autonomy_switch_channel, max(1900, cfg.channels.autonomy_switch_threshold_pwm + 100))
 
 
 def main_run_firmware(args: argparse.Namespace) -> int:
@@ -374,6 +418,10 @@ def main_run(args: argparse.Namespace) -> int:
         transports.append(t)
         ap.add_link(t, conn)
     camera = _start_camera(args, town, weather, cfg, vehicle, clock)
+    arm_pending = bool(args.ready)
+    next_arm_sim = 0.0
+    if args.ready:
+        _make_ready(ap, town, route, cfg)
     log.info("town %s, weather %s, route %s -> %s (%.0f m), links %s, camera %s", town.name, weather.name,
              route.start.name, route.goal.name, route.length_m, ", ".join(args.link),
              "port %d" % args.camera_port if camera else "off")
@@ -406,6 +454,17 @@ def main_run(args: argparse.Namespace) -> int:
                 ready = True
                 for line in endpoint_lines(args.link, camera[1] if camera is not None else None):
                     print(line, flush=True)
+                for line in drive_command_lines(args.link, camera[1] if camera is not None else None,
+                                                args.vehicle or "sim", args.ready, cfg.channels.autonomy_switch_channel):
+                    print(line, flush=True)
+            if arm_pending and sim_s >= next_arm_sim and ap.gps is not None and ap.gps.fix_type >= 3:
+                next_arm_sim = sim_s + 1.0  # a refused arm (pre-arm checks) is tried again once a second
+                ap.set_mode("MANUAL")
+                ok, why = ap.arm(True)
+                if ok:
+                    arm_pending = False
+                    print("sitl: ready: %d mission items, armed in MANUAL, autonomy switch on"
+                          % ap.mission_protocol.total(), flush=True)
             if sim_s >= next_status_sim:
                 next_status_sim += STATUS_PERIOD_S
                 st = vehicle.state
@@ -611,7 +670,40 @@ def _main(argv: List[str]) -> int:
         from sitl.collect import main_collect
 
         return main_collect(args)
-    return {"run": main_run, "bench": main_bench, "route": main_route, "map": main_map}[args.cmd](args)
+    return {"run": main_run, "bench": main_bench, "route": main_route, "map": main_map,
+            "shadow": main_shadow}[args.cmd](args)
+
+
+def main_shadow(args: argparse.Namespace) -> int:
+    """``sitl shadow``: prints the report's verdict; exit 0 when nothing stands out, 1 otherwise."""
+    from inference.config import load_vehicle_config
+    from inference.policy import Policy
+    from sitl.shadow_sim import shadow_episode
+    from sitl.tasks import make_tasks
+    from sitl.weather import get_weather
+    from sitl.world import load_town
+
+    cfg = load_vehicle_config(args.vehicle, args.overrides)
+    town = load_town(args.town)
+    tasks = [t for t in make_tasks(town, "corl2017", per_task=max(3, args.index + 1)) if t.name == args.task]
+    if not tasks:
+        raise UserError("--task %s: no such CoRL 2017 task in %s (straight, one_turn, navigation, navigation_dynamic)"
+                        % (args.task, town.name))
+    if not 0 <= args.index < len(tasks):
+        raise UserError("--index %d: %s has %d %s pairs" % (args.index, town.name, len(tasks), args.task))
+    policy = Policy(args.model, cfg.policy)
+    policy.warmup()
+    out = Path(args.out).expanduser()
+    doc = shadow_episode(town, get_weather(args.weather), tasks[args.index], policy, cfg, out,
+                         model_name=str(args.model))
+    for name, c in doc["per_command"].items():
+        print("%-9s %4d steps  steer within %.2f: %3.0f %%  bias %+.3f  throttle error %.3f"
+              % (name, c["steps"], doc["steer_agree_within"], 100 * c["steer_agreement"], c["steer_bias"],
+                 c["throttle_mae"]))
+    for line in doc["verdict"] or ["nothing stands out: the model agrees with the expert within the report's bounds"]:
+        print(line)
+    print("report: %s" % (out / "report.html"))
+    return 0 if doc["ready"] else 1
 
 
 def main(argv: Optional[List[str]] = None) -> int:
