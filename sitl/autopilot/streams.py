@@ -243,8 +243,10 @@ class Streams:
         return True
 
     def _send_servo_output_raw(self, link: _Link, now: int) -> bool:
+        # uint16 on the wire: a SERVOn_MIN/TRIM/MAX set out of its 800-2200 range by a ground station would
+        # otherwise be unpackable and stop the simulator (ArduPilot's outputs are uint16 too).
         link.mav.servo_output_raw_send(int((now - self._core.boot_ns) // 1000) & 0xFFFFFFFF, 0,
-                                       *self._control.servo_pwm[:16])
+                                       *(min(max(int(p), 0), 0xFFFF) for p in self._control.servo_pwm[:16]))
         return True
 
     def _send_mission_current(self, link: _Link, now: int) -> bool:

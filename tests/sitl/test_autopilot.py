@@ -617,3 +617,22 @@ def test_gps_lock_time_delays_the_first_fix_and_home():
     assert g.fresh("GPS_RAW_INT").fix_type == 1
     g.pump(1.0)
     assert ap.gps.fix_type == 3 and ap.home is not None
+
+
+def test_a_servo_trim_set_out_of_range_does_not_stop_the_simulator():
+    """A ground station's PARAM_SET of SERVO1_TRIM = -1 made SERVO_OUTPUT_RAW unpackable (struct.error from
+    step()); the output is clamped to what the message can carry."""
+    from firmware_bridge.transport import memory_pair
+    from sitl.autopilot import SimAutopilot
+    from sitl.vehicle import BicycleModel
+
+    t = [1_000_000_000]
+    ap = SimAutopilot(BicycleModel(), 47.0, 8.0, clock=lambda: t[0], use_default_parm=True)
+    a, b = memory_pair()
+    ap.add_link(a)
+    ap.params.set("SERVO1_TRIM", -1)
+    ap.params.set("SERVO1_MIN", -1)
+    for _ in range(300):
+        t[0] += 10_000_000
+        ap.step(0.01)
+    assert b.read(0.0)  # it kept talking
