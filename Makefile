@@ -14,7 +14,7 @@ STAMP38 := $(VENV38)/.installed
 TORCH := torch==2.13.0
 PYTEST_ARGS ?=
 
-.PHONY: help setup setup38 browser streams demo test test-slow test-fast test38 bench lint clean
+.PHONY: help setup setup38 browser streams demo test test-slow test-fast test38 bench results lint clean
 
 help:
 	@echo "make demo   - set up .venv and drive the bundled model through the simulated town"
