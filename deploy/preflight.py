@@ -34,7 +34,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Callable, List, Optional, Tuple
+from typing import IO, Any, Callable, List, Optional, Protocol, Tuple
 
 import numpy as np
 
@@ -63,11 +63,43 @@ from firmware_bridge.param_rules import (  # noqa: F401 - part of this module's 
     serial_baud_param,
 )
 from firmware_bridge.parm import companion_parm_path, load_parm  # noqa: F401 - part of this module's API
+from firmware_bridge.types import Telemetry
 from inference.config import VehicleConfig
 
 log = logging.getLogger(__name__)
 
 Clock = Callable[[], int]
+
+
+class PreflightLink(Protocol):
+    """What the checks ask of the autopilot link (``firmware_bridge.link.VehicleLink``; tests pass fakes)."""
+
+    def connect(self, timeout_s: Optional[float] = None) -> None:
+        """The handshake (heartbeat, target, streams); UserError naming what is wrong."""
+        ...
+
+    def start(self) -> None:
+        """The receive thread, so telemetry keeps arriving while the checks wait."""
+        ...
+
+    def telemetry(self) -> Telemetry:
+        """The newest telemetry snapshot."""
+        ...
+
+    def read_param(self, name: str, timeout_s: float = 2.0) -> Optional[float]:
+        """The autopilot's value of ``name``, None when it did not answer within ``timeout_s``."""
+        ...
+
+    def send_echo_test(self, steer: float) -> bool:
+        """One steering override for the live echo check (throttle at trim); False if not sent."""
+        ...
+
+    def release(self) -> None:
+        """Hand the channels back to the radio."""
+        ...
+
+    def close(self) -> None:
+        ...
 
 
 @dataclass(frozen=True)
@@ -279,7 +311,7 @@ def check_inference(policy: Any, model_input: np.ndarray, cfg: VehicleConfig, *,
 
 # --------------------------------------------------------------------------- autopilot
 
-def check_heartbeat(link: Any, cfg: VehicleConfig) -> CheckResult:
+def check_heartbeat(link: PreflightLink, cfg: VehicleConfig) -> CheckResult:
     """``link.connect()`` (the bridge's handshake) and what it identified."""
     try:
         link.connect(timeout_s=cfg.link.connect_timeout_s)
@@ -294,8 +326,9 @@ def check_heartbeat(link: Any, cfg: VehicleConfig) -> CheckResult:
     return CheckResult("heartbeat", PASS, detail)
 
 
-def wait_telemetry(link: Any, ready: Callable[[Any], bool], *, clock: Clock = time.monotonic_ns,
-                   sleep: Callable[[float], None] = time.sleep, timeout_s: float = 10.0, poll_s: float = 0.05) -> Any:
+def wait_telemetry(link: PreflightLink, ready: Callable[[Telemetry], bool], *, clock: Clock = time.monotonic_ns,
+                   sleep: Callable[[float], None] = time.sleep, timeout_s: float = 10.0,
+                   poll_s: float = 0.05) -> Telemetry:
     """Newest telemetry once ``ready(telemetry)`` or the timeout passed (whatever arrived by then)."""
     deadline = clock() + int(timeout_s * 1e9)
     while True:
@@ -337,7 +370,7 @@ def check_rc_switch(t: Any, cfg: VehicleConfig) -> CheckResult:
 
 # --------------------------------------------------------------------------- the actuation echo, live
 
-def check_echo_live(link: Any, cfg: VehicleConfig, read_param: Callable[[str], Optional[float]], *,
+def check_echo_live(link: PreflightLink, cfg: VehicleConfig, read_param: Callable[[str], Optional[float]], *,
                     clock: Clock = time.monotonic_ns, sleep: Callable[[float], None] = time.sleep,
                     settings: PreflightSettings = PreflightSettings()) -> CheckResult:
     """Move the steering through ``settings.echo_steer_values`` while the autopilot is disarmed in an allowed
@@ -500,7 +533,7 @@ def _default_load_policy(path: str, policy_cfg: Any) -> Any:
     return Policy(path, policy_cfg)
 
 
-def _default_link(cfg: VehicleConfig) -> Any:
+def _default_link(cfg: VehicleConfig) -> PreflightLink:
     from firmware_bridge.link import VehicleLink
 
     return VehicleLink(cfg.link, cfg.channels)
@@ -510,7 +543,7 @@ def run_preflight(cfg: VehicleConfig, model_path: Optional[str], out: Optional[I
                   record_dir: Optional[str] = None,
                   open_camera: Callable[..., Any] = _default_open_camera,
                   load_policy: Callable[..., Any] = _default_load_policy,
-                  make_link: Callable[[VehicleConfig], Any] = _default_link,
+                  make_link: Callable[[VehicleConfig], PreflightLink] = _default_link,
                   clock: Clock = time.monotonic_ns, sleep: Callable[[float], None] = time.sleep,
                   disk_usage: Callable[[str], Any] = shutil.disk_usage,
                   settings: PreflightSettings = PreflightSettings(),
@@ -583,33 +616,27 @@ def run_preflight(cfg: VehicleConfig, model_path: Optional[str], out: Optional[I
     return 1 if any(r.failed for r in results) else 0
 
 
-def _autopilot_checks(link: Any, cfg: VehicleConfig, add: Callable[[Any], None], clock: Clock,
+def _autopilot_checks(link: PreflightLink, cfg: VehicleConfig, add: Callable[[Any], None], clock: Clock,
                       sleep: Callable[[float], None], settings: PreflightSettings) -> None:
-    start = getattr(link, "start", None)
-    if start is not None:
-        start()
-    read = getattr(link, "read_param", None)
-    params_answered = False
-    if read is None:
-        add(CheckResult("params", FAIL, "this VehicleLink has no read_param(): update firmware_bridge"))
-    else:
-        def read_param(name: str) -> Optional[float]:
-            value = read(name, timeout_s=settings.param_timeout_s)
-            return None if value is None or not math.isfinite(value) else float(value)
+    link.start()
 
-        err, rows = _guard("params", lambda: check_params(read_param, param_rules(cfg),
-                                                          max_misses=settings.param_max_misses))
-        add(err or rows)
-        params_answered = not (err or any("unanswered" in r.detail for r in rows))
-        if params_answered:
-            err, row = _guard("mode switch", lambda: check_mode_switch(read_param, cfg))
-            add(err or row)
-            err, row = _guard("switch threshold", lambda: check_switch_calibration(read_param, cfg))
-            add(err or row)
-            # The longest a throttle step may take at the output: the loop's stale-frame limit.
-            max_lag_s = cfg.limits.stale_frame_periods / cfg.loop_rate_hz
-            err, row = _guard("actuation echo", lambda: check_actuation_echo(read_param, cfg, max_lag_s))
-            add(err or row)
+    def read_param(name: str) -> Optional[float]:
+        value = link.read_param(name, timeout_s=settings.param_timeout_s)
+        return None if value is None or not math.isfinite(value) else float(value)
+
+    err, rows = _guard("params", lambda: check_params(read_param, param_rules(cfg),
+                                                      max_misses=settings.param_max_misses))
+    add(err or rows)
+    params_answered = not (err or any("unanswered" in r.detail for r in rows))
+    if params_answered:
+        err, row = _guard("mode switch", lambda: check_mode_switch(read_param, cfg))
+        add(err or row)
+        err, row = _guard("switch threshold", lambda: check_switch_calibration(read_param, cfg))
+        add(err or row)
+        # The longest a throttle step may take at the output: the loop's stale-frame limit.
+        max_lag_s = cfg.limits.stale_frame_periods / cfg.loop_rate_hz
+        err, row = _guard("actuation echo", lambda: check_actuation_echo(read_param, cfg, max_lag_s))
+        add(err or row)
     t0 = clock()
     err, t = _guard("gps", lambda: wait_telemetry(link, lambda t: t.has_fix and t.rc_t_ns > 0, clock=clock,
                                                   sleep=sleep, timeout_s=settings.telemetry_wait_s))

@@ -90,14 +90,15 @@ def good_telemetry(**kw):
 
 
 class FakeLink:
-    def __init__(self, params, telemetry=None, connect_error=None, has_read_param=True):
+    """A deploy.preflight.PreflightLink: answers ``params`` (None for any other name), reports ``telemetry``."""
+
+    def __init__(self, params, telemetry=None, connect_error=None):
         self.params = dict(params)
         self._t = telemetry or good_telemetry()
         self.connect_error = connect_error
         self.reads = []
-        self.closed = self.started = False
-        if not has_read_param:
-            self.read_param = None
+        self.echo_tests = []
+        self.closed = self.started = self.released = False
 
     def connect(self, timeout_s=None):
         if self.connect_error:
@@ -109,9 +110,16 @@ class FakeLink:
     def telemetry(self):
         return self._t
 
-    def read_param(self, name, timeout_s=2.0):  # noqa: F811 - replaced by None when has_read_param is False
+    def read_param(self, name, timeout_s=2.0):
         self.reads.append(name)
         return self.params.get(name)
+
+    def send_echo_test(self, steer):
+        self.echo_tests.append(steer)
+        return True
+
+    def release(self):
+        self.released = True
 
     def close(self):
         self.closed = True
@@ -392,7 +400,7 @@ def test_run_preflight_all_pass(maxx, clock):
     assert link.started and link.closed
 
 
-@pytest.mark.parametrize("case", ["camera", "model", "heartbeat", "param", "gps", "rc", "disk", "no_read_param",
+@pytest.mark.parametrize("case", ["camera", "model", "heartbeat", "param", "gps", "rc", "disk", "params_unanswered",
                                   "no_model", "link_import"])
 def test_run_preflight_any_fail_is_nonzero(maxx, clock, case):
     kw = {}
@@ -410,13 +418,17 @@ def test_run_preflight_any_fail_is_nonzero(maxx, clock, case):
         kw["link"] = FakeLink(shipped_params(), telemetry=good_telemetry(rc_channels_pwm=(1900,) * 8))
     elif case == "disk":
         kw["free"] = 1000
-    elif case == "no_read_param":
-        kw["link"] = FakeLink(shipped_params(), has_read_param=False)
+    elif case == "params_unanswered":  # an autopilot that answers no PARAM_REQUEST_READ
+        kw["link"] = FakeLink({})
     elif case == "no_model":
         kw["model"] = None
     rc, text = (_run_link_import_error(maxx, clock) if case == "link_import" else _run(maxx, clock, **kw))
     assert rc == 1, text
     assert "NOT READY" in text and any(" FAIL " in line for line in text.splitlines()[1:-1])
+    if case == "params_unanswered":
+        failed = [line.split()[0:2] for line in text.splitlines()[1:-1] if " FAIL " in line]
+        assert failed and all(row[0] == "param" for row in failed), text
+        assert "reads in a row went unanswered" in text and "mode switch" not in text
 
 
 def _run_link_import_error(cfg, clock):
