@@ -100,6 +100,7 @@ class Companion:
                                                dialect="ardupilotmega")
         self.target = target_system
         self.heartbeats = True
+        self.heartbeat_sent_t = 0.0  # time.monotonic() of the last HEARTBEAT written to the link
         self.override: Optional[Tuple[int, ...]] = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="companion", daemon=True)
@@ -117,6 +118,7 @@ class Companion:
                     self.conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
                                                  mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                                                  mavutil.mavlink.MAV_STATE_ACTIVE)
+                    self.heartbeat_sent_t = time.monotonic()
                 ov = self.override
                 if ov is not None:
                     self.conn.mav.rc_channels_override_send(self.target, 1, *ov)

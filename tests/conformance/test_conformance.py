@@ -16,6 +16,7 @@ import time
 
 import pytest
 from real_firmware import PARM, Firmware, SimEndpoint, find_ardurover, skip_reason
+from waiting import wait_until
 
 mavutil = pytest.importorskip("pymavlink.mavutil")
 M = mavutil.mavlink
@@ -176,10 +177,15 @@ def test_override_release_zero_and_ignore_65535(ap):
 def test_gcs_failsafe_holds_when_the_companion_heartbeat_stops(ap):
     manual_armed(ap)
     comp = ap.companion
-    time.sleep(1.2)  # at least one companion heartbeat seen since arming
+    t_armed = time.monotonic()
+    # at least one companion heartbeat seen since arming (TCP: what was written arrives, in order)
+    wait_until(lambda: comp.heartbeat_sent_t > t_armed, 3.0, "a companion heartbeat after arming")
     comp.heartbeats = False
     dt = wait_for(ap, "HEARTBEAT", lambda m: m.type == M.MAV_TYPE_GROUND_ROVER and m.custom_mode == 4, 12.0)
     comp.heartbeats = True
+    # The failsafe clears on the companion's next heartbeat (ArduPilot: "GCS Failsafe Cleared", ours: "Failsafe
+    # cleared"); waited for now, as a later read of another message type would pass over the STATUSTEXT.
+    cleared = ap.recv("STATUSTEXT", 5.0, cond=lambda m: "failsafe cleared" in m.text.lower())
     fs_timeout = ap.param("FS_TIMEOUT")
     fs_gcs_timeout = ap.param("FS_GCS_TIMEOUT")
     record("GCS failsafe (FS_GCS_ENABLE=1, FS_ACTION=2): companion heartbeats stop while armed in MANUAL", ap,
@@ -188,7 +194,7 @@ def test_gcs_failsafe_holds_when_the_companion_heartbeat_stops(ap):
     assert dt is not None
     # FS_GCS_TIMEOUT (5 s by default) decides, not FS_TIMEOUT (1.5 s): both autopilots agree.
     assert fs_gcs_timeout - 0.5 <= dt <= fs_gcs_timeout + 2.0
-    time.sleep(2.0)
+    assert cleared is not None, "no 'failsafe cleared' within 5 s of the heartbeats' return"
     ap.set_rc(8, 1500)
     ap.set_rc(8, 1100)
     set_mode(ap, 0)
@@ -296,7 +302,8 @@ def test_our_link_notices_a_mission_replaced_by_a_ground_station(ap):
         link.connect(20.0)
         link.start()
         items = link.download_mission(timeout_s=10.0, navigation_only=False, include_home=True)
-        time.sleep(1.5)  # a MISSION_CURRENT with the current count (1 Hz)
+        # a MISSION_CURRENT with the current count (1 Hz; every one the link has is from after the upload)
+        wait_until(lambda: link.latest("MISSION_CURRENT"), 3.0, "a MISSION_CURRENT at the link")
         v0 = link.mission_version
         t0 = time.monotonic()
         assert ap.upload_mission([home, (16, lat - 0.0005, lon)]) == 0

@@ -70,6 +70,7 @@ class FaultEndpoint:
         self.overrides: List[Override] = []
         self.heartbeats_sent: List[Tuple[float, bool, int]] = []  # (t, armed, mode) as sent (before loss)
         self.frames_out = 0
+        self.receive_passes = 0  # reads of the socket to empty: two more after X, and what X sent is in
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._open_socket()
@@ -165,6 +166,7 @@ class FaultEndpoint:
                 self._next_sys = now + 1.0
                 self.send(mav.MAVLink_sys_status_message(0, 0, 0, 0, 16000, 0, 80, 0, 0, 0, 0, 0, 0))
             self._receive()
+            self.receive_passes += 1
             time.sleep(0.002)
 
     def _receive(self) -> None:

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from fault_endpoint import FaultEndpoint
 from fault_rig import BASE_SET, MODEL, REACT_S, record
+from waiting import wait_until
 
 from inference.recording import RunReader
 
@@ -51,8 +52,27 @@ def _start(tmp_path):
         assert proc.poll() is None, proc.communicate()[1][-2000:]
         time.sleep(0.05)
     assert any(o.engaged for o in ep.since(0)), "drive never engaged"
-    time.sleep(1.5)  # driving and recording
-    return proc, ep, tmp_path / "rec"
+    rec = tmp_path / "rec"
+
+    def driving_and_recording():
+        """10 rows on disk and 10 engaged steps in the run's step log (both flushed line by line)."""
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        runs = [f.parent for f in rec.rglob("labels.csv")]
+        if not runs or not (runs[0] / "drive.jsonl").exists():
+            return False
+        rows = (runs[0] / "labels.csv").read_text().count("\n") - 1
+        steps = (runs[0] / "drive.jsonl").read_text().split("\n")[:-1]  # complete lines only
+        return rows >= 10 and sum(1 for line in steps if json.loads(line)["sent"]["engaged"]) >= 10
+
+    wait_until(driving_and_recording, 30.0, "10 recorded rows and 10 engaged steps")
+    return proc, ep, rec
+
+
+def _drained(ep):
+    """Everything drive sent before it exited has been read by the endpoint: two receive passes that began
+    after this call (the first may have begun before the exit)."""
+    n = ep.receive_passes
+    wait_until(lambda: ep.receive_passes >= n + 2, 2.0, "the endpoint to read what drive sent before it exited")
 
 
 def _check_run(run: Path):
@@ -76,7 +96,7 @@ def test_sigterm_while_recording_releases_and_leaves_a_whole_run(tmp_path):
         t_sig = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=30)
-        time.sleep(0.2)
+        _drained(ep)
     finally:
         ep.close()
     assert proc.returncode == 0, err[-2000:]
@@ -95,7 +115,7 @@ def test_sigkill_while_recording_leaves_nothing_half_written(tmp_path):
         t_sig = time.monotonic()
         proc.kill()
         proc.communicate(timeout=30)
-        time.sleep(0.3)
+        _drained(ep)
     finally:
         ep.close()
     assert proc.returncode == -signal.SIGKILL

@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as m
+from waiting import wait_until
 
 from firmware_bridge import mavlink_helpers as mh
 from firmware_bridge.config import ChannelConfig, LinkConfig
@@ -223,17 +224,23 @@ def test_udp_end_to_end(side):
         n0 = len(ap.messages("RC_CHANNELS_OVERRIDE"))
         for _ in range(10):
             link.send_controls(Controls(steer=-0.5, throttle=0.25, engaged=True))
-            time.sleep(0.02)
-        time.sleep(0.1)
+            time.sleep(0.02)  # the drive loop's pace
+        wait_until(lambda: len(ap.messages("RC_CHANNELS_OVERRIDE")) >= n0 + 10, 2.0, "the 10 overrides at the peer")
         got = ap.messages("RC_CHANNELS_OVERRIDE")[n0:]
         assert len(got) == 10
         assert all((g.get_srcSystem(), g.chan1_raw, g.chan3_raw) == (255, 1300, 1600) for g in got)
     finally:
         link.close()
-        time.sleep(0.1)  # let the peer read the release sent by close()
-        ap.stop()
-        ap_t.close()
-    assert ap.messages("RC_CHANNELS_OVERRIDE")[-1].chan1_raw == 0  # close() released the channels
+
+        def released():
+            sent = ap.messages("RC_CHANNELS_OVERRIDE")
+            return sent and sent[-1].chan1_raw == 0
+
+        try:
+            wait_until(released, 2.0, "close() to release the channels at the peer")
+        finally:
+            ap.stop()
+            ap_t.close()
 
 
 def test_poll_is_a_noop_while_the_thread_reads():
@@ -244,8 +251,8 @@ def test_poll_is_a_noop_while_the_thread_reads():
         r.link.connect(timeout_s=3)
         assert r.link.poll() == 0
         n = r.link.stats().messages_received
-        time.sleep(0.3)
-        assert r.link.stats().messages_received > n  # the thread keeps receiving
+        # the thread keeps receiving
+        wait_until(lambda: r.link.stats().messages_received > n, 3.0, "a message received by the thread")
     finally:
         r.link.close()
         r.ap.stop()
@@ -285,7 +292,9 @@ def test_udp_listen_locks_onto_the_autopilot_and_ignores_other_senders():
             except BlockingIOError:
                 pass
             time.sleep(0.05)
-        time.sleep(0.1)
+        wait_until(lambda: len(ap.messages("RC_CHANNELS_OVERRIDE")) - n0 >= 36, 2.0,
+                   "36 of the ~40 overrides at the autopilot",
+                   detail=lambda: len(ap.messages("RC_CHANNELS_OVERRIDE")) - n0)
         got = len(ap.messages("RC_CHANNELS_OVERRIDE")) - n0
     finally:
         link.close()
@@ -320,8 +329,7 @@ def test_udp_listen_relocks_after_the_autopilot_restarts_on_a_new_port():
             time.sleep(0.02)
         assert link_t.peer[1] == second.local_address[1]
         link.send_controls(Controls(steer=0.0, throttle=0.0, engaged=False))
-        time.sleep(0.1)
-        assert ap2.messages("RC_CHANNELS_OVERRIDE")
+        wait_until(lambda: ap2.messages("RC_CHANNELS_OVERRIDE"), 2.0, "the release at the restarted autopilot")
     finally:
         link.close()
         ap.stop()

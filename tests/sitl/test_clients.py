@@ -3,12 +3,14 @@
 uploads/downloads a mission; MAVProxy, run non-interactively, uploads a QGC WPL mission.
 
 The autopilot runs in real time in a thread here (the clients keep their own wall-clock timers)."""
+import os
 import socket
 import subprocess
 import threading
 import time
 
 import pytest
+from waiting import wait_until
 
 from firmware_bridge.transport import open_transport
 from sitl.autopilot import SimAutopilot
@@ -152,9 +154,26 @@ def _town_mission(tmp_path):
 
 
 def _mavproxy(exe, port, tmp_path, *args, stdin=None):
+    # unbuffered: its lines reach the pipe as it prints them, so a test can wait for one
     return subprocess.Popen([str(exe), "--master=tcp:127.0.0.1:%d" % port, "--state-basedir=%s" % tmp_path, *args],
                             stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            cwd=str(tmp_path))
+                            cwd=str(tmp_path), env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+class _Lines:
+    """A process's output read line by line in a thread: wait for a line, then have them all."""
+
+    def __init__(self, stream) -> None:
+        self.lines = []
+        self._thread = threading.Thread(target=lambda: self.lines.extend(stream), daemon=True)
+        self._thread.start()
+
+    def seen(self, text: str) -> bool:
+        return any(text in line for line in list(self.lines))
+
+    def all(self, timeout_s: float) -> str:
+        self._thread.join(timeout_s)
+        return "".join(self.lines)
 
 
 def test_mavproxy_cmd_loads_mission_fence_and_rally_with_only_the_target_system(tmp_path, venv_bin):
@@ -193,15 +212,20 @@ def test_mavproxy_wp_load_typed_once_connected_needs_no_ids(tmp_path, venv_bin):
     port = _free_port(socket.SOCK_STREAM)
     sim = RealTimeAutopilot("tcpin:127.0.0.1:%d" % port)
     proc = _mavproxy(exe, port, tmp_path, stdin=subprocess.PIPE)
+    lines = _Lines(proc.stdout)
     try:
         assert sim.wait_for(lambda: 255 in sim.ap.links[0].seen_sysids, 30.0), "MAVProxy never connected"
-        time.sleep(1.5)  # past its first heartbeat from the vehicle: the target system is 1 now
+        # past its first heartbeat from the vehicle: the target system is 1 now, and it says so
+        wait_until(lambda: lines.seen("online system 1"), 30.0, "MAVProxy's 'online system 1'",
+                   detail=lambda: lines.lines[-5:])
         proc.stdin.write("wp load %s\n" % wpl)
         proc.stdin.flush()
         assert sim.wait_for(lambda: len(sim.ap.mission_items(0)) == n_items, 30.0)
     finally:
         proc.terminate()
-        out = proc.communicate(timeout=15)[0]
+        proc.stdin.close()  # as communicate() does: MAVProxy's console ends at the end of its input
+        proc.wait(timeout=15)
+        out = lines.all(5.0)
         sim.close()
     assert "MISSION_ACK: TYPE_MISSION: ACCEPTED" in out
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
+from waiting import wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.e2e
@@ -75,8 +76,13 @@ def test_sitl_and_drive_processes_drive_the_route(tmp_path, venv_bin):
             time.sleep(0.1)
         start = latest("GLOBAL_POSITION_INT")
         assert start is not None
-        # The ground station arms once drive is connected (its companion heartbeat is on the link).
-        time.sleep(3.0)
+        # The ground station arms once drive is connected (its companion heartbeat is on the link): its loop
+        # runs, and logs its first step, only after the handshake.
+        def drive_steps():
+            assert drive.poll() is None, drive.communicate()[1][-2000:]
+            return run_log.exists() and "\n" in run_log.read_text()
+
+        wait_until(drive_steps, 60.0, "drive's first step in its run log")
         gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
         ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
         assert ack is not None and ack.result == 0, ack

@@ -11,6 +11,7 @@ import urllib.error
 import urllib.request
 
 import pytest
+from waiting import wait_until
 
 pytestmark = pytest.mark.e2e
 
@@ -90,8 +91,13 @@ def test_live_page_follows_the_drive(browser, live_drive, artefacts):
     assert first["active"] == ["branch-" + state["command"]["name"]] or not state["engagement"]["engaged"]
     assert first["crop"].startswith("policy input: rows 46")  # the sim vehicle's crop_top
     browser.wait("return document.getElementById('engaged').textContent === 'ENGAGED'", 60)
-    time.sleep(4.0)
-    later = _shown(browser)
+    t_engaged = float(_shown(browser)["t"])
+
+    def four_seconds_on():  # of driving, by the drive's own clock as the page shows it
+        shown = _shown(browser)
+        return shown if float(shown["t"]) >= t_engaged + 4.0 else None
+
+    later = wait_until(four_seconds_on, 60.0, "the page 4 s of driving after ENGAGED", detail=lambda: _shown(browser)["t"])
     browser.screenshot(artefacts / "live.png")
     assert float(later["t"]) > float(first["t"]) + 2.0
     assert int(later["frame"]) > int(first["frame"])
