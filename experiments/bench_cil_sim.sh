@@ -3,7 +3,7 @@
 # the shipped sim configuration:
 #   town1 and town2                       -> experiments/reports/cil_sim/bench_corl2017.{json,md}
 #   town3 (spent: docs/heldout.md)         -> experiments/reports/cil_sim/bench_town3.{json,md}
-#   20 held-out generated towns, 2 a task  -> experiments/reports/cil_sim/bench_heldout_gen.{json,md}
+#   20 held-out generated towns, 1 a task  -> experiments/reports/cil_sim/bench_heldout_gen.{json,md}
 # then `make results` rebuilds docs/results.md from them.
 #
 #   experiments/bench_cil_sim.sh [WORK_DIR]      (default data/bench_cil_sim)
@@ -29,7 +29,7 @@ bench() {  # NAME TOWNS EPISODES_PER_TASK
 heldout=$(seq -s, -f "gen:%.0f" 1000000 1000019)  # held-out seeds no training or decision used (docs/heldout.md)
 bench corl2017 town1,town2 3
 bench town3 town3 3
-bench heldout_gen "$heldout" 2
+bench heldout_gen "$heldout" 1
 for name in corl2017 town3 heldout_gen; do
   cp "$work/$name/bench.json" "$out/bench_$name.json"
   cp "$work/$name/bench.md" "$out/bench_$name.md"

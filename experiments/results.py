@@ -155,8 +155,8 @@ def page() -> str:
         "The bundled `models/zoo/cil_sim.onnx` with the shipped sim configuration (the speed governor on), all "
         "six weathers (four training, two test). town1: the training town, 3 start/goal pairs per task. "
         "town2 and town3: 3 pairs per task; both were held out, and both are spent, because decisions were made "
-        "on them (docs/heldout.md). Held-out generated towns: seeds 1000000-1000019, 2 pairs per task, never "
-        "used for training or for a decision."))
+        "on them (docs/heldout.md). Held-out generated towns: seeds 1000000-1000019, 1 pair per task in each "
+        "weather (24 episodes a town), never used for training or for a decision."))
     for town in ("town1", "town2"):
         parts.append(section(
             "The full protocol in %s: 25 pairs per task, 6 weathers" % town,
