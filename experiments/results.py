@@ -141,6 +141,83 @@ def models_table(groups: "OrderedDict[str, List[Path]]", weathers: Sequence[str]
     return "\n".join(lines)
 
 
+# The camera-adaptation experiment (issue 30 item 4, experiments/reports/highcam/report.md): its stored reports
+# are highcam/bench_SET_MODEL_VEHICLE.json, MODEL = untuned or the fine-tune made for that camera change.
+ADAPT_SETS = (
+    ("issue", "issue bench: town1, 3 pairs per task"),
+    ("heldout", "held out: gen:1000100-1000105, 1 pair per task"),
+    ("dev", "dev (the recipe's decisions): gen:900001-900003, 2 pairs per task"),
+)
+ADAPT_CAMERAS = (
+    ("sim_highcam", "ft_highcam", "sim_highcam (0.40 m high, 22° down, 85° FOV), the camera the recipe was judged on"),
+    ("sim_lowwide", "ft_lowwide", "sim_lowwide (0.22 m high, 10° down, 115° FOV), chosen before its runs and "
+                                  "never tuned on"),
+)
+ADAPT_COMMANDS = """\
+sitl collect --vehicle V --town town1 --weathers clear_noon,wet_noon --episodes 40 --fps 10 --cover \\
+    --skip-bench-routes 3 --seed 31 --out rec/town1_cover
+sitl collect --vehicle V --town town1 --weathers clear_noon,wet_noon --episodes 16 --fps 10 --traffic 6 \\
+    --lead-cars 0.3 --skip-bench-routes 3 --seed 32 --out rec/town1_traffic
+sitl collect --policy cil_sim.onnx --vehicle V --town town1 --weathers clear_noon,wet_noon --episodes 12 \\
+    --cover --skip-bench-routes 3 --seed 35 --out rec/dagger_untuned
+finetune select rec/town1_cover rec/town1_traffic rec/dagger_untuned --frames 700 --out sel.json
+finetune --data sel.json --init cil_sim.onnx --out ft
+sitl bench --model M --vehicle V --towns town1 --weathers clear_noon,wet_noon --episodes-per-task 3 \\
+    --jobs 2 --batch 6
+sitl bench --model M --vehicle V --towns gen:1000100,...,gen:1000105 --weathers clear_noon,wet_noon \\
+    --episodes-per-task 1 --jobs 2 --batch 6"""
+
+
+def _adapt_cell(eps: Optional[List[Dict]]) -> str:
+    if eps is None:
+        return "not run"
+    k = sum(1 for e in eps if e["outcome"] == "success")
+    return "%s · pace %s" % (rate(k, len(eps)), _pace(eps))
+
+
+def adaptation_section() -> str:
+    """Untuned against fine-tuned, on each new camera and on the original one, per episode set; the new
+    camera's row says how many episodes the change lost and how many the fine-tune won back."""
+    out = ["## Adapting to a new camera: 700 labelled frames (issue 30)", "",
+           "The bundled model as it was on 2026-12-25 (`cil_sim.onnx` sha256 678fcc65..., trained on `sim`'s "
+           "camera) driving a camera it was not trained on, untuned and after the shipped fine-tuning recipe: "
+           "the new camera recorded by the expert with noise and by the model with the expert taking over, "
+           "`finetune select` choosing 700 frames, labelled by the expert (the simulator's stand-in for a "
+           "person labelling), `finetune` with its defaults (rehearsal of the model's own set, takeovers "
+           "weighted 3). The bench's routes are kept out of every recording. Plan, runs and wall times: "
+           "[experiments/reports/highcam/report.md](../experiments/reports/highcam/report.md). Commands "
+           "(V = the new camera's vehicle config; the fine-tuned model is benched on V and on `sim`):", "",
+           "```", ADAPT_COMMANDS, "```", ""]
+    used: List[Path] = []
+    for camera, tuned, label in ADAPT_CAMERAS:
+        def get(set_name: str, model: str, vehicle: str) -> Optional[List[Dict]]:
+            p = REPORTS / "highcam" / ("bench_%s_%s_%s.json" % (set_name, model, vehicle))
+            if not p.is_file():
+                return None
+            used.append(p)
+            return load([p])
+        lines = ["| set | camera | untuned | fine-tuned | lost by the change, won back |", "|---|---|---|---|---|"]
+        for set_name, set_label in ADAPT_SETS:
+            got = {(m, v): get(set_name, m, v) for m in ("untuned", tuned) for v in (camera, "sim")}
+            if got[("untuned", camera)] is None and got[(tuned, camera)] is None:
+                continue
+            wins = {key: sum(1 for e in eps if e["outcome"] == "success") for key, eps in got.items() if eps}
+            back = "-"
+            if len(wins) == 4:
+                lost = wins[("untuned", "sim")] - wins[("untuned", camera)]
+                back = "%d lost, %d won back" % (lost, wins[(tuned, camera)] - wins[("untuned", camera)])
+            for v, note in ((camera, back), ("sim", "")):
+                lines.append("| %s | %s | %s | %s | %s |" % (set_label, "**%s** (new)" % v if v == camera else
+                                                            "%s (original)" % v, _adapt_cell(got[("untuned", v)]),
+                                                            _adapt_cell(got[(tuned, v)]), note))
+        out += ["### " + label, ""]
+        out += ["\n".join(lines) if len(lines) > 2 else "No report stored yet (experiments/reports/highcam/report.md "
+                "says what to run).", ""]
+    if used:
+        out += ["Reports: %s." % sources(sorted(set(used))), ""]
+    return "\n".join(out)
+
+
 def page() -> str:
     parts = ["# Results", "",
              "Generated by `make results` (`experiments/results.py`) from the `sitl bench` reports stored under",
@@ -172,6 +249,7 @@ def page() -> str:
               "Command: `experiments/table_10_1.py` over `sitl bench` runs of each model (3 pairs per task, "
               "clear_noon and wet_cloudy_noon). Which differences are real: `sitl bench compare A.json B.json`.", "",
               table or "No report stored yet.", ""]
+    parts.append(adaptation_section())
     return "\n".join(parts).rstrip() + "\n"
 
 
