@@ -88,10 +88,32 @@ def cell_table(episodes: Sequence[Dict], rows: Sequence[str] = TASKS, row_key: s
 
 
 def failures(episodes: Sequence[Dict]) -> str:
-    bad = [e for e in episodes if e["outcome"] != "success"]
+    """The failed episodes by name; held-out ones only counted (docs/heldout.md: looking into a held-out
+    episode's failure is the first step of a decision, and spends its seed)."""
+    held = [e for e in episodes if e["town"].startswith("gen:")]
+    out = []
+    if held:
+        routes = OrderedDict()  # the same start/goal pair runs in every weather: how many distinct routes
+        for e in held:
+            routes.setdefault((e["town"], e["task"], e["start"], e["goal"]), []).append(e["outcome"] == "success")
+        counts = OrderedDict()
+        for e in held:
+            if e["outcome"] != "success":
+                counts[e["outcome"]] = counts.get(e["outcome"], 0) + 1
+        out.append(
+            "Held-out generated towns: %d of %d episodes failed (%s), not listed here (looking into them would "
+            "spend their seeds). The %d episodes are %d start/goal pairs, each in every weather: %d pairs "
+            "succeeded in every weather, %d failed in every weather, so the weathers are far from independent "
+            "draws and the column's interval is narrower than its %d distinct routes justify; "
+            "by pairs, %s succeed in every weather." % (
+                sum(counts.values()), len(held), ", ".join("%s %d" % kv for kv in counts.items()) or "none",
+                len(held), len(routes), sum(all(v) for v in routes.values()),
+                sum(not any(v) for v in routes.values()), len(routes),
+                rate(sum(all(v) for v in routes.values()), len(routes))))
+    bad = [e for e in episodes if e["outcome"] != "success" and not e["town"].startswith("gen:")]
     if not bad:
-        return "No failed episode."
-    return "Failed: " + "; ".join("%s %s %s %s -> %s (%s at %.0f of %.0f m)" % (
+        return " ".join(out + ["No failed episode%s." % (" elsewhere" if held else "")])
+    return " ".join(out) + (" " if out else "") + "Failed: " + "; ".join("%s %s %s %s -> %s (%s at %.0f of %.0f m)" % (
         e["town"], e["weather"], e["task"], e["start"], e["goal"], e["outcome"], e.get("progress_m", 0.0),
         e.get("route_length_m", 0.0)) for e in bad) + "."
 
