@@ -167,7 +167,7 @@ def models_table(groups: "OrderedDict[str, List[Path]]", weathers: Sequence[str]
 # are highcam/bench_SET_MODEL_VEHICLE.json, MODEL = untuned or the fine-tune made for that camera change.
 ADAPT_SETS = (
     ("issue", "issue bench: town1, 3 pairs per task"),
-    ("heldout", "held out: gen:1000100-1000105, 1 pair per task"),
+    ("heldout", "held out: gen:1000100-1000105 (not the run of record's), 1 pair per task"),
     ("dev", "dev (the recipe's decisions): gen:900001-900003, 2 pairs per task"),
 )
 ADAPT_CAMERAS = (
@@ -208,7 +208,8 @@ def adaptation_section() -> str:
            "person labelling), `finetune` with its defaults (rehearsal of the model's own set, takeovers "
            "weighted 3). The bench's routes are kept out of every recording. Plan, runs and wall times: "
            "[experiments/reports/highcam/report.md](../experiments/reports/highcam/report.md). Commands "
-           "(V = the new camera's vehicle config; the fine-tuned model is benched on V and on `sim`):", "",
+           "(V = the new camera's vehicle config; the fine-tuned model, a separate file from the bundled one, is "
+           "benched on V and on `sim`; `experiments/finetune_highcam.sh V WORK_DIR` runs them all):", "",
            "```", ADAPT_COMMANDS, "```", ""]
     used: List[Path] = []
     for camera, tuned, label in ADAPT_CAMERAS:
