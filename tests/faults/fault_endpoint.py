@@ -17,7 +17,7 @@ import random
 import socket
 import threading
 import time
-from typing import List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
@@ -70,6 +70,8 @@ class FaultEndpoint:
         self.overrides: List[Override] = []
         self.heartbeats_sent: List[Tuple[float, bool, int]] = []  # (t, armed, mode) as sent (before loss)
         self.frames_out = 0
+        self.delivered: Dict[str, float] = {}  # message type -> time.monotonic() it last left (after loss)
+        self._sending = ""
         self.receive_passes = 0  # reads of the socket to empty: two more after X, and what X sent is in
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -98,12 +100,18 @@ class FaultEndpoint:
         try:
             self.sock.sendto(data, self.drive_addr)
             self.frames_out += 1
+            if self._sending:
+                self.delivered[self._sending] = time.monotonic()
         except OSError:
             pass
 
     def send(self, msg) -> None:
         with self._lock:
-            self.codec.send(msg)
+            self._sending = msg.get_type()
+            try:
+                self.codec.send(msg)
+            finally:
+                self._sending = ""
 
     def raw(self, data: bytes) -> None:
         """Bytes from the autopilot's own address (garbage, truncated frames): loss does not apply."""

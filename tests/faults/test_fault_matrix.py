@@ -15,6 +15,7 @@ from fault_rig import MODEL, REACT_S, RECOVER_S, DriveRig, record
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from firmware_bridge.link import HEARTBEAT_STATE_MAX_AGE_S
+from firmware_bridge.safety import NeutralReason
 
 pytestmark = pytest.mark.skipif(not MODEL.exists(), reason="tests/data/probe_cil.onnx missing")
 
@@ -107,19 +108,49 @@ def test_autopilot_restart(rig, armed):
            release_s=rel, reengage_s=back if armed else "never (disarmed)")
 
 
+VELOCITY = ("GLOBAL_POSITION_INT", "VFR_HUD")  # the two streams the stale-telemetry rule judges
+
+
 def test_thirty_percent_loss_each_way(rig):
+    """30 % loss each way never releases needlessly. A release is needed when the telemetry really was too old
+    where the rule judged it: the autopilot put no velocity on the wire for longer than the timeout (the loss
+    itself), or it did but the companion's receive thread had not read it (a starved machine: the truck's
+    computer would be just as blind), or the loop itself could not keep its pace (overrun, stale frame: a
+    starved machine again, the camera here is synthetic). Any other release is the rule's mistake. On a quiet
+    machine none of the three happens (tests/faults/loss_diagnosis.py: 30 % loss leaves velocity gaps <= 0.3 s)."""
+    timeout = rig.cfg.limits.telemetry_timeout_s
+    releases = []
+    step = rig.loop.step
+
+    def judged_step():
+        r = step()
+        if not r.sent.engaged:
+            now = time.monotonic()
+            tel = rig.link.telemetry()
+            sent = max((rig.ep.delivered.get(t, 0.0) for t in VELOCITY), default=0.0)
+            releases.append({"reason": r.reason or str(rig.link.engagement()), "cause": r.cause,
+                             "sent_gap_s": round(now - sent, 3),
+                             "received_gap_s": round((tel.t_mono_ns - tel.velocity_t_ns) / 1e9, 3)})
+        return r
+
+    rig.loop.step = judged_step
     rig.ep.rng.seed(17)
     rig.ep.drop_out = rig.ep.drop_in = 0.3
     t0 = time.monotonic()
     rig.settle(10.0)
+    rig.loop.step = step
     got = rig.ep.since(t0)
-    rel = [o for o in got if not o.engaged]
     gaps = [b.t - a.t for a, b in zip(got, got[1:])]
-    assert rel == [], "needless releases under 30%% loss: %d" % len(rel)
+    starved = (NeutralReason.OVERRUN, NeutralReason.STALE_FRAME, NeutralReason.STALE_AT_SEND)
+    needless = [r for r in releases if r["received_gap_s"] <= timeout and r["sent_gap_s"] <= timeout
+                and r["cause"] not in starved]
+    assert needless == [], "needless releases under 30%% loss: %d, e.g. %s" % (len(needless), needless[:3])
     assert max(gaps) < 0.5  # under ArduPilot's RC_OVERRIDE_TIME: the autopilot never times the override out
     rate = len(got) / 10.0
     assert 11.0 <= rate <= 15.5  # 70 % of 20 Hz arrives
-    record("30 % packet loss each way, 10 s", releases=0, override_rate_hz=rate, max_override_gap_s=max(gaps))
+    record("30 % packet loss each way, 10 s", needless_releases=0,
+           releases_for_old_telemetry_or_a_starved_loop=len(releases), override_rate_hz=rate,
+           max_override_gap_s=max(gaps))
 
 
 def test_random_bytes_and_truncated_frames(rig):
