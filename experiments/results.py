@@ -167,7 +167,7 @@ def models_table(groups: "OrderedDict[str, List[Path]]", weathers: Sequence[str]
 # are highcam/bench_SET_MODEL_VEHICLE.json, MODEL = untuned or the fine-tune made for that camera change.
 ADAPT_SETS = (
     ("issue", "issue bench: town1, 3 pairs per task"),
-    ("heldout", "held out: gen:1000100-1000105 (not the run of record's), 1 pair per task"),
+    ("heldout", "held out when measured, spent since (heldout_spent.json): gen:1000100-1000105, 1 pair per task"),
     ("dev", "dev (the recipe's decisions): gen:900001-900003, 2 pairs per task"),
 )
 ADAPT_CAMERAS = (
