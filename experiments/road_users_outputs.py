@@ -6,9 +6,10 @@ held-out recorded frames (the validation runs of experiments/road_users_select.p
 
 Frames by what the expert did (labels.csv): *standing* (speed < 0.05 m/s, brake > 0.3, after the first 1.5 s:
 behind a stopped car or before a person), *braking* (brake > 0, speed >= 0.3 m/s), *cruise* (no brake,
-speed > 1.0 m/s). For each model and kind: the mean raw gas, brake and speed head, and the share of frames
-whose post-processed throttle (inference/postprocess.py with deploy/vehicles/sim.toml, the measured speed
-given) is <= 0 with the speed governor off and on. Each frame is fed the expert's measured speed: what the
+speed > 1.0 m/s). For each model and kind: the mean raw gas, brake and speed head, and the mean throttle after
+post-processing (inference/postprocess.py with deploy/vehicles/sim.toml, the measured speed given; negative
+is braking) with the speed governor off and on, with the share of frames where anti-stall fired (governor
+off). Each frame is fed the expert's measured speed: what the
 model does at the expert's state, not in closed loop (sitl bench measures that).
 """
 import argparse
@@ -47,7 +48,7 @@ def measure(model: Path, sel_path: Path) -> Dict[str, Dict[str, float]]:
     prep = Preprocessor(policy.meta, cfg.camera.crop_top, cfg.camera.crop_bottom)
     posts = {g: PostProcessor(cfg.postprocess, cfg.limits, cfg.governor.__class__(
         **{**cfg.governor.__dict__, "enabled": g})) for g in (False, True)}
-    acc: Dict[str, List[List[float]]] = {k: [] for k in KINDS}
+    acc: Dict[str, List[List[float]]] = {k: [] for k in KINDS}  # gas, brake, speed head, thr off, on, stall
     for run, frames in read_selection(sel_path).runs:
         with open(run / "labels.csv", newline="") as f:
             rows = {int(r["frame"]): (k, r) for k, r in enumerate(csv.DictReader(f))}
@@ -61,17 +62,18 @@ def measure(model: Path, sel_path: Path) -> Dict[str, Dict[str, float]]:
             if img is None:
                 raise UserError("%s: frame %06d.jpg missing" % (run, fr))
             pred = policy.predict(prep(img), speed, CommandCode(int(r["command"])))
-            stops = []
-            for g in (False, True):
+            thr: List[float] = []
+            for g in (True, False):  # off last: its fired rules are read below
                 posts[g].reset()
-                stops.append(1.0 if posts[g].apply(pred, speed).throttle <= 0.0 else 0.0)
-            acc[kind].append([pred.gas, pred.brake, pred.speed_pred_mps, stops[0], stops[1]])
+                thr.insert(0, posts[g].apply(pred, speed).throttle)
+            stall = 1.0 if "anti_stall" in posts[False].fired else 0.0
+            acc[kind].append([pred.gas, pred.brake, pred.speed_pred_mps, thr[0], thr[1], stall])
     out = {}
     for kind, vals in acc.items():
-        a = np.array(vals) if vals else np.zeros((0, 5))
+        a = np.array(vals) if vals else np.zeros((0, 6))
         out[kind] = {"frames": len(vals), **{name: float(a[:, i].mean()) if len(vals) else float("nan")
-                                             for i, name in enumerate(("gas", "brake", "speed_pred",
-                                                                       "no_throttle_nogov", "no_throttle_gov"))}}
+                                             for i, name in enumerate(("gas", "brake", "speed_pred", "throttle_nogov",
+                                                                       "throttle_gov", "anti_stall"))}}
     return out
 
 
@@ -81,13 +83,14 @@ def main(argv=None) -> int:
     ap.add_argument("models", type=Path, nargs="+")
     args = ap.parse_args(argv)
     try:
-        print("| model | frames (expert) | n | gas | brake | speed head m/s | throttle <= 0, governor off | on |")
-        print("|---|---|---|---|---|---|---|---|")
+        print("| model | frames (expert) | n | gas | brake | speed head m/s | throttle, governor off | on "
+              "| anti-stall fired (off) |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for m in args.models:
             for kind, v in measure(m, args.selection).items():
-                print("| %s | %s | %d | %.3f | %.3f | %.2f | %.0f%% | %.0f%% |"
-                      % (m, kind, v["frames"], v["gas"], v["brake"], v["speed_pred"], 100 * v["no_throttle_nogov"],
-                         100 * v["no_throttle_gov"]))
+                print("| %s | %s | %d | %.3f | %.3f | %.2f | %+.3f | %+.3f | %.0f%% |"
+                      % (m, kind, v["frames"], v["gas"], v["brake"], v["speed_pred"], v["throttle_nogov"],
+                         v["throttle_gov"], 100 * v["anti_stall"]))
     except UserError as exc:
         print("road_users_outputs: %s" % exc, file=sys.stderr)
         return 2

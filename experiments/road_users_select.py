@@ -14,6 +14,9 @@ kept (10 fps frames a tenth of a second apart are near duplicates); outside wind
 recordings (16 s episodes, the road user 5-15 m ahead, random traffic) the windows hold most frames of the
 episodes with a stopped car or a person: the subsampling, not the window, sets the share.
 
+With ``--go-step N`` every Nth frame that pulls away from standstill (below 0.5 m/s, gas, no brake: the
+episode's start and each restart) is kept as well: the answer to a model that, once standing, stays.
+
 Validation: whole runs, drawn with ``--seed`` among the runs that have a stopped car or a person, ``--val-runs``
 of them (none of their frames is in the training file), every ``--val-step``-th frame. Writes OUT/train.json and OUT/val.json
 (finetune's selection format) and prints the counts.
@@ -44,8 +47,13 @@ def encounter_mask(speed: List[float], brake: List[float], before: int, after: i
     return mask
 
 
-def pick(run: Path, before: int, after: int, window_step: int, normal_step: int) -> Tuple[List[int], int, int]:
-    """(frame numbers, how many in windows, how many outside) of one run."""
+GO_MPS = 0.5  # "going from standstill": below this speed with gas and no brake
+
+
+def pick(run: Path, before: int, after: int, window_step: int, normal_step: int,
+         go_step: int = 0) -> Tuple[List[int], int, int]:
+    """(frame numbers, how many in windows, how many outside) of one run; with ``go_step``, every
+    ``go_step``-th frame that pulls away from standstill is kept too (counted with the windows)."""
     with open(run / "labels.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     speed = [float(r["speed_mps"]) for r in rows]
@@ -53,7 +61,11 @@ def pick(run: Path, before: int, after: int, window_step: int, normal_step: int)
     mask = encounter_mask(speed, brake, before, after)
     frames, n_win, n_norm = [], 0, 0
     for k, r in enumerate(rows):
-        if mask[k] and k % window_step == 0:
+        going = go_step > 0 and speed[k] < GO_MPS and brake[k] == 0.0 and float(r["throttle"]) > 0.0
+        if going and k % go_step == 0:
+            frames.append(int(r["frame"]))
+            n_win += 1
+        elif mask[k] and k % window_step == 0:
             frames.append(int(r["frame"]))
             n_win += 1
         elif not mask[k] and k % normal_step == 0:
@@ -71,6 +83,9 @@ def main(argv=None) -> int:
     ap.add_argument("--window-step", type=int, default=7, help="keep every Nth frame in a window (training)")
     ap.add_argument("--normal-step", type=int, default=15, help="keep every Nth frame outside (training)")
     ap.add_argument("--val-step", type=int, default=3, help="keep every Nth frame of a validation run")
+    ap.add_argument("--go-step", type=int, default=0,
+                    help="also keep every Nth frame pulling away from standstill (speed < 0.5 m/s, gas, no brake; "
+                         "training only; 0 = no)")
     ap.add_argument("--val-runs", type=int, default=8)
     ap.add_argument("--seed", type=int, default=31)
     args = ap.parse_args(argv)
@@ -87,13 +102,14 @@ def main(argv=None) -> int:
         counts = {k: [0, 0] for k in sets}
         for r in runs:
             key = "val" if r in val else "train"
-            steps = (args.val_step, args.val_step) if key == "val" else (args.window_step, args.normal_step)
+            steps = ((args.val_step, args.val_step, 0) if key == "val"
+                     else (args.window_step, args.normal_step, args.go_step))
             frames, n_win, n_norm = pick(r, args.before, args.after, *steps)
             sets[key].append((r, frames))
             counts[key][0] += n_win
             counts[key][1] += n_norm
         settings = {k: getattr(args, k) for k in ("before", "after", "window_step", "normal_step", "val_step",
-                                                  "val_runs", "seed")}
+                                                  "go_step", "val_runs", "seed")}
         for key, items in sets.items():
             summary = {"runs": len(items), "encounter_frames": counts[key][0], "normal_frames": counts[key][1]}
             write_selection(args.out / ("%s.json" % key), items,
