@@ -451,7 +451,8 @@ class BenchReport:
     traces: List[Dict[str, object]] = field(default_factory=list, repr=False)
     autopilot: str = "sitl.autopilot"  # or "ardupilot:BIN", the real firmware (sitl bench --ardupilot)
     created: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%S%z"))
-    # How it ran (run_bench): jobs, batch, batch_rows_exact, episodes_per_task, seed, weathers.
+    # How it ran (run_bench): jobs, batch, batch_rows_exact, episodes_per_task, seed, weathers, vehicle,
+    # overrides (--set), tasks, time_limit_s.
     run: Dict[str, object] = field(default_factory=dict)
     # Per town: its split (training / held-out / spent, sitl.towngen.town_split) and geometry digest.
     towns: Dict[str, Dict[str, str]] = field(default_factory=dict)
@@ -565,6 +566,9 @@ class BenchReport:
             lines += ["%d episodes in %.0f s wall (%.1f s an episode; --jobs %s, --batch %s)" % (
                 len(self.episodes), self.elapsed_s, self.elapsed_s / max(1, len(self.episodes)),
                 self.run.get("jobs", 1), self.run.get("batch", 1)), ""]
+        if self.run.get("vehicle") is not None:
+            lines += ["vehicle `%s`%s" % (self.run["vehicle"], "; --set " + " ".join(
+                "`%s`" % o for o in self.run["overrides"]) if self.run.get("overrides") else ""), ""]
         if self.towns:
             lines += ["towns: " + ", ".join("%s (%s)" % (k, v.get("split", "?")) for k, v in self.towns.items()), ""]
         lines += ["rate = successes / episodes with its 95% Wilson interval (how sure the rate is: 3 of 3 is "
@@ -876,7 +880,8 @@ def run_bench(model_path: str, *, suite: str = "corl2017", towns: Sequence[str] 
     report = BenchReport(model=str(model_path), suite=suite,
                          autopilot="ardupilot:%s" % ardupilot if ardupilot else "sitl.autopilot")
     report.run = {"jobs": jobs, "batch": batch, "batch_rows_exact": exact, "episodes_per_task": episodes_per_task,
-                  "seed": seed, "weathers": list(weathers)}
+                  "seed": seed, "weathers": list(weathers), "vehicle": vehicle, "overrides": list(overrides),
+                  "tasks": list(tasks), "time_limit_s": time_limit_s}
     from sitl.towngen import town_digest, town_split
     from sitl.world import load_town
 

@@ -70,6 +70,16 @@ def test_jobs_and_batch_give_the_report_of_one_process():
     assert "8 episodes in" in two.to_markdown() and "towns: gen:3 (training)" in two.to_markdown()
 
 
+def test_the_report_says_which_vehicle_and_settings_it_ran_with():
+    """A governor-off run shows from its own files that the governor was off (bench.json's run, bench.md)."""
+    rep = run_bench(TINY, towns=["gen:3"], tasks=["straight"], episodes_per_task=1, time_limit_s=4.0,
+                    overrides=["governor.enabled=false"])
+    assert rep.run["vehicle"] == "sim" and rep.run["overrides"] == ["governor.enabled=false"]
+    assert rep.run["tasks"] == ["straight"] and rep.run["time_limit_s"] == 4.0
+    assert "vehicle `sim`; --set `governor.enabled=false`" in rep.to_markdown()
+    assert rep.to_json()["run"]["overrides"] == ["governor.enabled=false"]
+
+
 def test_plan_is_the_serial_order():
     plan = plan_episodes(["town1"], ["clear_noon", "wet_noon"], episodes_per_task=1)
     assert [(e.weather, e.task.name, e.seed) for e in plan][:5] == [
