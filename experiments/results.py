@@ -118,6 +118,18 @@ def failures(episodes: Sequence[Dict]) -> str:
         e.get("route_length_m", 0.0)) for e in bad) + "."
 
 
+def walls(paths: Sequence[Path]) -> str:
+    """How long each report took here, as it recorded (wall s, --jobs, --batch)."""
+    got = []
+    for p in paths:
+        doc = json.loads(Path(p).read_text())
+        if doc.get("elapsed_s"):
+            run = doc.get("run") or {}
+            got.append("%.0f s" % doc["elapsed_s"] + (" (--jobs %s --batch %s)" % (run["jobs"], run["batch"])
+                                                       if "jobs" in run else ""))
+    return ", taking %s wall" % ", ".join(got) if got else ""
+
+
 def sources(paths: Sequence[Path]) -> str:
     return ", ".join("`%s`" % Path(p).relative_to(ROOT) for p in paths)
 
@@ -131,7 +143,7 @@ def section(title: str, paths: Sequence[Path], command: str, intro: str = "", ro
         out += [missing or "No report stored yet. Run `%s`." % command, ""]
         return "\n".join(out)
     eps = load(paths)
-    out += ["Command: `%s`. Reports: %s (%d episodes)." % (command, sources(paths), len(eps)), "",
+    out += ["Command: `%s`. Reports: %s (%d episodes)%s." % (command, sources(paths), len(eps), walls(paths)), "",
             cell_table(eps, rows), "", failures(eps), ""]
     return "\n".join(out)
 
