@@ -91,6 +91,18 @@ def choose_providers(cfg: PolicyConfig, available: Optional[List[str]] = None) -
     return chosen
 
 
+def checked_inputs(meta: ModelMetadata, image: np.ndarray, speed_mps: float,
+                   command: CommandCode) -> Tuple[int, float]:
+    """What every predict() checks before the model runs (``Policy`` and the simulator's batched policy): the
+    command's CARLA code (2..5) and the image's shape, refused with a ValueError; a non-finite speed reads 0."""
+    code = int(command)
+    if code not in (2, 3, 4, 5):
+        raise ValueError(f"command {command!r} outside the CARLA codes 2..5: refused before the model")
+    if image.shape != meta.image_shape:
+        raise ValueError(f"image shape {image.shape!r}, the model expects {meta.image_shape!r}")
+    return code, float(speed_mps) if math.isfinite(speed_mps) else 0.0
+
+
 def _static_dims(shape: List[Any]) -> List[Optional[int]]:
     return [d if isinstance(d, int) and d > 0 else None for d in shape]
 
@@ -191,12 +203,7 @@ class Policy:
 
     def predict(self, image: np.ndarray, speed_mps: float, command: CommandCode) -> Prediction:
         """``image`` is preprocessed: (3,H,W), or (T,3,H,W) for sequence models."""
-        code = int(command)
-        if code not in (2, 3, 4, 5):
-            raise ValueError(f"command {command!r} outside the CARLA codes 2..5: refused before the model")
-        if image.shape != self.meta.image_shape:
-            raise ValueError(f"image shape {image.shape!r}, the model expects {self.meta.image_shape!r}")
-        speed = float(speed_mps) if math.isfinite(speed_mps) else 0.0
+        code, speed = checked_inputs(self.meta, image, speed_mps, command)
         t0 = time.perf_counter()
         out = self._run(image, speed, code)
         dt = time.perf_counter() - t0

@@ -18,13 +18,13 @@ bundled models and ONNX Runtime's CPU kernels measured here); ``sitl bench`` rec
 and warns where it is false (the outcomes are then this batching's, the same for every --jobs).
 """
 import logging
-import math
 import threading
 import time
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from inference.policy import checked_inputs
 from inference.types import CommandCode, Prediction
 
 log = logging.getLogger(__name__)
@@ -129,13 +129,7 @@ class BatchedPolicy:
             self._wait_turn(client.id)
 
     def _predict(self, client: "BatchClient", image: np.ndarray, speed_mps: float, command: CommandCode) -> Prediction:
-        # The checks of inference.policy.Policy.predict, before anything is queued.
-        code = int(command)
-        if code not in (2, 3, 4, 5):
-            raise ValueError(f"command {command!r} outside the CARLA codes 2..5: refused before the model")
-        if image.shape != self.meta.image_shape:
-            raise ValueError(f"image shape {image.shape!r}, the model expects {self.meta.image_shape!r}")
-        speed = float(speed_mps) if math.isfinite(speed_mps) else 0.0
+        code, speed = checked_inputs(self.meta, image, speed_mps, command)  # before anything is queued
         with self._cond:
             if self._error is not None:
                 raise RuntimeError("the batched policy failed in another episode") from self._error
